@@ -1,0 +1,390 @@
+"""A native batched QP backend for cvxpylayers (DESIGN.md, "Speed of the default backend").
+
+cvxpylayers canonicalises a DPP problem once into the cone program
+
+    minimise    1/2 x' P x + q' x
+    subject to  A_eq x + b_eq  = 0        (zero cone)
+                A_in x + b_in >= 0        (nonnegative cone)
+
+and, per call, only evaluates the numbers P, q, [A|b] from the parameters.
+For the MPCs of this project the constraint matrix A is constant (theta reaches
+P and q, the state and action reach b), so :class:`NativeQP` eliminates the
+equalities once, in :meth:`NativeQP.setup`, with an orthonormal null-space basis
+Z of A_eq (an SVD: DESIGN.md, "Condition numbers"; classical condensing in input
+coordinates is useless for the unstable cart pendulum), x = x_p(b_eq) + Z w.
+What is left is a small dense QP in w,
+
+    minimise    1/2 w' H w + g' w     subject to  G w <= h,
+    H = Z' P Z,  g = Z' (P x_p + q),  G = -A_in Z,  h = A_in x_p + b_in,
+
+solved for the whole batch at once by a primal-dual interior-point method
+(Mehrotra predictor-corrector) in torch. The backward pass differentiates the
+KKT conditions of the reduced QP exactly (implicit function theorem, as in
+OptNet) and lets autograd carry the result through the elimination, so the
+gradients w.r.t. P, q and b are exact up to the solver tolerance.
+
+Use it as ``CvxpyLayer(problem, parameters, variables, solver=NativeQP())``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+import torch
+from cvxpylayers.interfaces.base import SolverInterface
+
+__all__ = ["NativeQP", "QPSolveError"]
+
+
+class QPSolveError(RuntimeError):
+    """A QP of the batch was not solved to tolerance.
+
+    Attributes
+    ----------
+    rows : list[int]
+        Batch rows that failed.
+    status : list[str]
+        One status per failed row: ``"infeasible"`` or ``"max_iter"``.
+    """
+
+    def __init__(self, rows: list[int], status: list[str], detail: str = "") -> None:
+        self.rows = rows
+        self.status = status
+        shown = ", ".join(f"{r} ({s})" for r, s in list(zip(rows, status))[:10])
+        more = "" if len(rows) <= 10 else f" and {len(rows) - 10} more"
+        super().__init__(f"QP not solved in batch rows {shown}{more}. {detail}".strip())
+
+
+@dataclass
+class _Structure:
+    """Constant data of one canonical problem, computed once in ``setup``."""
+
+    n: int  # primal variables
+    m_eq: int
+    m_in: int
+    P_rows: torch.Tensor  # (nnz_P,) row index of each P value
+    P_cols: torch.Tensor  # (nnz_P,) column index
+    P_mirror: torch.Tensor  # (nnz_P,) bool: value also stands at (col, row) (triu storage)
+    b_pos: torch.Tensor  # positions in the [A|b] value vector that hold b
+    b_rows: torch.Tensor  # the rows of b they fill
+    A_in: torch.Tensor  # (m_in, n)
+    Z: torch.Tensor  # (n, d) orthonormal basis of null(A_eq)
+    Y: torch.Tensor  # (n, m_eq) pseudo-inverse of A_eq: x_p = -Y b_eq
+    A_eq: torch.Tensor  # (m_eq, n)
+    T: torch.Tensor  # (nnz_P, d*d): H = P_values @ T
+    G: torch.Tensor  # (k, d) rows of -A_in Z that are not identically zero
+    keep: torch.Tensor  # (k,) indices of those rows in A_in
+    fixed: torch.Tensor  # (m_in - k,) indices of rows that the equalities fix
+
+
+class NativeQP(SolverInterface):
+    """Batched dense interior-point QP solver, plugged into ``CvxpyLayer``.
+
+    Applies to problems whose canonical form has only equality and
+    nonnegativity cones (QPs and LPs) and whose constraint matrix does not
+    depend on the layer's parameters (parameters may enter P, q and b).
+
+    Parameters
+    ----------
+    tol : float
+        Stopping tolerance on the scaled primal and dual residuals and the
+        duality gap of every batch row.
+    max_iter : int
+        Interior-point iterations before a row is declared failed.
+
+    Raises
+    ------
+    ValueError
+        From ``CvxpyLayer(...)`` if the problem has other cones or a
+        parameter-dependent constraint matrix.
+    QPSolveError
+        From a forward call if a row is infeasible or not solved in
+        ``max_iter`` iterations.
+
+    Examples
+    --------
+    >>> import cvxpy as cp, torch
+    >>> from cvxpylayers.torch import CvxpyLayer
+    >>> x = cp.Variable(2); q = cp.Parameter(2)
+    >>> prob = cp.Problem(cp.Minimize(cp.sum_squares(x) + q @ x), [x >= -1])
+    >>> layer = CvxpyLayer(prob, [q], [x], solver=NativeQP())
+    >>> (sol,) = layer(torch.tensor([[4.0, 0.0], [0.0, 1.0]], dtype=torch.float64))
+    >>> sol.shape
+    torch.Size([2, 2])
+    """
+
+    canon_solver = "CLARABEL"
+    supports_quad_obj = True
+
+    def __init__(self, tol: float = 1e-10, max_iter: int = 60) -> None:
+        if not tol > 0:
+            raise ValueError(f"tol must be > 0; got {tol}")
+        if max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1; got {max_iter}")
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.last_iterations = 0
+        self._cache: dict[tuple[torch.dtype, torch.device], _Structure] = {}
+
+    # ------------------------------------------------------------------ setup
+    def setup(self, ctx: Any) -> None:
+        """Check the problem class and eliminate the equalities once."""
+        dims = ctx.cone_dims
+        if dims.soc or dims.psd or dims.exp or dims.p3d or getattr(dims, "pnd", None):
+            raise ValueError(
+                "NativeQP solves QPs only (equality and nonnegative cones); "
+                f"got cones {dims}. Use backend='diffcp' for this problem."
+            )
+        indices, indptr, shape = ctx.reduced_A.problem_data_index
+        indices, indptr = np.asarray(indices), np.asarray(indptr)
+        m, n_plus_1 = int(shape[0]), int(shape[1])
+        n = n_plus_1 - 1
+        n_mat = int(indptr[-2])  # values before this index are entries of A, after it of b
+        reduced = scipy.sparse.csr_array(ctx.reduced_A.reduced_mat)
+        param_part = reduced[:n_mat, :-1]
+        if param_part.nnz and np.abs(param_part.data).max() > 0:
+            raise ValueError(
+                "NativeQP needs a constraint matrix that does not depend on the "
+                "parameters (parameters may enter the objective and the right-hand "
+                "side). Use backend='diffcp' for this problem."
+            )
+        const = reduced[:, [-1]].toarray().ravel()
+        cols = np.repeat(np.arange(n_plus_1), np.diff(indptr))
+        A = np.zeros((m, n))
+        A[indices[:n_mat], cols[:n_mat]] = const[:n_mat]
+        m_eq = int(dims.zero)
+        A_eq, A_in = A[:m_eq], A[m_eq:]
+        if m_eq:
+            U, S, Vt = np.linalg.svd(A_eq)
+            rank = int((S > S[0] * max(m_eq, n) * np.finfo(float).eps).sum()) if S.size else 0
+            Z = Vt[rank:].T
+            Y = Vt[:rank].T @ np.diag(1.0 / S[:rank]) @ U[:, :rank].T
+        else:
+            Z, Y = np.eye(n), np.zeros((n, 0))
+        p_idx, p_ptr, _ = ctx.reduced_P.problem_data_index if ctx.reduced_P.reduced_mat is not None else (
+            np.zeros(0, int), np.zeros(n + 1, int), None)
+        p_idx, p_ptr = np.asarray(p_idx), np.asarray(p_ptr)
+        P_rows, P_cols = p_idx, np.repeat(np.arange(len(p_ptr) - 1), np.diff(p_ptr))
+        # cvxpy stores either the full symmetric P or its upper triangle.
+        triu_only = bool(P_rows.size) and bool(np.all(P_rows <= P_cols))
+        mirror = triu_only & (P_rows != P_cols)
+        d = Z.shape[1]
+        T = np.einsum("ki,kj->kij", Z[P_rows], Z[P_cols])
+        T = T + np.where(mirror[:, None, None], np.transpose(T, (0, 2, 1)), 0.0)
+        G = -A_in @ Z
+        scale = np.maximum(np.abs(A_in).max(axis=1, initial=0.0), 1.0)
+        keep = np.flatnonzero(np.abs(G).max(axis=1, initial=0.0) > 1e-10 * scale)
+        fixed = np.setdiff1d(np.arange(A_in.shape[0]), keep)
+        b_pos = np.arange(n_mat, len(indices))
+        t = lambda a, dt=torch.float64: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
+        self._base = _Structure(
+            n=n, m_eq=m_eq, m_in=m - m_eq,
+            P_rows=t(P_rows, torch.long), P_cols=t(P_cols, torch.long),
+            P_mirror=t(mirror, torch.bool),
+            b_pos=t(b_pos, torch.long), b_rows=t(indices[n_mat:], torch.long),
+            A_in=t(A_in), Z=t(Z), Y=t(Y), A_eq=t(A_eq),
+            T=t(T.reshape(T.shape[0], d * d)), G=t(G[keep]), keep=t(keep, torch.long),
+            fixed=t(fixed, torch.long),
+        )
+        self._cache = {}
+
+    def _structure(self, dtype: torch.dtype, device: torch.device) -> _Structure:
+        key = (dtype, device)
+        if key not in self._cache:
+            moved = {
+                f: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
+                for f, v in vars(self._base).items() if isinstance(v, torch.Tensor)
+            }
+            self._cache[key] = _Structure(n=self._base.n, m_eq=self._base.m_eq,
+                                          m_in=self._base.m_in, **moved)
+        return self._cache[key]
+
+    # ------------------------------------------------------------ reduction
+    @staticmethod
+    def _reduce(st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor):
+        """(P, q, [A|b]) values -> reduced data (H, g, h) and the map back."""
+        B = q.shape[0]
+        b = q.new_zeros(B, st.m_eq + st.m_in)
+        b = b.index_copy(1, st.b_rows, A[:, st.b_pos]) if st.b_pos.numel() else b
+        b_eq, b_in = b[:, : st.m_eq], b[:, st.m_eq:]
+        x_p = -b_eq @ st.Y.T
+        d = st.Z.shape[1]
+        q = q[:, : st.n]
+        if P is not None and P.shape[1]:
+            H = (P @ st.T).reshape(B, d, d)
+        else:
+            H = q.new_zeros(B, d, d)
+        Px_p = NativeQP._P_times(st, P, x_p)
+        g = (Px_p + q) @ st.Z
+        h_all = x_p @ st.A_in.T + b_in
+        return H, g, h_all, x_p, q
+
+    @staticmethod
+    def _P_times(st: _Structure, P: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
+        if P is None or not P.shape[1]:
+            return torch.zeros_like(x)
+        out = torch.zeros_like(x).index_add(1, st.P_rows, P * x[:, st.P_cols])
+        if bool(st.P_mirror.any()):
+            Pm = torch.where(st.P_mirror, P, torch.zeros_like(P))
+            out = out.index_add(1, st.P_cols, Pm * x[:, st.P_rows])
+        return out
+
+    # ---------------------------------------------------------------- solve
+    def solve_torch_batch(self, P, q, A, dims, solver_args, needs_grad):  # noqa: D401
+        """Solve the batch; see the class docstring."""
+        st = self._structure(q.dtype, q.device)
+        tol = float(solver_args.get("tol", self.tol))
+        max_iter = int(solver_args.get("max_iter", self.max_iter))
+        with torch.no_grad():
+            H, g, h_all, x_p, q_n = self._reduce(st, P, q, A)
+            h = h_all[:, st.keep]
+            w, z, s, ok = _interior_point(H, g, st.G, h, tol, max_iter)
+            self.last_iterations = int(ok[1])
+            status = ["solved"] * q.shape[0]
+            for r in torch.nonzero(~ok[0]).flatten().tolist():
+                status[r] = "max_iter"
+            if st.fixed.numel():  # rows the equalities fix must hold on their own
+                h_fixed = h_all[:, st.fixed]
+                bad = (h_fixed < -1e-8 * (1 + h_fixed.abs())).any(dim=1)
+                for r in torch.nonzero(bad).flatten().tolist():
+                    status[r] = "infeasible"
+            if st.m_eq:  # equalities A_eq x + b_eq = 0 must be consistent
+                x_try = x_p + w @ st.Z.T
+                b_eq = A.new_zeros(q.shape[0], st.m_eq + st.m_in).index_copy(
+                    1, st.b_rows, A[:, st.b_pos])[:, : st.m_eq]
+                res = (x_try @ st.A_eq.T + b_eq).abs().amax(dim=1)
+                bad = res > 1e-8 * (1 + b_eq.abs().amax(dim=1))
+                for r in torch.nonzero(bad).flatten().tolist():
+                    status[r] = "infeasible"
+            failed = [r for r, s_ in enumerate(status) if s_ != "solved"]
+            if failed:
+                raise QPSolveError(failed, [status[r] for r in failed],
+                                   f"(tol={tol:g}, max_iter={max_iter})")
+            primal, dual = self._recover(st, P, q_n, x_p, w, z)
+        state = (P, q, A, w, z, s) if needs_grad else None
+        return primal, dual, state
+
+    def _recover(self, st, P, q_n, x_p, w, z):
+        x = x_p + w @ st.Z.T
+        lam = z.new_zeros(z.shape[0], st.m_in).index_copy(1, st.keep, z)
+        # stationarity P x + q - A_eq' y_eq - A_in' y_in = 0 gives y_eq
+        r = self._P_times(st, P, x) + q_n - lam @ st.A_in
+        y_eq = r @ st.Y
+        return x, torch.cat([y_eq, lam], dim=1)
+
+    # ------------------------------------------------------------- backward
+    def derivative_torch_batch(self, dprimal, ddual, saved_state):
+        """Exact vector-Jacobian product through the KKT conditions."""
+        if saved_state is None:
+            raise RuntimeError("NativeQP: backward called on a forward run without grad")
+        P, q, A, w, z, s = saved_state
+        st = self._structure(q.dtype, q.device)
+        with torch.enable_grad():
+            P_ = P.detach().requires_grad_(True) if P is not None else None
+            q_ = q.detach().requires_grad_(True)
+            A_ = A.detach().requires_grad_(True)
+            H, g, h_all, x_p, q_n = self._reduce(st, P_, q_, A_)
+            w_, z_ = _ReducedKKT.apply(H, g, st.G, h_all[:, st.keep], w, z, s)
+            primal, dual = self._recover(st, P_, q_n, x_p, w_, z_)
+            inputs = [t for t in (P_, q_, A_) if t is not None]
+            grads = torch.autograd.grad((primal, dual), inputs, (dprimal, ddual),
+                                        allow_unused=True)
+        grads = [torch.zeros_like(t) if gr is None else gr for t, gr in zip(inputs, grads)]
+        if P is None:
+            return None, grads[0], grads[1]
+        return grads[0], grads[1], grads[2]
+
+
+def _interior_point(H, g, G, h, tol, max_iter):
+    """Mehrotra predictor-corrector for min 1/2 w'Hw + g'w s.t. G w <= h, batched.
+
+    Returns w (B, d), z (B, k) (duals, >= 0), s (B, k) (slacks h - G w) and
+    (converged (B,) bool, iterations). Rows that have converged stop moving.
+    """
+    B, d = g.shape
+    k = G.shape[0]
+    eye = torch.eye(d, dtype=g.dtype, device=g.device)
+    if k == 0:
+        L, info = torch.linalg.cholesky_ex(H + 1e-13 * eye)
+        w = -torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
+        ok = (info == 0) & torch.isfinite(w).all(dim=1)
+        return w, g.new_zeros(B, 0), g.new_zeros(B, 0), (ok, 1)
+    Gt = G.T.contiguous()
+    Gb = G.expand(B, k, d).contiguous()
+    tol_d = tol * (1.0 + g.abs().amax(dim=1))
+    tol_p = tol * (1.0 + h.abs().amax(dim=1))
+    # start: minimiser of the objective plus a quadratic penalty on G w - h, slacks >= 1
+    w = torch.linalg.solve(H + G.T @ G + 1e-10 * eye, (h @ G - g).unsqueeze(-1)).squeeze(-1)
+    s = (h - w @ Gt).clamp(min=1.0)
+    z = torch.ones_like(s)
+    done = torch.zeros(B, dtype=torch.bool, device=g.device)
+    it = 0
+    for it in range(1, max_iter + 1):
+        Hw = torch.bmm(H, w.unsqueeze(-1)).squeeze(-1)
+        r_d = Hw + g + z @ G
+        r_p = w @ Gt + s - h
+        sz = s * z
+        gap = sz.sum(dim=1)
+        obj = (w * (0.5 * Hw + g)).sum(dim=1)
+        done = done | ((r_d.abs().amax(1) <= tol_d) & (r_p.abs().amax(1) <= tol_p)
+                       & (gap <= tol * (1.0 + obj.abs())))
+        if bool(done.all()):
+            break
+        D = z / s
+        L, info = torch.linalg.cholesky_ex(torch.baddbmm(H, Gt * D.unsqueeze(1), Gb))
+        Dr_p = D * r_p
+        # predictor (affine scaling): complementarity residual r_c = s o z
+        dw = torch.cholesky_solve((-r_d - (Dr_p - z) @ G).unsqueeze(-1), L).squeeze(-1)
+        dz = D * (dw @ Gt) + Dr_p - z
+        ds = -s - dz / D
+        a_aff = 1.0 / torch.cat([-ds / s, -dz / z], dim=1).amax(dim=1).clamp(min=1.0)
+        a_ = a_aff.unsqueeze(1)
+        mu = gap / k
+        mu_aff = ((s + a_ * ds) * (z + a_ * dz)).sum(dim=1) / k
+        sigma_mu = ((mu_aff / mu).clamp(max=1.0) ** 3 * mu).unsqueeze(1)
+        # corrector: r_c = s o z + ds_aff o dz_aff - sigma mu
+        rc_s = z + (ds * dz - sigma_mu) / s
+        dw = torch.cholesky_solve((-r_d - (Dr_p - rc_s) @ G).unsqueeze(-1), L).squeeze(-1)
+        dz = D * (dw @ Gt) + Dr_p - rc_s
+        ds = -(rc_s + dz) / D
+        alpha = 0.99 / torch.cat([-ds / s, -dz / z], dim=1).amax(dim=1).clamp(min=0.99)
+        alpha = alpha.masked_fill(done, 0.0).unsqueeze(1)
+        w = w + alpha * dw
+        s = (s + alpha * ds).clamp(min=1e-300)
+        z = (z + alpha * dz).clamp(min=1e-300)
+    ok = done & torch.isfinite(w).all(1) & torch.isfinite(z).all(1)
+    return w, z, s, (ok, it)
+
+
+class _ReducedKKT(torch.autograd.Function):
+    """Identity on the solved (w, z) whose backward is the implicit-function VJP.
+
+    KKT of min 1/2 w'Hw + g'w s.t. Gw <= h:  H w + g + G'z = 0,  z o (G w - h) = 0.
+    Given output gradients (gw, gz), with D = z / s:
+    (H + G' D G) a = gw + G' (D gz),  c = D (G a - gz),
+    dH = -a w',  dg = -a,  dG = -(z a' + c w'),  dh = c.
+    """
+
+    @staticmethod
+    def forward(H, g, G, h, w, z, s):  # noqa: D102
+        return w.clone(), z.clone()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):  # noqa: D102
+        H, g, G, h, w, z, s = inputs
+        ctx.save_for_backward(H, G, w, z, s)
+
+    @staticmethod
+    def backward(ctx, gw, gz):  # noqa: D102
+        H, G, w, z, s = ctx.saved_tensors
+        D = z / s
+        M = H + torch.einsum("ki,bk,kj->bij", G, D, G)
+        rhs = gw + (D * gz) @ G
+        a = torch.linalg.solve(M, rhs.unsqueeze(-1)).squeeze(-1)
+        c = D * (a @ G.T - gz)
+        dH = -a.unsqueeze(2) * w.unsqueeze(1)
+        dG = -(z.unsqueeze(2) * a.unsqueeze(1) + c.unsqueeze(2) * w.unsqueeze(1)).sum(0)
+        return dH, -a, dG, c, None, None, None
