@@ -309,11 +309,12 @@ def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
     mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
               theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
               solver_options={"max_iter": 2})
-    states = cartpole_states(3, np.random.default_rng(8), 0.05)
-    with pytest.raises(MPCSolveError, match="batch rows") as err:
+    near_upright = cartpole_states(2, np.random.default_rng(8), 0.01)
+    states = torch.cat([near_upright, FALLING[:1]])  # only the falling row needs iterations
+    with pytest.raises(MPCSolveError, match=r"batch rows 2 \(max_iter\)") as err:
         mpc(states)
-    assert err.value.rows and set(err.value.rows) <= {0, 1, 2}
-    assert set(err.value.status) == {"max_iter"}
+    assert err.value.rows == [2] and err.value.status == ["max_iter"]
+    mpc(near_upright)  # the same layer solves the easy rows
 
 
 # ------------------------------------------------- the layer inside a model

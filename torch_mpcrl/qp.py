@@ -74,7 +74,9 @@ class _Structure:
     Z: torch.Tensor  # (n, d) orthonormal basis of null(A_eq)
     Y: torch.Tensor  # (n, m_eq) pseudo-inverse of A_eq: x_p = -Y b_eq
     A_eq: torch.Tensor  # (m_eq, n)
-    T: torch.Tensor  # (nnz_P, d*d): H = P_values @ T
+    P_basis: torch.Tensor  # (nnz_P, r) orthonormal basis of the values P can take
+    T: torch.Tensor  # (r, d*d): H = (P_values @ P_basis) @ T
+    check_eq: bool  # A_eq is rank deficient: consistency of the equalities must be checked
     G: torch.Tensor  # (k, d) rows of -A_in Z that are not identically zero
     keep: torch.Tensor  # (k,) indices of those rows in A_in
     fixed: torch.Tensor  # (m_in - k,) indices of rows that the equalities fix
@@ -157,6 +159,7 @@ class NativeQP(SolverInterface):
         A[indices[:n_mat], cols[:n_mat]] = const[:n_mat]
         m_eq = int(dims.zero)
         A_eq, A_in = A[:m_eq], A[m_eq:]
+        rank = m_eq
         if m_eq:
             U, S, Vt = np.linalg.svd(A_eq)
             rank = int((S > S[0] * max(m_eq, n) * np.finfo(float).eps).sum()) if S.size else 0
@@ -173,7 +176,15 @@ class NativeQP(SolverInterface):
         mirror = triu_only & (P_rows != P_cols)
         d = Z.shape[1]
         T = np.einsum("ki,kj->kij", Z[P_rows], Z[P_cols])
-        T = T + np.where(mirror[:, None, None], np.transpose(T, (0, 2, 1)), 0.0)
+        T = (T + np.where(mirror[:, None, None], np.transpose(T, (0, 2, 1)), 0.0)).reshape(len(P_rows), d * d)
+        # P's values are R @ params (R = reduced_P): H = P T only needs P's part in range(R)
+        if ctx.reduced_P.reduced_mat is not None and len(P_rows):
+            R = scipy.sparse.csr_array(ctx.reduced_P.reduced_mat).toarray()
+            Ur, Sr, _ = np.linalg.svd(R, full_matrices=False)
+            P_basis = Ur[:, Sr > Sr[0] * max(R.shape) * np.finfo(float).eps] if Sr.size else Ur[:, :0]
+        else:
+            P_basis = np.zeros((len(P_rows), 0))
+        T = P_basis.T @ T
         G = -A_in @ Z
         scale = np.maximum(np.abs(A_in).max(axis=1, initial=0.0), 1.0)
         keep = np.flatnonzero(np.abs(G).max(axis=1, initial=0.0) > 1e-10 * scale)
@@ -186,8 +197,8 @@ class NativeQP(SolverInterface):
             P_mirror=t(mirror, torch.bool),
             b_pos=t(b_pos, torch.long), b_rows=t(indices[n_mat:], torch.long),
             A_in=t(A_in), Z=t(Z), Y=t(Y), A_eq=t(A_eq),
-            T=t(T.reshape(T.shape[0], d * d)), G=t(G[keep]), keep=t(keep, torch.long),
-            fixed=t(fixed, torch.long),
+            P_basis=t(P_basis), T=t(T), check_eq=bool(m_eq and rank < m_eq),
+            G=t(G[keep]), keep=t(keep, torch.long), fixed=t(fixed, torch.long),
         )
         self._cache = {}
 
@@ -199,7 +210,7 @@ class NativeQP(SolverInterface):
                 for f, v in vars(self._base).items() if isinstance(v, torch.Tensor)
             }
             self._cache[key] = _Structure(n=self._base.n, m_eq=self._base.m_eq,
-                                          m_in=self._base.m_in, **moved)
+                                          m_in=self._base.m_in, check_eq=self._base.check_eq, **moved)
         return self._cache[key]
 
     # ------------------------------------------------------------ reduction
@@ -214,7 +225,7 @@ class NativeQP(SolverInterface):
         d = st.Z.shape[1]
         q = q[:, : st.n]
         if P is not None and P.shape[1]:
-            H = (P @ st.T).reshape(B, d, d)
+            H = ((P @ st.P_basis) @ st.T).reshape(B, d, d)
         else:
             H = q.new_zeros(B, d, d)
         Px_p = NativeQP._P_times(st, P, x_p)
@@ -241,17 +252,17 @@ class NativeQP(SolverInterface):
         with torch.no_grad():
             H, g, h_all, x_p, q_n = self._reduce(st, P, q, A)
             h = h_all[:, st.keep]
-            w, z, s, ok = _interior_point(H, g, st.G, h, tol, max_iter)
-            self.last_iterations = int(ok[1])
+            w, z, s, converged = _solve_reduced(H, g, st.G, h, tol, max_iter)
+            self.last_iterations = _solve_reduced.iterations
             status = ["solved"] * q.shape[0]
-            for r in torch.nonzero(~ok[0]).flatten().tolist():
+            for r in torch.nonzero(~converged).flatten().tolist():
                 status[r] = "max_iter"
             if st.fixed.numel():  # rows the equalities fix must hold on their own
                 h_fixed = h_all[:, st.fixed]
                 bad = (h_fixed < -1e-8 * (1 + h_fixed.abs())).any(dim=1)
                 for r in torch.nonzero(bad).flatten().tolist():
                     status[r] = "infeasible"
-            if st.m_eq:  # equalities A_eq x + b_eq = 0 must be consistent
+            if st.check_eq:  # rank-deficient A_eq x + b_eq = 0 must be consistent
                 x_try = x_p + w @ st.Z.T
                 b_eq = A.new_zeros(q.shape[0], st.m_eq + st.m_in).index_copy(
                     1, st.b_rows, A[:, st.b_pos])[:, : st.m_eq]
@@ -298,6 +309,30 @@ class NativeQP(SolverInterface):
         return grads[0], grads[1], grads[2]
 
 
+def _solve_reduced(H, g, G, h, tol, max_iter):
+    """min 1/2 w'Hw + g'w s.t. G w <= h for a batch: (w, z, s, converged).
+
+    Rows whose unconstrained minimiser -H^{-1} g satisfies every inequality are
+    solved exactly by it (all multipliers zero, KKT holds); only the other rows
+    go to the interior-point method. Sets ``_solve_reduced.iterations``.
+    """
+    B, d = g.shape
+    L, info = torch.linalg.cholesky_ex(H)
+    w = -torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
+    s = h - w @ G.T
+    free = (info == 0) & torch.isfinite(w).all(1) & (s >= -tol * (1.0 + h.abs())).all(1)
+    z = torch.zeros_like(s)
+    converged = free.clone()
+    _solve_reduced.iterations = 0
+    rows = torch.nonzero(~free).flatten()
+    if rows.numel():
+        w_c, z_c, s_c, (ok, it) = _interior_point(H[rows], g[rows], G, h[rows], tol, max_iter)
+        w, z, s = w.index_copy(0, rows, w_c), z.index_copy(0, rows, z_c), s.index_copy(0, rows, s_c)
+        converged = converged.index_copy(0, rows, ok)
+        _solve_reduced.iterations = it
+    return w, z, s.clamp(min=0.0), converged
+
+
 def _interior_point(H, g, G, h, tol, max_iter):
     """Mehrotra predictor-corrector for min 1/2 w'Hw + g'w s.t. G w <= h, batched.
 
@@ -317,13 +352,14 @@ def _interior_point(H, g, G, h, tol, max_iter):
     tol_d = tol * (1.0 + g.abs().amax(dim=1))
     tol_p = tol * (1.0 + h.abs().amax(dim=1))
     # start: minimiser of the objective plus a quadratic penalty on G w - h, slacks >= 1
-    w = torch.linalg.solve(H + G.T @ G + 1e-10 * eye, (h @ G - g).unsqueeze(-1)).squeeze(-1)
+    L0 = torch.linalg.cholesky_ex(H + G.T @ G + 1e-10 * eye)[0]
+    w = torch.cholesky_solve((h @ G - g).unsqueeze(-1), L0).squeeze(-1)
     s = (h - w @ Gt).clamp(min=1.0)
     z = torch.ones_like(s)
     done = torch.zeros(B, dtype=torch.bool, device=g.device)
     it = 0
     for it in range(1, max_iter + 1):
-        Hw = torch.bmm(H, w.unsqueeze(-1)).squeeze(-1)
+        Hw = (H * w.unsqueeze(1)).sum(-1)
         r_d = Hw + g + z @ G
         r_p = w @ Gt + s - h
         sz = s * z
@@ -363,9 +399,14 @@ class _ReducedKKT(torch.autograd.Function):
     """Identity on the solved (w, z) whose backward is the implicit-function VJP.
 
     KKT of min 1/2 w'Hw + g'w s.t. Gw <= h:  H w + g + G'z = 0,  z o (G w - h) = 0.
-    Given output gradients (gw, gz), with D = z / s:
-    (H + G' D G) a = gw + G' (D gz),  c = D (G a - gz),
-    dH = -a w',  dg = -a,  dG = -(z a' + c w'),  dh = c.
+    With the active set S (z_i > s_i at the solution, Sigma its indicator) and
+    output gradients (gw, gz), solve the bordered system
+
+        [ H          G' Sigma   ] [a]   [gw      ]
+        [ Sigma G   -(I - Sigma)] [c] = [Sigma gz]
+
+    (the limit of the interior-point Newton system, without its 1/s scaling),
+    then dH = -a w',  dg = -a,  dG = -(z a' + c w'),  dh = c.
     """
 
     @staticmethod
@@ -380,11 +421,19 @@ class _ReducedKKT(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gw, gz):  # noqa: D102
         H, G, w, z, s = ctx.saved_tensors
-        D = z / s
-        M = H + torch.einsum("ki,bk,kj->bij", G, D, G)
-        rhs = gw + (D * gz) @ G
-        a = torch.linalg.solve(M, rhs.unsqueeze(-1)).squeeze(-1)
-        c = D * (a @ G.T - gz)
+        B, d = w.shape
+        k = G.shape[0]
+        act = (z > s).to(H.dtype)  # (B, k)
+        K = H.new_zeros(B, d + k, d + k)
+        K[:, :d, :d] = H
+        K[:, :d, d:] = G.T * act.unsqueeze(1)
+        K[:, d:, :d] = G * act.unsqueeze(2)
+        K[:, d:, d:] = torch.diag_embed(act - 1.0)
+        rhs = torch.cat([gw, act * gz], dim=1).unsqueeze(-1)
+        sol, info = torch.linalg.solve_ex(K, rhs)
+        if bool((info != 0).any()):  # degenerate active set: least-squares solution
+            sol = torch.linalg.lstsq(K, rhs).solution
+        a, c = sol[:, :d, 0], sol[:, d:, 0]
         dH = -a.unsqueeze(2) * w.unsqueeze(1)
         dG = -(z.unsqueeze(2) * a.unsqueeze(1) + c.unsqueeze(2) * w.unsqueeze(1)).sum(0)
         return dH, -a, dG, c, None, None, None
