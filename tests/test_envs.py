@@ -386,7 +386,8 @@ def test_cartpole_ideal_closed_loop_from_s0():
 def test_cartpole_attributes():
     task = CartPole()
     assert (task.name, task.n_state, task.n_action, task.continuing) == ("cartpole", 4, 1, False)
-    assert (task.gamma, task.horizon, task.dt, task.alpha, task.p_step) == (0.99, 30, 0.1, 0.5, 110)
+    assert (task.gamma, task.horizon, task.dt, task.alpha, task.p_step) == (0.99, 30, 0.1, 0.05, 110)
+    assert task.config.q_update == "batch"  # the paper's alpha = 0.5 diverges: see the module docstring
     assert (task.episode_length, task.exploitation_steps, task.total_batches) == (300, 100, 1000)
     assert task.initial_state(2).tolist() == [[-1.15, 0.0, 0.0, 0.0]] * 2
 

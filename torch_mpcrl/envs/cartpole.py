@@ -69,6 +69,17 @@ Choices the paper leaves open, and what this module does
   ideal closed loop from s0 visits z in [-1.17, 0.50], |z_dot| <= 0.91,
   |phi| <= 0.148, |phi_dot| <= 0.84; the box is about twice that, centred on
   the upright equilibrium. Parameters: theta0 +- max(0.5, |theta0|).
+* **Learning rate and update of (14)** (``Config.alpha`` = 0.05,
+  ``Config.q_update`` = "batch"). The paper's alpha = 0.5 with the literal
+  per-step update of theta~ diverges in the first episode with this
+  parameterisation (theta~ reaches 1e10; the TD errors are O(1) and dQ/dtheta
+  has norm ~58 at s0, so one episode adds ~300 increments of norm ~1).
+  Measured from theta0 (3 agents, variance/param/action): per-step alpha =
+  0.005 drives theta_c to -0.9 in the first episode and the MPC then fails;
+  the batch mean of the increments applied once per episode with alpha = 0.5
+  sends theta_c to -29 after two episodes; the batch mean with alpha = 0.05
+  learns steadily (theta_c = 0.41 / 0.35 / 0.25 after 12 episodes, episode cost
+  93 -> 55). ``train.py --alpha 0.5 --update step`` runs the literal setting.
 """
 from __future__ import annotations
 
@@ -125,8 +136,10 @@ class Config:
     """Number of batches (episodes)."""
     exploitation_steps: int = 100
     """Steps of the exploitation run of Table II."""
-    alpha: float = 0.5
-    """Q-learning rate alpha."""
+    alpha: float = 0.05
+    """Q-learning rate alpha (paper: 0.5, which diverges here; see the module docstring)."""
+    q_update: str = "batch"
+    """theta~ update of (14): "batch" (mean increment per episode) or "step" (literal)."""
     p_step: int = 110
     """p of the p-step V targets (26) of the IDW data set."""
     idw_max_points: int = 5000

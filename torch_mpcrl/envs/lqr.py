@@ -96,6 +96,8 @@ class Config:
     """Number of batches (25 x 200 = 5000 steps)."""
     exploitation_steps: int = 20
     """Steps of the exploitation run of Table I."""
+    q_update: str = "step"
+    """theta~ update of (14): "step" (literal, every step) or "batch" (mean increment per batch)."""
     alpha: float = 0.1
     """Q-learning rate alpha."""
     p_step: int = 10

@@ -1,0 +1,146 @@
+"""Algorithm 1: the TD update, the p-step targets, the explorers and lockstep agents."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torch_mpcrl.envs import ENVS, make
+from torch_mpcrl.explore import EXPLORERS, VarianceExploration
+from torch_mpcrl.idw import IDWVariance
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, p_step_targets, td_error
+
+DT = torch.float64
+
+
+def short_trainer(env: str, agents, **kw) -> LockstepQLearning:
+    task = make(env)
+    kw.setdefault("alpha", 1e-3)
+    return LockstepQLearning(task, agents, batch_length=kw.pop("batch_length", 12), p=kw.pop("p", 4), **kw)
+
+
+@pytest.mark.parametrize("env", sorted(ENVS))
+@pytest.mark.parametrize("explore", sorted(EXPLORERS))
+def test_short_run_of_each_explorer(env, explore):
+    sigma = 0.05
+    tr = short_trainer(env, [AgentSpec(explore, 0, sigma), AgentSpec(explore, 1, sigma)])
+    logs = [tr.run_batch() for _ in range(2)]
+    assert tr.global_step == 24 and tr.batch == 2
+    assert torch.isfinite(tr.theta_tilde).all() and torch.isfinite(tr.exploration_cost).all()
+    moved = (tr.theta_bar - tr.theta).norm(dim=1)
+    if explore in ("param", "variance", "variance-nograd"):
+        assert bool((moved > 0).all())
+    else:
+        assert bool((moved == 0).all())
+    if explore.startswith("variance"):
+        assert int(logs[-1].n_points[0]) == 2 * (12 - 4)
+        assert torch.isfinite(logs[-1].variance_mean).all()
+    cost, states, actions = tr.exploit(5)
+    assert cost.shape == (2,) and states.shape[1] == 6 and actions.shape[1] == 5
+
+
+def test_td_update_equals_a_hand_computation():
+    """One step of (14) with dQ/dtheta from central finite differences, not autograd."""
+    task = make("lqr")
+    tr = LockstepQLearning(task, [AgentSpec("none", 0, 0.0)], alpha=0.1, batch_length=3, p=1)
+    mpc, th0 = task.mpc, task.theta0.clone()
+    s0 = task.initial_state(1)
+    a0 = mpc(s0, theta=th0).action.detach()
+    s1 = task.step(s0, a0)
+    delta = task.stage_cost(s0, a0) + task.gamma * mpc.value(s1, theta=th0) - mpc.q_value(s0, a0, theta=th0)
+    eps = 1e-6
+    grad = torch.stack([(mpc.q_value(s0, a0, theta=th0 + eps * e) - mpc.q_value(s0, a0, theta=th0 - eps * e))[0]
+                        / (2 * eps) for e in torch.eye(th0.numel(), dtype=DT)])
+    expected = th0 + 0.1 * delta.detach()[0] * grad
+    # run only the first step of the batch
+    tr.b = 1
+    tr.run_batch()
+    torch.testing.assert_close(tr.theta_tilde[0], expected, rtol=1e-7, atol=1e-9)
+    assert td_error(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(0.5), 0.9).item() == pytest.approx(2.3)
+
+
+def test_p_step_targets_match_a_loop():
+    g, p = 0.9, 3
+    costs = torch.rand(2, 8, dtype=DT)
+    values = torch.rand(2, 8, dtype=DT)
+    out = p_step_targets(costs, values, g, p)
+    assert out.shape == (2, 5)
+    for a in range(2):
+        for i in range(5):
+            ref = sum(g**l * costs[a, i + l] for l in range(p)) + g**p * values[a, i + p]
+            assert out[a, i].item() == pytest.approx(ref.item(), rel=1e-12)
+    with pytest.raises(ValueError, match="p must satisfy"):
+        p_step_targets(costs, values, g, 8)
+
+
+def test_variance_explorer_follows_the_saturated_idw_gradient():
+    task = make("lqr")
+    mpc = task.mpc
+    low, high = task.theta_bounds()
+    s_low, s_high = task.state_bounds()
+    ds = IDWVariance(torch.cat([low, s_low]), torch.cat([high, s_high]))
+    gen = torch.Generator().manual_seed(3)
+    pts = torch.cat([task.theta0 + 0.1 * torch.randn(20, 5, generator=gen, dtype=DT),
+                     0.2 * torch.randn(20, 2, generator=gen, dtype=DT)], 1)
+    ds.add(pts, 5.0 * torch.rand(20, generator=gen, dtype=DT))
+    sigma = 1.0  # the bound 2 sigma saturates some components, not all
+    ex = VarianceExploration(sigma, lambda s, th: mpc.value(s, theta=th), [ds])
+    theta = task.theta0[None].clone()
+    state = torch.tensor([[0.05, -0.1]], dtype=DT)
+    # separate autograd evaluation of grad_theta r^2 at eta = (theta, s)
+    th = theta[0].clone().requires_grad_(True)
+    r2 = ds(torch.cat([th, state[0]]), mpc.value(state[0], theta=th))
+    (grad,) = torch.autograd.grad(r2, th)
+    g1 = torch.Generator().manual_seed(11)
+    g2 = torch.Generator().manual_seed(11)
+    theta_bar = ex.perturb(theta, state, [g1], step=0)
+    zeta = sigma * torch.randn(5, generator=g2, dtype=DT)
+    expected = theta[0] + grad.clamp(-2 * sigma, 2 * sigma) + 0.5 * zeta
+    torch.testing.assert_close(theta_bar[0], expected, rtol=1e-6, atol=1e-10)
+    assert bool((grad.abs() > 2 * sigma).any()) and bool((grad.abs() < 2 * sigma).any())
+    nograd = VarianceExploration(sigma, None, [ds], use_gradient=False)
+    g3 = torch.Generator().manual_seed(11)
+    torch.testing.assert_close(nograd.perturb(theta, state, [g3], 0)[0], theta[0] + 0.5 * zeta)
+
+
+def test_an_agent_is_the_same_alone_and_in_lockstep():
+    alone = short_trainer("lqr", [AgentSpec("variance", 1, 0.1)], alpha=0.1)
+    crowd = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("variance", 0, 0.1),
+                                  AgentSpec("variance", 1, 0.1), AgentSpec("action", 1, 0.1)], alpha=0.1)
+    for _ in range(3):
+        alone.run_batch()
+        crowd.run_batch()
+    torch.testing.assert_close(alone.theta_tilde[0], crowd.theta_tilde[2], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(alone.exploration_cost[0], crowd.exploration_cost[2], rtol=1e-9, atol=1e-12)
+
+
+def test_same_seed_twice_is_identical_and_seeds_differ():
+    runs = []
+    for _ in range(2):
+        tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.1)], alpha=0.1)
+        tr.run_batch()
+        tr.run_batch()
+        runs.append(tr.theta_tilde)
+    assert torch.equal(runs[0], runs[1])
+    assert not torch.allclose(runs[0][0], runs[0][1])
+
+
+def test_batch_update_keeps_theta_tilde_fixed_within_a_batch():
+    tr = short_trainer("lqr", [AgentSpec("none", 0, 0.0)], alpha=0.1, update="batch")
+    th0 = tr.theta_tilde.clone()
+    tr.b = 1  # a one-step batch: the boundary applies the (mean) increment once
+    tr.run_batch()
+    step = short_trainer("lqr", [AgentSpec("none", 0, 0.0)], alpha=0.1)
+    step.b = 1
+    step.run_batch()
+    torch.testing.assert_close(tr.theta_tilde, step.theta_tilde)
+    assert not torch.equal(tr.theta_tilde, th0)
+
+
+def test_trainer_rejects_bad_settings():
+    with pytest.raises(ValueError, match="p must satisfy"):
+        short_trainer("lqr", [AgentSpec("none", 0, 0.0)], p=12)
+    with pytest.raises(ValueError, match="share one sigma"):
+        short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.2)])
+    with pytest.raises(ValueError, match="unknown explorer"):
+        short_trainer("lqr", [AgentSpec("boltzmann", 0, 0.1)])

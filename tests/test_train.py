@@ -1,0 +1,96 @@
+"""train.py: the CLI, TensorBoard tags, results.json and the printed table."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import typing
+from pathlib import Path
+
+import pytest
+
+import train
+from torch_mpcrl.envs import ENVS
+from torch_mpcrl.explore import EXPLORERS
+
+ROOT = Path(__file__).resolve().parents[1]
+ALLOWED_PREFIXES = {"charts", "losses", "theta", "params", "cost", "idw", "explore", "eval", "rollout",
+                    "figures", "hparam"}
+
+
+def run_cli(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
+                          text=True, check=check, timeout=600)
+
+
+def test_registries_match_the_cli_choices():
+    hints = typing.get_type_hints(train.TrainArgs)
+    assert set(typing.get_args(hints["env"])) == set(ENVS)
+    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all"}
+
+
+@pytest.fixture(scope="module")
+def lqr_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("runs")
+    proc = run_cli("--env", "lqr", "--explore", "all", "--seeds", "2", "--batches", "2",
+                   "--logdir", str(logdir), "--no-progress")
+    (run_dir,) = logdir.iterdir()
+    return run_dir, proc.stdout
+
+
+def test_results_json_matches_the_printed_table(lqr_run):
+    run_dir, stdout = lqr_run
+    results = json.loads((run_dir / "results.json").read_text())
+    agents = results["agents"]
+    assert {(a["explore"], a["seed"]) for a in agents} == {(e, s) for e in ("variance", "param", "action")
+                                                           for s in (0, 1)}
+    for a in agents:
+        assert a["steps"] == 400 and a["sigma"] == 0.1 and a["exploitation_steps"] == 20
+    for explore in ("variance", "param", "action"):
+        costs = [a["exploration_cost"] for a in agents if a["explore"] == explore]
+        exploit = [a["exploitation_cost"] for a in agents if a["explore"] == explore]
+        line = next(ln for ln in stdout.splitlines() if ln.startswith(explore + " "))
+        assert f"{sum(costs) / 2:.3f}" in line
+        assert f"{sum(exploit) / 2:.4f}" in line
+    assert (run_dir / "exploration.png").stat().st_size > 1000
+    assert list(run_dir.glob("checkpoint_*.pt"))
+
+
+def test_tensorboard_tags(lqr_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir, _ = lqr_run
+    acc = EventAccumulator(str(run_dir / "variance_seed0"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ("idw/variance_mean", "idw/variance_std", "params/update_norm", "cost/batch",
+                "losses/td_error", "theta/x_ref_0", "theta/V0", "rollout/state_0_mean", "charts/SPS",
+                "eval/exploitation_cost"):
+        assert tag in tags, tag
+    assert [e.step for e in acc.Scalars("cost/batch")] == [200, 400]
+    # idw/variance_* start once the data set holds points: after the first batch
+    assert [e.step for e in acc.Scalars("idw/variance_mean")] == [400]
+    for sub in run_dir.iterdir():
+        if sub.is_dir():
+            a = EventAccumulator(str(sub))
+            a.Reload()
+            for tag in a.Tags()["scalars"]:
+                assert tag.split("/")[0] in ALLOWED_PREFIXES, tag
+    assert "idw/variance_mean" not in EventAccumulator(str(run_dir / "param_seed0")).Reload().Tags()["scalars"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "pong"], "invalid choice"),
+    (["--explore", "boltzmann"], "invalid choice"),
+    (["--sigma", "-1"], "--sigma must be >= 0"),
+    (["--env", "lqr", "--p", "200"], "--p must satisfy"),
+    (["--max-samples", "0"], "--max-samples must be >= 1"),
+    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--logdir", "{file}/runs"], "not a writable folder"),
+])
+def test_bad_arguments_exit_with_code_2(argv, message, tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    proc = run_cli(*[a.format(file=tmp_path / "file") for a in argv], check=False)
+    assert proc.returncode == 2
+    assert message in proc.stderr

@@ -1,0 +1,246 @@
+"""The exploration schemes of the paper, one small class each.
+
+Every explorer has the same two methods, called by the trainer on the rows
+(agents) that use it:
+
+* ``perturb(theta, state, generators, step)`` at each batch start turns the
+  policy parameters theta into the exploration parameters theta_bar (identity
+  for the action-space schemes);
+* ``act(action, generators)`` at every step perturbs the greedy action
+  (identity for the parameter-space schemes).
+
+Each agent owns a ``torch.Generator``, so an agent's noise does not depend on
+which other agents run beside it.
+
+=================  ====================================================  =========
+name               scheme                                                paper
+=================  ====================================================  =========
+``none``           greedy, no exploration                                 -
+``action``         a = pi_theta(s) + zeta_a, clipped to the action bounds  (15)
+``param``          theta_bar = theta + zeta_p, greedy in Q_theta_bar       (16)-(17)
+``variance``       theta_bar = theta + beta (sat(grad r^2, +-2 sigma)       (29)-(31)
+                   + zeta_p / 2)
+``variance-nograd``  theta_bar = theta + beta zeta_p / 2 (ablation of the    -
+                   gradient term of (29))
+=================  ====================================================  =========
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+import torch
+
+from torch_mpcrl.idw import IDWVariance
+
+__all__ = [
+    "Explorer",
+    "NoExploration",
+    "ActionNoise",
+    "ParameterNoise",
+    "VarianceExploration",
+    "EXPLORERS",
+    "make_explorer",
+]
+
+
+class Explorer(Protocol):
+    """What the trainer needs of an exploration scheme."""
+
+    name: str
+    sigma: float
+
+    def perturb(self, theta: torch.Tensor, state: torch.Tensor,
+                generators: Sequence[torch.Generator], step: int) -> torch.Tensor:
+        """theta (A, p) -> theta_bar (A, p) at a batch start."""
+        ...
+
+    def act(self, action: torch.Tensor, generators: Sequence[torch.Generator]) -> torch.Tensor:
+        """Greedy action (A, m) -> applied action (A, m) at every step."""
+        ...
+
+
+def _gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], like: torch.Tensor) -> torch.Tensor:
+    """One standard-normal row per agent, each from the agent's own generator."""
+    rows = [torch.randn(shape, generator=g, dtype=like.dtype, device=g.device) for g in generators]
+    return torch.stack(rows).to(like.device)
+
+
+class NoExploration:
+    """Greedy policy: theta_bar = theta and a = pi_theta(s)."""
+
+    name = "none"
+
+    def __init__(self, sigma: float = 0.0) -> None:
+        self.sigma = float(sigma)
+
+    def perturb(self, theta, state, generators, step):  # noqa: D102
+        return theta.clone()
+
+    def act(self, action, generators):  # noqa: D102
+        return action
+
+
+class ActionNoise(NoExploration):
+    """Gaussian action noise (15): a = pi_theta(s) + zeta_a, zeta_a ~ N(0, sigma_a^2 I).
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation sigma_a of the action noise.
+    low, high : torch.Tensor, optional
+        Action bounds (m,); the perturbed action is clipped to them.
+    """
+
+    name = "action"
+
+    def __init__(self, sigma: float, low: torch.Tensor | None = None,
+                 high: torch.Tensor | None = None) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0; got {sigma}")
+        self.sigma = float(sigma)
+        self.low, self.high = low, high
+
+    def act(self, action, generators):  # noqa: D102
+        noisy = action + self.sigma * _gaussian(action.shape[1:], generators, action)
+        if self.low is not None:
+            noisy = torch.maximum(noisy, self.low.to(noisy))
+        if self.high is not None:
+            noisy = torch.minimum(noisy, self.high.to(noisy))
+        return noisy
+
+
+class ParameterNoise(NoExploration):
+    """Gaussian parameter noise (16): theta_bar = theta + zeta_p, zeta_p ~ N(0, sigma_p^2 I).
+
+    The exploration policy is greedy w.r.t. Q_theta_bar (17); the trainer takes
+    care of that by solving the MPC at theta_bar.
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation sigma_p.
+    scale : torch.Tensor, optional
+        Per-parameter scale (p,): the noise is sigma * scale * N(0, I). Pass
+        half the width of the parameter bounds to perturb normalised parameters
+        (section III); default 1 (absolute).
+    """
+
+    name = "param"
+
+    def __init__(self, sigma: float, scale: torch.Tensor | None = None) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0; got {sigma}")
+        self.sigma = float(sigma)
+        self.scale = scale
+
+    def _noise(self, theta, generators) -> torch.Tensor:
+        zeta = self.sigma * _gaussian(theta.shape[1:], generators, theta)
+        return zeta if self.scale is None else zeta * self.scale.to(theta)
+
+    def perturb(self, theta, state, generators, step):  # noqa: D102
+        return theta + self._noise(theta, generators)
+
+
+class VarianceExploration(ParameterNoise):
+    """Variance-based perturbation in parameter space, (29)-(31).
+
+    theta_bar = theta + beta_k (sat(grad_theta r^2(theta, s), -2 sigma_p, 2 sigma_p) + zeta_p / 2)
+
+    with r^2 the IDW variance (24) of V_theta(s) at eta = (theta, s) against
+    each agent's data set, its gradient (28) by autograd through the IDW module
+    and the MPC's exact value gradient, and the GLIE decay beta_k = beta_a exp(-omega k)
+    (section V-B; beta_a = 1, omega = 0 give (29) as printed).
+
+    Parameters
+    ----------
+    sigma : float
+        sigma_p of (29)-(30).
+    value : callable
+        ``value(state (A, n), theta (A, p)) -> (A,)``, V_theta(s), differentiable
+        in theta (e.g. ``mpc.value``).
+    datasets : sequence of IDWVariance
+        One data set per agent that uses this explorer, in row order.
+    scale : torch.Tensor, optional
+        Per-parameter noise scale (p,), as for :class:`ParameterNoise`.
+    beta_a, omega : float
+        GLIE decay of the whole perturbation.
+    use_gradient : bool
+        False gives the ablation theta + beta zeta_p / 2 (no gradient term).
+
+    Attributes
+    ----------
+    last_gradient : torch.Tensor or None
+        The saturated gradient (A, p) of the last ``perturb`` call.
+    """
+
+    name = "variance"
+
+    def __init__(self, sigma: float, value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+                 datasets: Sequence[IDWVariance], scale: torch.Tensor | None = None,
+                 beta_a: float = 1.0, omega: float = 0.0, use_gradient: bool = True) -> None:
+        super().__init__(sigma, scale)
+        if omega < 0:
+            raise ValueError(f"omega must be >= 0; got {omega}")
+        self.value = value
+        self.datasets = list(datasets)
+        self.beta_a, self.omega = float(beta_a), float(omega)
+        self.use_gradient = bool(use_gradient)
+        self.name = "variance" if use_gradient else "variance-nograd"
+        self.last_gradient: torch.Tensor | None = None
+
+    def variance_gradient(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """grad_theta r^2(eta) of (28) at eta = (theta, s), one row per agent, (A, p).
+
+        Rows whose data set is still empty get a zero gradient.
+        """
+        theta = theta.detach().requires_grad_(True)
+        with torch.enable_grad():
+            v_hat = self.value(state, theta)
+            r2 = []
+            for i, ds in enumerate(self.datasets):
+                if ds.n_points == 0:
+                    continue
+                eta = torch.cat([theta[i], state[i]])
+                r2.append(ds(eta, v_hat[i]))
+            if not r2:
+                return torch.zeros_like(theta.detach())
+            (grad,) = torch.autograd.grad(torch.stack(r2).sum(), theta)
+        return grad
+
+    def perturb(self, theta, state, generators, step):  # noqa: D102
+        beta = self.beta_a * math.exp(-self.omega * step)
+        bound = 2.0 * self.sigma
+        if self.use_gradient:
+            grad = self.variance_gradient(theta, state).clamp(-bound, bound)  # (30)
+        else:
+            grad = torch.zeros_like(theta)
+        self.last_gradient = grad
+        return theta + beta * (grad + 0.5 * self._noise(theta, generators))  # (29)
+
+
+EXPLORERS: dict[str, type] = {
+    "none": NoExploration,
+    "action": ActionNoise,
+    "param": ParameterNoise,
+    "variance": VarianceExploration,
+    "variance-nograd": VarianceExploration,
+}
+"""Explorer name -> class. ``variance-nograd`` is ``VarianceExploration(use_gradient=False)``."""
+
+
+def make_explorer(name: str, sigma: float, *, action_low=None, action_high=None, scale=None,
+                  value=None, datasets=(), beta_a: float = 1.0, omega: float = 0.0) -> Explorer:
+    """Build the explorer ``name`` of :data:`EXPLORERS` with its noise level ``sigma``."""
+    if name not in EXPLORERS:
+        raise ValueError(f"unknown explorer {name!r}; choose from {sorted(EXPLORERS)}")
+    if name == "none":
+        return NoExploration(sigma)
+    if name == "action":
+        return ActionNoise(sigma, action_low, action_high)
+    if name == "param":
+        return ParameterNoise(sigma, scale)
+    return VarianceExploration(sigma, value, datasets, scale, beta_a, omega,
+                               use_gradient=(name == "variance"))

@@ -1,0 +1,374 @@
+"""IDW interpolation and variance of the value function (paper Sec. IV, eqs. 18-24, 27).
+
+Notation follows "Variance-driven exploration for learning-based MPC": a point is
+``eta = (theta, s)`` in R^q (parameters first, then state), the data set D holds
+points ``eta_i`` with value targets ``V_t,i`` (e.g. the p-step TD targets of eq. 26),
+and ``V_hat(eta)`` is the (MPC) predictor whose IDW variance is ``r^2`` (eq. 24).
+The gradient (28) is obtained by autograd through :meth:`IDWVariance.forward`.
+
+Numerics
+--------
+* Distances (19) use the expanded form ``|a|^2 + |b|^2 - 2 a.b`` as one GEMM of
+  augmented matrices, with both sides taken relative to the mean of the stored
+  ``phi(eta_i)``.  Entries where that form loses relative precision,
+  ``d^2 <= eps^(1/4) (|a|^2 + max_i |b_i|^2)`` (i.e. near stored points), are
+  recomputed with the difference form ``|a - b|^2``, so ``d^2`` and its gradient
+  stay accurate (relative error ~1e-11 instead of ~eps / d^2).
+* ``d^2`` is floored at ``D2_FLOOR = 1e-30``.  At a stored point (``d^2 = 0``) this
+  makes ``v`` one-hot to within ``1e-30 / d_j^2`` (the exact case of eq. 22); the
+  floor only acts at scaled distances below 1e-15, where the true gradient of ``v``
+  is itself O(1e-15), and it keeps every ``1 / d^2`` and ``log d^2`` finite.
+* The selection (22) is normalised by the weight of the nearest point k:
+  ``u_i = w_i / w_k = c r_i <= 1``, ``v = u / sum(u)``.  For (21) this is done in log
+  space, ``u_i = exp(L_k - L_i)`` with ``L = -log w = d^2 + log d^2`` (a max-shifted
+  ``softmax(log w)``), so nothing under- or overflows, even at ``d^2 ~ 1e4``.
+* The k-th term is written out analytically with ``u_k = 1`` (a constant), and the
+  other sums ``sum_{i != k} u_i [1, t_i, t_i^2]`` (``t = V_t - mean(V_t)``) come from
+  one GEMM.  The gradient w.r.t. ``d_k^2`` is carried by the factor ``c`` of the
+  small off-k sums, so autograd never forms the cancelling ``1 - v_k`` of a plain
+  softmax, which makes the gradient noisy (error ~ eps / |phi(eta) - phi(eta_k)|)
+  close to a stored point.  (24) is then
+  ``r^2 = ((t_k - h)^2 + sum_{i != k} u_i (t_i - h)^2) / sum_i u_i``, ``h = V_hat -
+  mean(V_t)``, the off-k part expanded in powers of ``t_i``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["IDWVariance", "D2_FLOOR"]
+
+D2_FLOOR = 1e-30
+"""Floor on the scaled squared distance d^2 (see module docstring, Numerics)."""
+
+ArrayLike = Union[Tensor, np.ndarray, list, tuple, float]
+
+
+def _augment(b: Tensor) -> Tensor:
+    """Columns ``[b_i; |b_i|^2; 1]``, shape (q + 2, M): ``[-2a, 1, |a|^2] @ aug(b) = d^2`` (19)."""
+    return torch.cat([b, b.square().sum(-1, keepdim=True), torch.ones_like(b[:, :1])], -1).mT
+
+
+def _sq_dist(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Tensor]:
+    """Pairwise scaled squared distances, eq. (19), ``d^2[p, i] = |a_p - b_i|^2``.
+
+    Parameters
+    ----------
+    a : Tensor, shape (P, q)
+        Scaled query points ``phi(eta)`` (may require grad).
+    b_aug : Tensor, shape (q + 2, M), M >= 1
+        ``_augment(phi(eta_i))`` of the stored points.
+    refine : bool, default True
+        Recompute near-zero entries in difference form.  ``False`` (the sums of
+        rule (27), which need absolute accuracy only) skips it and ``nearest``.
+
+    Returns
+    -------
+    d2 : Tensor, shape (P, M)
+        ``d^2 >= D2_FLOOR``, accurate (and with accurate gradient w.r.t. ``a``) also
+        where ``a_p`` is (almost) equal to ``b_i``.
+    nearest : Tensor, shape (P, 1)
+        ``argmin_i d^2[p, i]`` (long).
+    """
+    q = a.shape[-1]
+    a_sq = a.square().sum(-1, keepdim=True)
+    d2 = torch.cat([-2.0 * a, torch.ones_like(a_sq), a_sq], -1) @ b_aug
+    if not refine:
+        return d2.clamp_min_(0.0), torch.empty(0, dtype=torch.long, device=a.device)
+    # cancellation zone of the expanded form; entries above it are > D2_FLOOR
+    thr = (torch.finfo(a.dtype).eps ** 0.25 * (a_sq + b_aug[q].max())).clamp_min(D2_FLOOR)
+    d2_min, nearest = d2.detach().min(-1, keepdim=True)
+    if bool((d2_min <= thr).any()):
+        i, j = (d2.detach() <= thr).nonzero(as_tuple=True)
+        d2 = d2.index_put((i, j), (a[i] - b_aug[:q, j].mT).square().sum(-1).clamp_min(D2_FLOOR))
+        nearest = d2.detach().argmin(-1, keepdim=True)
+    return d2, nearest
+
+
+class IDWVariance(torch.nn.Module):
+    """IDW interpolation (23) and IDW variance (24) over a bounded data set (27).
+
+    Parameters
+    ----------
+    eta_min, eta_max : array_like, shape (q,)
+        Bounds defining the scaling (18); ``eta = (theta, s)``, theta first.
+    weighting : {"exp", "inverse"}, default "exp"
+        ``"exp"``: ``w = exp(-d^2) / d^2`` (21); ``"inverse"``: ``w = 1 / d^2`` (20).
+    max_samples : int, default 5000
+        ``M_max`` of Sec. IV-C; once reached, new points go through rule (27).
+    dtype : torch.dtype, default torch.float64
+    device : torch.device or str, optional
+
+    Notes
+    -----
+    Buffers (all in ``state_dict``): ``eta_min``, ``eta_max``, ``eta_data``
+    (M_max, q), ``v_data`` (M_max,), ``count`` (number of stored points) and
+    ``sum_d2`` (M_max,), the summed squared distances ``S_i = sum_j d^2(eta_i, eta_j)``
+    of rule (27).  Evaluating with an empty data set raises ``RuntimeError``.
+    If several stored points coincide with a query, (22) is ambiguous; the weight
+    is then split equally among them.
+    """
+
+    def __init__(
+        self,
+        eta_min: ArrayLike,
+        eta_max: ArrayLike,
+        weighting: Literal["exp", "inverse"] = "exp",
+        max_samples: int = 5000,
+        dtype: torch.dtype = torch.float64,
+        device: Optional[Union[torch.device, str]] = None,
+    ) -> None:
+        super().__init__()
+        lo = torch.as_tensor(eta_min, dtype=dtype, device=device).detach().clone()
+        hi = torch.as_tensor(eta_max, dtype=dtype, device=device).detach().clone()
+        if lo.ndim != 1 or lo.shape != hi.shape or lo.numel() == 0:
+            raise ValueError(
+                "eta_min and eta_max must be non-empty 1-D with equal shapes. "
+                f"Expected: (q,) and (q,). Got: {tuple(lo.shape)} and {tuple(hi.shape)}."
+            )
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            raise ValueError("eta_min and eta_max must be finite. Expected: finite values. Got: nan/inf.")
+        if not (hi > lo).all():
+            raise ValueError(
+                "eta_max must exceed eta_min elementwise. Expected: eta_max > eta_min. "
+                f"Got: eta_max - eta_min = {(hi - lo).tolist()}."
+            )
+        if weighting not in ("exp", "inverse"):
+            raise ValueError(f"weighting must be 'exp' or 'inverse'. Expected: 'exp' or 'inverse'. Got: {weighting!r}.")
+        if isinstance(max_samples, bool) or not isinstance(max_samples, (int, np.integer)) or max_samples < 1:
+            raise ValueError(f"max_samples must be a positive integer. Expected: int >= 1. Got: {max_samples!r}.")
+        self.weighting = weighting
+        self.max_samples = int(max_samples)
+        q, m = lo.numel(), self.max_samples
+        kw = dict(dtype=dtype, device=lo.device)
+        self.register_buffer("eta_min", lo)
+        self.register_buffer("eta_max", hi)
+        self.register_buffer("eta_data", torch.zeros(m, q, **kw))
+        self.register_buffer("v_data", torch.zeros(m, **kw))
+        self.register_buffer("count", torch.zeros((), dtype=torch.long, device=lo.device))
+        self.register_buffer("sum_d2", torch.zeros(m, **kw))
+        # derived caches (not in state_dict, rebuilt by load_state_dict): _augment(phi(eta_i))
+        # (q + 2, M_max, relative to _origin), [1, t, t^2] with t = V_t - mean(V_t), and (18)
+        self.register_buffer("_phi_aug", torch.zeros(q + 2, m, **kw), persistent=False)
+        self.register_buffer("_t_pow", torch.zeros(m, 3, **kw), persistent=False)
+        self.register_buffer("_t_mean", torch.zeros((), **kw), persistent=False)
+        self.register_buffer("_centre", torch.zeros(q, **kw), persistent=False)
+        self.register_buffer("_gain", torch.zeros(q, **kw), persistent=False)
+        self.register_buffer("_origin", torch.zeros(q, **kw), persistent=False)  # mean phi(eta_i)
+        self.register_load_state_dict_post_hook(lambda mod, _keys: mod._refresh_cache())
+        self._refresh_cache()
+
+    # ------------------------------------------------------------------ data set
+    @property
+    def dim(self) -> int:
+        """Dimension q of ``eta = (theta, s)``."""
+        return self.eta_min.numel()
+
+    @property
+    def n_points(self) -> int:
+        """Number M of points currently in the data set D."""
+        return int(self.count)
+
+    @property
+    def points(self) -> Tensor:
+        """Stored points ``eta_i``, a (n_points, q) view (treat as read-only)."""
+        return self.eta_data[: self.n_points]
+
+    @property
+    def targets(self) -> Tensor:
+        """Stored targets ``V_t,i``, a (n_points,) view (treat as read-only)."""
+        return self.v_data[: self.n_points]
+
+    def scale(self, eta: Tensor) -> Tensor:
+        """Scaling (18): ``phi(eta) = diag(2 / (eta_max - eta_min)) (eta - (eta_max + eta_min) / 2)``."""
+        return (eta - self._centre) * self._gain  # cached (eta_max + eta_min) / 2, 2 / (eta_max - eta_min)
+
+    @torch.no_grad()
+    def _refresh_cache(self) -> None:
+        n = self.n_points
+        self._centre, self._gain = 0.5 * (self.eta_max + self.eta_min), 2.0 / (self.eta_max - self.eta_min)
+        phi = self.scale(self.eta_data[:n])
+        self._origin = phi.mean(0) if n else torch.zeros_like(self._centre)
+        self._phi_aug[:, :n] = _augment(phi - self._origin)
+        self._t_mean.fill_(self.v_data[:n].mean() if n else 0.0)
+        t = self.v_data[:n] - self._t_mean
+        self._t_pow[:n] = torch.stack([torch.ones_like(t), t, t * t], -1)
+
+    def _as_tensor(self, x: ArrayLike) -> Tensor:
+        """``x`` on the buffers' dtype/device, keeping any autograd graph."""
+        kw = dict(dtype=self.eta_data.dtype, device=self.eta_data.device)
+        return x.to(**kw) if isinstance(x, Tensor) else torch.as_tensor(x, **kw)
+
+    @torch.no_grad()
+    def add(self, eta: ArrayLike, v_target: ArrayLike) -> tuple[int, int]:
+        """Add samples ``(eta_i, V_t,i)`` to D, applying rule (27) once D is full.
+
+        Below ``max_samples`` points are appended.  For a full set each new point
+        is processed in order: with ``S_new = sum_i d^2(eta, eta_i)`` and
+        ``S_i = sum_j d^2(eta_i, eta_j)``, it replaces ``argmin_i S_i`` if
+        ``S_new > min_i S_i`` (27), otherwise it is dropped.  ``S`` is updated
+        incrementally in O(M q) per insertion.
+
+        Parameters
+        ----------
+        eta : array_like, shape (K, q) or (q,)
+        v_target : array_like, shape (K,) or scalar
+            Value targets, e.g. the p-step TD predictions (26).
+
+        Returns
+        -------
+        (n_added, n_replaced) : tuple of int
+            Points appended, and points that replaced a stored one.
+        """
+        x = self._as_tensor(eta).detach()
+        x = x[None] if x.ndim == 1 else x
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"eta has the wrong shape. Expected: (K, {self.dim}) or ({self.dim},). Got: {tuple(x.shape)}.")
+        v = self._as_tensor(v_target).detach()
+        if v.ndim > 1 or v.numel() != x.shape[0]:
+            raise ValueError(f"v_target has the wrong shape. Expected: ({x.shape[0]},). Got: {tuple(v.shape)}.")
+        v = v.reshape(-1)
+        if not (torch.isfinite(x).all() and torch.isfinite(v).all()):
+            raise ValueError("eta and v_target must be finite. Expected: finite values. Got: nan/inf.")
+        phi, n = self.scale(x) - self._origin, self.n_points
+        n_add = min(x.shape[0], self.max_samples - n)
+        for c in range(0, n_add, 1024):  # append in chunks (memory: chunk x M)
+            k = min(1024, n_add - c)
+            new, new_aug = phi[c : c + k], _augment(phi[c : c + k])
+            d_new_old = _sq_dist(new, self._phi_aug[:, :n], refine=False)[0] if n else new[:, :0]  # (k, n)
+            self.sum_d2[:n] += d_new_old.sum(0)
+            self.sum_d2[n : n + k] = d_new_old.sum(1) + _sq_dist(new, new_aug, refine=False)[0].sum(1)
+            self.eta_data[n : n + k], self._phi_aug[:, n : n + k] = x[c : c + k], new_aug
+            self.v_data[n : n + k] = v[c : c + k]
+            n += k
+        self.count.fill_(n)
+        n_rep, pts, S = 0, self._phi_aug[:, :n], self.sum_d2[:n]
+        if n_add < x.shape[0]:  # rule (27) for the remaining points, one at a time
+            new = phi[n_add:]
+            D = _sq_dist(new, pts, refine=False)[0]  # d^2(new_r, eta_i), kept current
+            s_new = D.sum(1)  # sum_i d^2(new_r, eta_i), left-hand side of (27)
+            k = int(torch.argmin(S))  # least different stored point, right-hand side
+            for r in range(len(new)):
+                if s_new[r] > S[k]:  # replace eta_k by new_r; O(M q) updates
+                    S += D[r] - _sq_dist(pts[: self.dim, k][None], pts, refine=False)[0][0]
+                    S[k] = s_new[r] - D[r, k]
+                    d_rk = (new[r + 1 :] - new[r]).square().sum(-1)  # later points vs new_r
+                    s_new[r + 1 :] += d_rk - D[r + 1 :, k]
+                    D[r + 1 :, k] = d_rk
+                    self.eta_data[k], self.v_data[k] = x[n_add + r], v[n_add + r]
+                    pts[:, k] = _augment(new[r : r + 1])[:, 0]
+                    k, n_rep = int(torch.argmin(S)), n_rep + 1
+        self._refresh_cache()  # O(M q): new _origin and target mean
+        return n_add, n_rep
+
+    # ------------------------------------------------------------------ IDW
+    def _prepare(self, eta: ArrayLike) -> tuple[Tensor, bool]:
+        if self.n_points == 0:
+            raise RuntimeError("IDWVariance has no stored points; call add() before evaluating.")
+        e = self._as_tensor(eta)
+        single = e.ndim == 1
+        e = e[None] if single else e
+        if e.ndim != 2 or e.shape[1] != self.dim:
+            raise ValueError(f"eta has the wrong shape. Expected: (Q, {self.dim}) or ({self.dim},). Got: {tuple(e.shape)}.")
+        return e, single
+
+    def _relative_weights(self, eta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Weights (20)/(21) relative to the nearest point k: ``u_i = w_i / w_k = c r_i``.
+
+        Returns ``r`` (Q, M) with ``r_k = 0`` (``u_k = 1`` is handled analytically),
+        ``c`` (Q, 1), which carries the gradient w.r.t. ``d_k^2``, and ``k`` (Q, 1).
+        (20): ``r_i = 1 / d_i^2``, ``c = d_k^2``.  (21): with ``L = d^2 + log d^2``
+        and the constant shift ``m = L_k``, ``r_i = exp(m - L_i)``, ``c = exp(L_k - m)``.
+        """
+        a = self.scale(eta) - self._origin  # (18)
+        pts = self._phi_aug[:, : self.n_points]
+        d2, k = _sq_dist(a, pts)  # (19)
+        d2_k = (a - pts[: self.dim, k[:, 0]].mT).square().sum(-1, keepdim=True).clamp_min(D2_FLOOR)
+        with torch.no_grad():  # drop k from the sums: r_k = 0 (no gradient flows through
+            d2.scatter_(-1, k, torch.inf)  # an inf entry: every path is multiplied by r_k or 1/inf)
+        if self.weighting == "inverse":  # (20)
+            return torch.reciprocal(d2), d2_k, k
+        nlw, nlw_k = torch.log(d2).add_(d2), torch.log(d2_k) + d2_k  # -log w, (21)
+        m = nlw_k.detach()
+        return torch.exp(m - nlw), torch.exp(nlw_k - m), k
+
+    def _sums(self, eta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Sums for (22)-(24): ``s_j = sum_{i != k} u_i t_i^j`` (j = 0, 1, 2) and ``t_k``.
+
+        ``t_i = V_t,i - mean(V_t)`` (centred for accuracy); the k-th term, ``u_k = 1``,
+        is added analytically by the callers, so ``v_i = u_i / (1 + s_0)``.
+        """
+        r, c, k = self._relative_weights(eta)
+        t_pow = self._t_pow[: self.n_points]  # [1, t_i, t_i^2]
+        s0, s1, s2 = (c * (r @ t_pow)).unbind(-1)
+        return s0, s1, s2, t_pow[k[:, 0], 1]
+
+    def selection(self, eta: ArrayLike) -> Tensor:
+        """Selection function ``v_i(eta)`` of eq. (22) with weights (20) or (21).
+
+        Parameters
+        ----------
+        eta : array_like, shape (Q, q) or (q,)
+
+        Returns
+        -------
+        Tensor, shape (Q, M) or (M,)
+            Nonnegative, summing to one; one-hot at a stored point.
+        """
+        e, single = self._prepare(eta)
+        r, c, k = self._relative_weights(e)
+        u = (c * r).scatter(-1, k, 1.0)
+        v = u / u.sum(-1, keepdim=True)
+        return v[0] if single else v
+
+    def interpolate(self, eta: ArrayLike) -> Tensor:
+        """IDW interpolation (23): ``V_bar(eta) = sum_i v_i(eta) V_t,i``.
+
+        Parameters
+        ----------
+        eta : array_like, shape (Q, q) or (q,)
+
+        Returns
+        -------
+        Tensor, shape (Q,) or ()
+        """
+        e, single = self._prepare(eta)
+        s0, s1, _, t_k = self._sums(e)
+        v_bar = self._t_mean + (t_k + s1) / (1.0 + s0)  # (23)
+        return v_bar[0] if single else v_bar
+
+    def forward(self, eta: ArrayLike, v_hat: ArrayLike) -> Tensor:
+        """IDW variance (24): ``r^2(eta) = sum_i v_i(eta) (V_t,i - V_hat(eta))^2``.
+
+        Differentiable w.r.t. ``eta`` and ``v_hat``; backpropagating through it (and
+        through ``v_hat`` into the MPC) gives the gradient (28).
+
+        Parameters
+        ----------
+        eta : array_like, shape (Q, q) or (q,)
+            Query points ``eta = (theta, s)``.
+        v_hat : array_like, shape (Q,) or ()
+            Predictor ``V_hat(eta)`` at the queries (may require grad).
+
+        Returns
+        -------
+        Tensor, shape (Q,) or ()
+        """
+        e, single = self._prepare(eta)
+        vh = self._as_tensor(v_hat)
+        if vh.shape != e.shape[:1] and not (single and vh.ndim == 0):
+            expected = "()" if single else f"({e.shape[0]},)"
+            raise ValueError(f"v_hat has the wrong shape. Expected: {expected}. Got: {tuple(vh.shape)}.")
+        s0, s1, s2, t_k = self._sums(e)
+        h = vh.reshape(-1) - self._t_mean  # V_hat in the centred units of t
+        # (24) = sum_i u_i (t_i - h)^2 / sum_i u_i, k-th term written out, the rest expanded
+        r2 = ((t_k - h).square() + s2 - h * (2.0 * s1 - h * s0)) / (1.0 + s0)
+        r2 = r2.clamp_min(0.0)  # guards rounding only
+        return r2[0] if single else r2
+
+    def extra_repr(self) -> str:
+        return f"dim={self.dim}, weighting={self.weighting!r}, max_samples={self.max_samples}, n_points={self.n_points}"

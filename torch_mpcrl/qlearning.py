@@ -1,0 +1,347 @@
+"""Batched Q-learning with an MPC, Algorithm 1 of the paper, for agents in lockstep.
+
+Each agent a has three parameter vectors (rows of (A, p) tensors):
+
+* theta       -- the policy parameters, fixed during a batch (Algorithm 1, line 5);
+* theta_bar   -- theta perturbed by the agent's explorer at the batch start
+                 (line 6-7; eqs. 16 and 29-30), used to act (line 9; eqs. 17, 31);
+* theta_tilde -- the learning parameters, updated every step by (14):
+                 theta_tilde += alpha delta_tilde grad_theta_tilde Q_theta_tilde(s_k, a_k),
+                 delta_tilde = L(s_k, a_k) + gamma V_theta_tilde(s_k+1) - Q_theta_tilde(s_k, a_k),
+                 and copied into theta at the next batch boundary (line 5).
+
+Every step solves the MPC once for all agents' policy and bootstrap values
+(V at s_k+1 under theta_bar and theta_tilde, one batched call) and once for
+their Q values with gradients (a second call: the Q problem (7) has the extra
+constraint u_0 = a). Variance-based agents also collect the p-step V-targets
+(26) of their batch into their IDW data set (lines 10-14) before the next
+perturbation reads it; collecting them at the batch end is equivalent to
+Algorithm 1, which reads the data set only at batch starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import zlib
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import torch
+
+from torch_mpcrl.explore import make_explorer
+from torch_mpcrl.idw import IDWVariance
+
+__all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "td_error", "p_step_targets"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """One learning agent: its explorer, noise level and seed."""
+
+    explore: str
+    seed: int
+    sigma: float
+
+    @property
+    def name(self) -> str:
+        """Run name of the agent, e.g. ``variance_seed0``."""
+        return f"{self.explore}_seed{self.seed}"
+
+
+@dataclasses.dataclass
+class BatchLog:
+    """What one batch produced, one row per agent (all tensors on CPU)."""
+
+    batch: int  #: index of the batch
+    global_step: int  #: steps done after the batch
+    cost: torch.Tensor  #: (A,) summed stage cost of the batch
+    update_norm: torch.Tensor  #: (A,) |theta_new - theta_old| at the boundary
+    perturbation_norm: torch.Tensor  #: (A,) |theta_bar - theta|
+    td_mean: torch.Tensor  #: (A,) mean TD error of the batch
+    td_abs: torch.Tensor  #: (A,) mean |TD error|
+    variance_mean: torch.Tensor  #: (A,) mean IDW variance (24) along the batch (nan if unused)
+    variance_std: torch.Tensor  #: (A,) its standard deviation
+    n_points: torch.Tensor  #: (A,) size of the IDW data set
+    theta: torch.Tensor  #: (A, p) theta after the boundary
+    state_mean: torch.Tensor  #: (A, n)
+    action_mean: torch.Tensor  #: (A, m)
+    seconds: float  #: wall time of the batch
+
+
+def td_error(cost: torch.Tensor, next_value: torch.Tensor, q_value: torch.Tensor,
+             gamma: float) -> torch.Tensor:
+    """TD error of (12) / (14): delta = L(s, a) + gamma V(s+) - Q(s, a), elementwise."""
+    return cost + gamma * next_value - q_value
+
+
+def p_step_targets(costs: torch.Tensor, values: torch.Tensor, gamma: float, p: int) -> torch.Tensor:
+    """The p-step V-targets (26) of one batch, for every start that has p successors.
+
+    Parameters
+    ----------
+    costs : torch.Tensor
+        (A, b) stage costs L(s_j, a_j) of the batch.
+    values : torch.Tensor
+        (A, b) V_theta_bar(s_j) at the visited states.
+    gamma : float
+        Discount factor.
+    p : int
+        Steps before bootstrapping, 1 <= p < b.
+
+    Returns
+    -------
+    torch.Tensor
+        (A, b - p): entry i is V_t(s_i) = sum_{l<p} gamma^l L_{i+l} + gamma^p V(s_{i+p}).
+    """
+    b = costs.shape[1]
+    if not 1 <= p < b:
+        raise ValueError(f"p must satisfy 1 <= p < batch length {b}; got {p}")
+    disc = gamma ** torch.arange(p, dtype=costs.dtype, device=costs.device)
+    windows = costs[:, : b - 1].unfold(1, p, 1)  # (A, b - p, p), window i = L_i .. L_{i+p-1}
+    return windows @ disc + gamma**p * values[:, p:]
+
+
+def _agent_seed(spec: AgentSpec) -> int:
+    """A seed that depends only on the agent (its explorer and seed), not on its neighbours."""
+    return zlib.crc32(f"{spec.explore}/{spec.seed}".encode()) ^ (spec.seed * 0x9E3779B1 & 0xFFFFFFFF)
+
+
+class LockstepQLearning:
+    """Algorithm 1 for several agents in one process, one batched MPC call per step.
+
+    Parameters
+    ----------
+    task : object
+        A task of :mod:`torch_mpcrl.envs` (or anything with the same interface:
+        ``mpc``, ``step``, ``stage_cost``, ``initial_state``, ``theta_bounds``,
+        ``state_bounds``, ``gamma``, ``continuing``, ``action_low/high``).
+    agents : sequence of AgentSpec
+        The agents; their rows keep this order in every tensor.
+    alpha : float
+        Step size of (14).
+    batch_length : int
+        b: steps between parameter updates (an episode for episodic tasks).
+    p : int
+        Steps of the V-targets (26), 1 <= p < b.
+    max_samples : int
+        M_max of the IDW data sets (27).
+    update : {"step", "batch"}
+        ``"step"``: theta_tilde follows (14) at every step (literal). ``"batch"``:
+        theta_tilde stays at theta during the batch and the boundary applies the
+        batch mean of the increments alpha delta grad Q.
+    weighting : {"exp", "inverse"}
+        IDW weighting (21) or (20).
+    noise_scale : {"absolute", "normalised"}
+        Parameter noise sigma * N(0, I), or scaled by half the width of the
+        task's parameter bounds (section III, "normalized parameters").
+    beta_a, omega : float
+        GLIE decay of the variance perturbation (section V-B).
+    """
+
+    def __init__(self, task: Any, agents: Sequence[AgentSpec], alpha: float, batch_length: int,
+                 p: int, max_samples: int = 5000, update: Literal["step", "batch"] = "step",
+                 weighting: Literal["exp", "inverse"] = "exp",
+                 noise_scale: Literal["absolute", "normalised"] = "absolute",
+                 beta_a: float = 1.0, omega: float = 0.0) -> None:
+        if not agents:
+            raise ValueError("agents must not be empty")
+        if not 1 <= p < batch_length:
+            raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
+        if update not in ("step", "batch"):
+            raise ValueError(f"update must be 'step' or 'batch'; got {update!r}")
+        if noise_scale not in ("absolute", "normalised"):
+            raise ValueError(f"noise_scale must be 'absolute' or 'normalised'; got {noise_scale!r}")
+        self.task, self.mpc = task, task.mpc
+        self.agents = list(agents)
+        self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
+        self.update = update
+        self.gamma = float(task.gamma)
+        A = len(self.agents)
+        theta0 = self.mpc.theta.detach()
+        dtype, device = theta0.dtype, theta0.device
+        low, high = task.theta_bounds()
+        s_low, s_high = task.state_bounds()
+        scale = None if noise_scale == "absolute" else ((high - low) / 2).to(theta0)
+        self.generators = [torch.Generator(device=device).manual_seed(_agent_seed(a)) for a in self.agents]
+        self.groups: dict[str, tuple[Any, torch.Tensor]] = {}
+        self.datasets: dict[int, IDWVariance] = {}
+        for name in dict.fromkeys(a.explore for a in self.agents):
+            rows = [i for i, a in enumerate(self.agents) if a.explore == name]
+            sigmas = {self.agents[i].sigma for i in rows}
+            if len(sigmas) != 1:
+                raise ValueError(f"agents of explorer {name!r} must share one sigma; got {sorted(sigmas)}")
+            datasets = []
+            if name.startswith("variance"):
+                for i in rows:
+                    self.datasets[i] = IDWVariance(torch.cat([low, s_low]), torch.cat([high, s_high]),
+                                                   weighting=weighting, max_samples=max_samples,
+                                                   dtype=dtype, device=device)
+                    datasets.append(self.datasets[i])
+            explorer = make_explorer(name, sigmas.pop(), action_low=task.action_low,
+                                     action_high=task.action_high, scale=scale,
+                                     value=lambda s, th: self.mpc.value(s, theta=th),
+                                     datasets=datasets, beta_a=beta_a, omega=omega)
+            self.groups[name] = (explorer, torch.tensor(rows, dtype=torch.long, device=device))
+        self.theta = theta0.expand(A, -1).clone()
+        self.theta_tilde = self.theta.clone()
+        self.theta_bar = self.theta.clone()
+        self.state = task.initial_state(A).to(theta0)
+        self.global_step = 0
+        self.batch = 0
+        self.exploration_cost = torch.zeros(A, dtype=dtype, device=device)
+        self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32)
+
+    # ---------------------------------------------------------------- batch
+    def run_batch(self) -> BatchLog:
+        """One batch of Algorithm 1 (lines 4-17 for b consecutive steps)."""
+        t0 = time.perf_counter()
+        A, b, mpc, task = len(self.agents), self.b, self.mpc, self.task
+        # lines 4-7: theta <- theta_tilde, perturb to theta_bar
+        self.theta = self.theta_tilde.clone()
+        if not task.continuing:
+            self.state = task.initial_state(A).to(self.theta)
+        self.theta_bar = self._perturb(self.theta, self.state)
+        with torch.no_grad():
+            sol = mpc(self.state, theta=self.theta_bar)
+        greedy, v_bar = sol.action, sol.value
+        states = torch.empty(A, b, mpc.n_state, dtype=self.theta.dtype)
+        actions = torch.empty(A, b, mpc.n_action, dtype=self.theta.dtype)
+        costs = torch.empty(A, b, dtype=self.theta.dtype)
+        values = torch.empty(A, b, dtype=self.theta.dtype)
+        tds = torch.empty(A, b, dtype=self.theta.dtype)
+        increment_sum = torch.zeros_like(self.theta)
+        s = self.state
+        for j in range(b):
+            a = self._act(greedy)  # line 9 (with action noise (15) where chosen)
+            s_next = task.step(s, a)
+            cost = task.stage_cost(s, a)
+            states[:, j], actions[:, j], costs[:, j], values[:, j] = s, a, cost, v_bar
+            last = j == b - 1
+            with torch.no_grad():  # V_theta_tilde(s+) for (14) and pi_theta_bar(s+) for the next step
+                rows = self.theta_tilde if last else torch.cat([self.theta_bar, self.theta_tilde])
+                nxt = mpc(s_next if last else torch.cat([s_next, s_next]), theta=rows)
+            v_tilde_next = nxt.value[-A:]
+            theta_q = self.theta_tilde.detach().requires_grad_(True)
+            q = mpc.q_value(s, a, theta=theta_q)
+            (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
+            delta = td_error(cost, v_tilde_next, q.detach(), self.gamma)
+            increment = self.alpha * delta[:, None] * grad_q  # (14)
+            if self.update == "step":
+                self.theta_tilde = self.theta_tilde + increment
+            else:
+                increment_sum += increment
+            tds[:, j] = delta
+            if not last:
+                greedy, v_bar = nxt.action[:A], nxt.value[:A]
+            s = s_next
+        if self.update == "batch":
+            self.theta_tilde = self.theta + increment_sum / b
+        self.state = s
+        self.global_step += b
+        self.exploration_cost += costs.sum(1)
+        var_mean, var_std, n_points = self._collect_targets(states, costs, values)
+        self.history.append({"states": states.float(), "actions": actions.float()})
+        self.batch += 1
+        return BatchLog(
+            batch=self.batch - 1, global_step=self.global_step, cost=costs.sum(1),
+            update_norm=(self.theta_tilde - self.theta).norm(dim=1),
+            perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
+            td_mean=tds.mean(1), td_abs=tds.abs().mean(1), variance_mean=var_mean,
+            variance_std=var_std, n_points=n_points, theta=self.theta_tilde.clone(),
+            state_mean=states.mean(1), action_mean=actions.mean(1),
+            seconds=time.perf_counter() - t0,
+        )
+
+    def _perturb(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        theta_bar = theta.clone()
+        for explorer, rows in self.groups.values():
+            gens = [self.generators[i] for i in rows.tolist()]
+            theta_bar[rows] = explorer.perturb(theta[rows], state[rows], gens, self.global_step)
+        return theta_bar
+
+    def _act(self, greedy: torch.Tensor) -> torch.Tensor:
+        action = greedy
+        for explorer, rows in self.groups.values():
+            if explorer.name == "action":
+                action = action.clone()
+                gens = [self.generators[i] for i in rows.tolist()]
+                action[rows] = explorer.act(greedy[rows], gens)
+        return action
+
+    def _collect_targets(self, states, costs, values):
+        """Variance statistics of the batch, then its p-step targets (26) into D (lines 10-14)."""
+        A = len(self.agents)
+        nan = torch.full((A,), math.nan, dtype=costs.dtype)
+        var_mean, var_std, n_points = nan.clone(), nan.clone(), torch.zeros(A, dtype=torch.long)
+        if not self.datasets:
+            return var_mean, var_std, n_points
+        targets = p_step_targets(costs, values, self.gamma, self.p)
+        for i, ds in self.datasets.items():
+            eta = torch.cat([self.theta_bar[i].expand(self.b, -1), states[i]], dim=1)
+            if ds.n_points:
+                with torch.no_grad():
+                    r2 = ds(eta, values[i])
+                var_mean[i], var_std[i] = r2.mean(), r2.std()
+            ds.add(eta[: self.b - self.p], targets[i])
+            n_points[i] = ds.n_points
+        return var_mean, var_std, n_points
+
+    # ----------------------------------------------------------- evaluation
+    def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Run each agent's learned theta greedily from the task's initial state.
+
+        Returns
+        -------
+        cost : torch.Tensor
+            (A,) summed stage cost over ``steps``.
+        states : torch.Tensor
+            (A, steps + 1, n).
+        actions : torch.Tensor
+            (A, steps, m).
+        """
+        A = len(self.agents)
+        s = self.task.initial_state(A).to(self.theta)
+        theta = self.theta_tilde
+        states, actions = [s], []
+        cost = torch.zeros(A, dtype=s.dtype)
+        with torch.no_grad():
+            for _ in range(steps):
+                a = self.mpc(s, theta=theta).action
+                cost += self.task.stage_cost(s, a)
+                s = self.task.step(s, a)
+                states.append(s)
+                actions.append(a)
+        return cost, torch.stack(states, 1), torch.stack(actions, 1)
+
+    # --------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly: parameters, state, RNGs, data sets."""
+        return {
+            "theta": self.theta, "theta_tilde": self.theta_tilde, "theta_bar": self.theta_bar,
+            "state": self.state, "global_step": self.global_step, "batch": self.batch,
+            "exploration_cost": self.exploration_cost,
+            "generators": [g.get_state() for g in self.generators],
+            "datasets": {i: ds.state_dict() for i, ds in self.datasets.items()},
+            "history": self.history, "agents": [dataclasses.asdict(a) for a in self.agents],
+        }
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; the agents must be the same."""
+        if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
+            raise ValueError("checkpoint agents differ from this trainer's agents")
+        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost"):
+            setattr(self, key, sd[key].clone())
+        self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
+        for g, st in zip(self.generators, sd["generators"]):
+            g.set_state(st)
+        for i, ds in self.datasets.items():
+            ds.load_state_dict(sd["datasets"][i])
+        self.history = list(sd["history"])
+
+    @property
+    def explorers(self) -> dict[str, Any]:
+        """Explorer name -> explorer object."""
+        return {name: ex for name, (ex, _) in self.groups.items()}
+

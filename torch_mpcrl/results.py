@@ -1,0 +1,134 @@
+"""Reporting: the paper's tables, the measured ones beside them, results.json and figures."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["PAPER_TABLES", "summarise", "format_table", "write_json", "read_json", "trajectory_figure"]
+
+#: Tables I and II: explorer -> (sigma, exploration mean, std, exploitation mean, std).
+PAPER_TABLES: dict[str, dict[str, tuple[float, float, float, float, float]]] = {
+    "lqr": {
+        "variance": (0.1, 28.74, 16.52, 0.021, 0.00),
+        "param": (0.1, 57.66, 6.55, 0.021, 0.00),
+        "action": (0.1, 132.66, 1.721, 0.020, 0.00),
+    },
+    "cartpole": {
+        "variance": (0.1, 58071.39, 235.94, 47.86, 0.01),
+        "param": (0.1, 60558.04, 155.20, 47.46, 0.03),
+        "action": (0.0001, 61586.95, 0.033, 48.86, 0.00),
+    },
+}
+
+
+def _stats(values: Sequence[float]) -> tuple[float, float, float]:
+    mean = statistics.fmean(values)
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return mean, std, statistics.median(values)
+
+
+def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (explorer, sigma): mean, std and median of both costs over seeds."""
+    rows: dict[tuple[str, float], list[dict[str, Any]]] = {}
+    for r in records:
+        rows.setdefault((r["explore"], r["sigma"]), []).append(r)
+    out = []
+    for (explore, sigma), rs in rows.items():
+        e_mean, e_std, e_med = _stats([r["exploration_cost"] for r in rs])
+        x_mean, x_std, x_med = _stats([r["exploitation_cost"] for r in rs])
+        out.append(dict(explore=explore, sigma=sigma, seeds=len(rs), steps=rs[0]["steps"],
+                        exploration_mean=e_mean, exploration_std=e_std, exploration_median=e_med,
+                        exploitation_mean=x_mean, exploitation_std=x_std, exploitation_median=x_med))
+    return out
+
+
+def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
+    """The measured table, like Tables I/II, with the paper's row beside each explorer."""
+    paper = PAPER_TABLES.get(env, {})
+    head = (f"{'explorer':<16}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
+            f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}  {'paper: exploration / exploitation':>34}")
+    lines = [head, "-" * len(head)]
+    for row in summarise(records):
+        p = paper.get(row["explore"])
+        ref = f"{p[1]:.2f} ({p[2]:.2f}) / {p[3]:.3f} (sigma {p[0]:g})" if p else "-"
+        lines.append(
+            f"{row['explore']:<16}{row['sigma']:>8g}{row['seeds']:>6}{row['steps']:>8}  "
+            f"{row['exploration_mean']:>14.3f} ({row['exploration_std']:>9.3f})"
+            f"{row['exploration_median']:>11.3f}  "
+            f"{row['exploitation_mean']:>12.4f} ({row['exploitation_std']:>8.4f})"
+            f"{row['exploitation_median']:>9.4f}  {ref:>34}")
+    return "\n".join(lines)
+
+
+def write_json(path: str | os.PathLike, payload: Any) -> None:
+    """Write JSON atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=2, default=_jsonable)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a results.json written by :func:`write_json`."""
+    with open(path) as f:
+        return json.load(f)
+
+
+def _jsonable(x: Any) -> Any:
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    if isinstance(x, float) and math.isnan(x):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_names: Sequence[str],
+                      action_names: Sequence[str]):
+    """States and actions, mean +- 2 std over seeds for each explorer (as Figs. 3 and 5).
+
+    Parameters
+    ----------
+    groups : dict
+        explorer -> (states (S, T+1, n), actions (S, T, m)) arrays over S seeds.
+    title : str
+        Figure title.
+    state_names, action_names : sequence of str
+        Axis labels.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    n, m = len(state_names), len(action_names)
+    fig, axes = plt.subplots(n + m, 1, figsize=(8, 1.7 * (n + m)), sharex=True, squeeze=False)
+    for explore, (states, actions) in groups.items():
+        for j, (data, names, offset) in enumerate(((states, state_names, 0), (actions, action_names, n))):
+            data = np.asarray(data, dtype=float)
+            mean, std = data.mean(0), data.std(0)
+            t = np.arange(data.shape[1])
+            for i in range(len(names)):
+                ax = axes[offset + i, 0]
+                (line,) = ax.plot(t, mean[:, i], lw=0.8, label=explore)
+                ax.fill_between(t, mean[:, i] - 2 * std[:, i], mean[:, i] + 2 * std[:, i],
+                                color=line.get_color(), alpha=0.2, lw=0)
+                ax.set_ylabel(names[i])
+    axes[0, 0].set_title(title)
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("time step")
+    fig.tight_layout()
+    return fig
