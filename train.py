@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import json
 import os
 import random
 import signal
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 from torch_mpcrl.envs import make
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError
 from torch_mpcrl.results import format_table, trajectory_figure, write_json
 
 PAPER_EXPLORERS = ("variance", "param", "action")
@@ -142,12 +143,17 @@ def build(args: TrainArgs):
     return task, trainer
 
 
+def run_config(args: TrainArgs) -> dict:
+    """The configuration that defines a run (what --resume restores), as a dict."""
+    return dataclasses.asdict(dataclasses.replace(args, resume=None, progress=True))
+
+
 def save_checkpoint(run_dir: Path, trainer: LockstepQLearning, args: TrainArgs, keep: int = 2) -> Path:
     """Write the trainer's whole state atomically: temporary file, fsync, rename."""
     path = run_dir / f"checkpoint_{trainer.global_step:08d}.pt"
     tmp = path.with_suffix(".pt.tmp")
     with open(tmp, "wb") as f:
-        torch.save({"args": dataclasses.asdict(args), "trainer": trainer.state_dict(),
+        torch.save({"args": run_config(args), "trainer": trainer.state_dict(),
                     "python_random": random.getstate(), "numpy_random": np.random.get_state(),
                     "torch_random": torch.get_rng_state()}, f)
         f.flush()
@@ -158,17 +164,36 @@ def save_checkpoint(run_dir: Path, trainer: LockstepQLearning, args: TrainArgs, 
     return path
 
 
-def load_checkpoint(run_dir: Path) -> dict:
-    """The newest readable checkpoint of a run folder (raises ValueError with the reason)."""
-    if not run_dir.is_dir():
-        raise ValueError(f"--resume {run_dir}: not a folder")
+def open_run(run_dir: Path, args: TrainArgs) -> tuple[TrainArgs, dict | None]:
+    """The configuration of a run folder and its newest checkpoint (None before the first).
+
+    Raises ValueError with the reason when the folder is not a run, its
+    checkpoint is unreadable or belongs to another configuration, or ``args``
+    asks for settings other than the run's.
+    """
+    config = run_dir / "config.json"
+    if not run_dir.is_dir() or not config.exists():
+        raise ValueError(f"--resume {run_dir}: no config.json and checkpoint_*.pt in it (not a run folder)")
+    given = [f.name for f in dataclasses.fields(TrainArgs)
+             if f.name not in ("resume", "progress") and getattr(args, f.name) != f.default]
+    if given:
+        raise ValueError(f"--resume {run_dir} continues that run with its own configuration; "
+                         f"do not pass --{given[0].replace('_', '-')}")
+    saved = json.loads(config.read_text())
     ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
-    if not ckpts:
-        raise ValueError(f"--resume {run_dir}: no checkpoint_*.pt in it (not a run folder?)")
+    if not ckpts:  # killed before its first checkpoint: nothing was done yet
+        return TrainArgs(**saved), None
     try:
-        return torch.load(ckpts[-1], weights_only=False)
+        ckpt = torch.load(ckpts[-1], weights_only=False)
     except Exception as err:  # truncated or corrupted file
-        raise ValueError(f"--resume {run_dir}: checkpoint {ckpts[-1].name} is unreadable ({err})") from err
+        hint = (f"; the previous checkpoint {ckpts[-2].name} is kept: delete {ckpts[-1].name} to resume from it"
+                if len(ckpts) > 1 else "")
+        raise ValueError(f"--resume {run_dir}: checkpoint {ckpts[-1].name} is unreadable "
+                         f"({type(err).__name__}){hint}") from err
+    if ckpt.get("args") != saved:
+        raise ValueError(f"--resume {run_dir}: checkpoint {ckpts[-1].name} belongs to another configuration "
+                         f"than {config}")
+    return TrainArgs(**saved), ckpt
 
 
 def log_batch(writers: dict, trainer: LockstepQLearning, log, sps: float) -> None:
@@ -195,6 +220,8 @@ def log_batch(writers: dict, trainer: LockstepQLearning, log, sps: float) -> Non
         for j in range(log.action_mean.shape[1]):
             w.add_scalar(f"rollout/action_{j}_mean", log.action_mean[i, j].item(), step)
         w.add_scalar("charts/SPS", sps, step)
+        w.add_scalar("solver/retries", trainer.mpc.solver_stats["retries"], step)
+        w.add_scalar("solver/failures", trainer.mpc.solver_stats["failures"], step)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -204,11 +231,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume is not None:
         run_dir = Path(args.resume)
         try:
-            ckpt = load_checkpoint(run_dir)
+            saved, ckpt = open_run(run_dir, args)
         except ValueError as err:
             print(f"train.py: error: {err}", file=sys.stderr)
             return 2
-        saved = TrainArgs(**ckpt["args"])
         args = dataclasses.replace(saved, resume=args.resume, progress=args.progress)
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -230,14 +256,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"train.py: error: --resume {run_dir}: checkpoint does not match its run ({err})",
                   file=sys.stderr)
             return 2
-    else:
+    elif args.resume is None:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.logdir) / f"{args.env}-{args.explore}-{stamp}"
         run_dir.mkdir(parents=True, exist_ok=False)
-        write_json(run_dir / "config.json", dataclasses.asdict(args))
-    writers = {a.name: SummaryWriter(str(run_dir / a.name), purge_step=trainer.global_step or None)
+        write_json(run_dir / "config.json", run_config(args))
+        save_checkpoint(run_dir, trainer, args)  # step 0: a run killed at once can still resume
+    # events after the checkpoint (a killed run may have written some) are purged from TensorBoard
+    writers = {a.name: SummaryWriter(str(run_dir / a.name), purge_step=trainer.global_step + 1 if ckpt else None)
                for a in trainer.agents}
-    if ckpt is None:
+    if trainer.global_step == 0:
         table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
         for w in writers.values():
             w.add_text("hyperparameters", table)
@@ -253,7 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while trainer.batch < total:
             t0 = time.perf_counter()
-            log = trainer.run_batch()
+            try:
+                log = trainer.run_batch()
+            except TrainingError as err:  # the trainer is back at the start of the failed batch
+                save_checkpoint(run_dir, trainer, args)
+                print(f"\ntrain.py: error: {err}\ncheckpoint written at step {trainer.global_step}; "
+                      f"after fixing the cause continue with: python train.py --resume {run_dir}",
+                      file=sys.stderr)
+                return 3
             sps = trainer.b * len(trainer.agents) / (time.perf_counter() - t0)
             log_batch(writers, trainer, log, sps)
             if bar is not None:
@@ -276,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     exploit_cost, ex_states, ex_actions = trainer.exploit(steps)
     records = []
     for i, agent in enumerate(trainer.agents):
-        records.append(dict(explore=agent.explore, seed=agent.seed, sigma=agent.sigma,
+        records.append(dict(name=agent.name, explore=agent.explore, seed=agent.seed, sigma=agent.sigma,
                             exploration_cost=trainer.exploration_cost[i].item(),
                             exploitation_cost=exploit_cost[i].item(), steps=trainer.global_step,
                             exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist()))
@@ -287,9 +322,18 @@ def main(argv: list[str] | None = None) -> int:
                        "update": trainer.update},
                       {"hparam/exploration_cost": records[-1]["exploration_cost"],
                        "hparam/exploitation_cost": records[-1]["exploitation_cost"]}, run_name=".")
+    settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
+                    max_samples=next(iter(trainer.datasets.values())).max_samples if trainer.datasets else None,
+                    gamma=trainer.gamma, exploitation_steps=steps)
     write_json(run_dir / "results.json", {"env": args.env, "theta_names": trainer.mpc.theta_names,
-                                          "agents": records})
-    _figures(run_dir, writers, trainer, task, ex_states, ex_actions)
+                                          "settings": settings, "agents": records})
+    explo_s = torch.cat([h["states"] for h in trainer.history], 1)
+    explo_a = torch.cat([h["actions"] for h in trainer.history], 1)
+    np.savez_compressed(run_dir / "trajectories.npz", agents=np.array([a.name for a in trainer.agents]),
+                        exploration_states=explo_s.numpy(), exploration_actions=explo_a.numpy(),
+                        exploitation_states=ex_states.float().numpy(),
+                        exploitation_actions=ex_actions.float().numpy())
+    _figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_actions)
     for w in writers.values():
         w.close()
     print(format_table(records, args.env))
@@ -297,15 +341,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _figures(run_dir, writers, trainer, task, ex_states, ex_actions) -> None:
+def _figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_actions) -> None:
     """Figs. 3/5: exploration and exploitation trajectories, mean +- 2 std over seeds."""
-    import matplotlib.pyplot as plt
-
     n, m = trainer.mpc.n_state, trainer.mpc.n_action
     s_names = [f"s{i}" for i in range(n)] if task.name == "lqr" else ["z", "z_dot", "phi", "phi_dot"]
     a_names = [f"a{i}" for i in range(m)]
-    explo_s = torch.cat([h["states"] for h in trainer.history], 1)
-    explo_a = torch.cat([h["actions"] for h in trainer.history], 1)
     stride = max(1, explo_s.shape[1] // 20000)
     groups_explo, groups_exploit = {}, {}
     for name, (_, rows) in trainer.groups.items():
@@ -317,7 +357,6 @@ def _figures(run_dir, writers, trainer, task, ex_states, ex_actions) -> None:
         fig = trajectory_figure(groups, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names)
         fig.savefig(run_dir / f"{tag}.png", dpi=90)
         first.add_figure(f"figures/{tag}", fig, trainer.global_step)
-        plt.close(fig)
 
 
 if __name__ == "__main__":

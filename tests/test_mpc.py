@@ -308,13 +308,25 @@ def test_not_positive_definite_stage_weight_raises():
 def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
     mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
               theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"max_iter": 2})
+              solver_options={"max_iter": 1})
     near_upright = cartpole_states(2, np.random.default_rng(8), 0.01)
     states = torch.cat([near_upright, FALLING[:1]])  # only the falling row needs iterations
     with pytest.raises(MPCSolveError, match=r"batch rows 2 \(max_iter\)") as err:
         mpc(states)
     assert err.value.rows == [2] and err.value.status == ["max_iter"]
+    assert mpc.solver_stats == {"retries": 1, "failures": 1}  # retried once with 4 x max_iter
     mpc(near_upright)  # the same layer solves the easy rows
+    assert mpc.solver_stats == {"retries": 1, "failures": 1}
+
+
+def test_retry_with_a_larger_iteration_limit_recovers(cartpole):
+    mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
+              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
+              solver_options={"max_iter": 6})
+    sol = mpc(FALLING)  # needs more than 6 but at most 24 iterations
+    ref = cartpole.mpc(FALLING)
+    assert mpc.solver_stats == {"retries": 1, "failures": 0}
+    torch.testing.assert_close(sol.value, ref.value, rtol=1e-9, atol=1e-9)
 
 
 # ------------------------------------------------- the layer inside a model

@@ -15,7 +15,7 @@ from torch_mpcrl.envs import ENVS
 from torch_mpcrl.explore import EXPLORERS
 
 ROOT = Path(__file__).resolve().parents[1]
-ALLOWED_PREFIXES = {"charts", "losses", "theta", "params", "cost", "idw", "explore", "eval", "rollout",
+ALLOWED_PREFIXES = {"charts", "losses", "theta", "params", "cost", "idw", "explore", "eval", "rollout", "solver",
                     "figures", "hparam"}
 
 

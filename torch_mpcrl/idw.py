@@ -138,9 +138,9 @@ class IDWVariance(torch.nn.Module):
                 f"Got: eta_max - eta_min = {(hi - lo).tolist()}."
             )
         if weighting not in ("exp", "inverse"):
-            raise ValueError(f"weighting must be 'exp' or 'inverse'. Expected: 'exp' or 'inverse'. Got: {weighting!r}.")
+            raise ValueError(f"weighting is not a known choice. Expected: 'exp' or 'inverse'. Got: {weighting!r}.")
         if isinstance(max_samples, bool) or not isinstance(max_samples, (int, np.integer)) or max_samples < 1:
-            raise ValueError(f"max_samples must be a positive integer. Expected: int >= 1. Got: {max_samples!r}.")
+            raise ValueError(f"max_samples must be a positive int. Expected: int >= 1. Got: {max_samples!r}.")
         self.weighting = weighting
         self.max_samples = int(max_samples)
         q, m = lo.numel(), self.max_samples
@@ -227,7 +227,9 @@ class IDWVariance(torch.nn.Module):
         x = self._as_tensor(eta).detach()
         x = x[None] if x.ndim == 1 else x
         if x.ndim != 2 or x.shape[1] != self.dim:
-            raise ValueError(f"eta has the wrong shape. Expected: (K, {self.dim}) or ({self.dim},). Got: {tuple(x.shape)}.")
+            raise ValueError(
+                f"eta has the wrong shape. Expected: (K, {self.dim}) or ({self.dim},). Got: {tuple(x.shape)}."
+            )
         v = self._as_tensor(v_target).detach()
         if v.ndim > 1 or v.numel() != x.shape[0]:
             raise ValueError(f"v_target has the wrong shape. Expected: ({x.shape[0]},). Got: {tuple(v.shape)}.")
@@ -239,7 +241,7 @@ class IDWVariance(torch.nn.Module):
         for c in range(0, n_add, 1024):  # append in chunks (memory: chunk x M)
             k = min(1024, n_add - c)
             new, new_aug = phi[c : c + k], _augment(phi[c : c + k])
-            d_new_old = _sq_dist(new, self._phi_aug[:, :n], refine=False)[0] if n else new[:, :0]  # (k, n)
+            d_new_old = _sq_dist(new, self._phi_aug[:, :n], refine=False)[0] if n else new[:, :0]
             self.sum_d2[:n] += d_new_old.sum(0)
             self.sum_d2[n : n + k] = d_new_old.sum(1) + _sq_dist(new, new_aug, refine=False)[0].sum(1)
             self.eta_data[n : n + k], self._phi_aug[:, n : n + k] = x[c : c + k], new_aug
@@ -273,7 +275,9 @@ class IDWVariance(torch.nn.Module):
         single = e.ndim == 1
         e = e[None] if single else e
         if e.ndim != 2 or e.shape[1] != self.dim:
-            raise ValueError(f"eta has the wrong shape. Expected: (Q, {self.dim}) or ({self.dim},). Got: {tuple(e.shape)}.")
+            raise ValueError(
+                f"eta has the wrong shape. Expected: (Q, {self.dim}) or ({self.dim},). Got: {tuple(e.shape)}."
+            )
         return e, single
 
     def _relative_weights(self, eta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -371,4 +375,5 @@ class IDWVariance(torch.nn.Module):
         return r2[0] if single else r2
 
     def extra_repr(self) -> str:
+        """Summary shown by ``repr(module)``."""
         return f"dim={self.dim}, weighting={self.weighting!r}, max_samples={self.max_samples}, n_points={self.n_points}"

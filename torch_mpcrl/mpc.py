@@ -132,7 +132,12 @@ class MPC(torch.nn.Module):
         mode gives wrong gradients, DESIGN.md).
     solver_options : dict, optional
         Keyword arguments of :class:`~torch_mpcrl.qp.NativeQP` (``tol``,
-        ``max_iter``) for the native backend.
+        ``max_iter``) for the native backend. Retry policy: a call whose native
+        solve runs out of iterations is solved once more with four times the
+        iteration limit (``solver_stats["retries"]``); if that fails too, or the
+        problem is infeasible, ``solver_stats["failures"]`` grows and
+        :class:`MPCSolveError` is raised. Solutions that violate the MPC's own
+        constraints are never returned.
     dtype : torch.dtype
         Floating type of theta and of all computations (float64 by default).
 
@@ -209,6 +214,8 @@ class MPC(torch.nn.Module):
         self.n_state, self.n_action, self.horizon, self.gamma = n, m, int(horizon), float(gamma)
         self.backend = backend
         self.solver_options = dict(solver_options or {})
+        #: counts of native solves retried with a larger iteration limit, and of failed calls
+        self.solver_stats = {"retries": 0, "failures": 0}
         if backend == "native":
             NativeQP(**self.solver_options)  # validate the options now
         self.theta_names = names
@@ -314,14 +321,7 @@ class MPC(torch.nn.Module):
             params = [p.detach() for p in params]
         solver_args = {"mode": "dense"} if (self.backend == "diffcp" and torch.is_grad_enabled()
                                             and any(p.requires_grad for p in params)) else {}
-        try:
-            out = layer(*params, solver_args=solver_args)
-        except QPSolveError as err:
-            raise MPCSolveError(err.rows, err.status, f"MPC solve failed: {err}") from err
-        except Exception as err:  # diffcp / clarabel failures
-            if isinstance(err, (ValueError, TypeError)):
-                raise
-            raise MPCSolveError(list(range(B)), ["error"] * B, f"MPC solve failed: {err}") from err
+        out = self._call_layer(layer, params, solver_args, B)
         x, u, nu_s = out[0], out[1], out[2]
         self._check_solution(x, u, state, action)
 
@@ -345,6 +345,27 @@ class MPC(torch.nn.Module):
         if unbatched and B == 1:
             sol = MPCSolution(*(t[0] for t in sol))
         return sol
+
+    def _call_layer(self, layer: CvxpyLayer, params: list, solver_args: dict, B: int):
+        """Solve; on an iteration-limit failure retry once with 4x the limit (the retry policy)."""
+        try:
+            return layer(*params, solver_args=solver_args)
+        except QPSolveError as err:
+            failure = err
+            if self.backend == "native" and "max_iter" in err.status:
+                self.solver_stats["retries"] += 1
+                limit = 4 * int(self.solver_options.get("max_iter", NativeQP().max_iter))
+                try:
+                    return layer(*params, solver_args={**solver_args, "max_iter": limit})
+                except QPSolveError as err2:
+                    failure = err2
+            self.solver_stats["failures"] += 1
+            raise MPCSolveError(failure.rows, failure.status, f"MPC solve failed: {failure}") from failure
+        except (ValueError, TypeError):
+            raise
+        except Exception as err:  # diffcp / Clarabel failures
+            self.solver_stats["failures"] += 1
+            raise MPCSolveError(list(range(B)), ["error"] * B, f"MPC solve failed: {err}") from err
 
     def _cost(self, theta: torch.Tensor, B: int) -> QuadraticCost:
         n, m = self.n_state, self.n_action

@@ -32,8 +32,28 @@ import torch
 
 from torch_mpcrl.explore import make_explorer
 from torch_mpcrl.idw import IDWVariance
+from torch_mpcrl.mpc import MPCSolveError
 
-__all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "td_error", "p_step_targets"]
+__all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "TrainingError", "td_error", "p_step_targets"]
+
+
+class TrainingError(RuntimeError):
+    """A batch could not be completed (an MPC solve failed or theta became non-finite).
+
+    The trainer is restored to the state it had at the start of that batch, so
+    a checkpoint written after this error resumes there.
+
+    Attributes
+    ----------
+    step : int
+        Global step at which the failure happened.
+    agents : list[str]
+        Names of the agents concerned.
+    """
+
+    def __init__(self, message: str, step: int, agents: list[str]) -> None:
+        super().__init__(message)
+        self.step, self.agents = step, agents
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,16 +215,38 @@ class LockstepQLearning:
 
     # ---------------------------------------------------------------- batch
     def run_batch(self) -> BatchLog:
-        """One batch of Algorithm 1 (lines 4-17 for b consecutive steps)."""
+        """One batch of Algorithm 1 (lines 4-17 for b consecutive steps).
+
+        Raises
+        ------
+        TrainingError
+            If an MPC solve fails (after the MPC's retry) or theta_tilde stops
+            being finite; the trainer is then back at the state of the batch start.
+        """
+        snapshot = {k: getattr(self, k) for k in ("theta", "theta_tilde", "theta_bar", "state")}
+        rng = [g.get_state() for g in self.generators]
+        try:
+            return self._run_batch()
+        except TrainingError:
+            for k, v in snapshot.items():
+                setattr(self, k, v)
+            for g, st in zip(self.generators, rng):
+                g.set_state(st)
+            raise
+
+    def _run_batch(self) -> BatchLog:
         t0 = time.perf_counter()
         A, b, mpc, task = len(self.agents), self.b, self.mpc, self.task
         # lines 4-7: theta <- theta_tilde, perturb to theta_bar
         self.theta = self.theta_tilde.clone()
         if not task.continuing:
             self.state = task.initial_state(A).to(self.theta)
-        self.theta_bar = self._perturb(self.theta, self.state)
-        with torch.no_grad():
-            sol = mpc(self.state, theta=self.theta_bar)
+        try:
+            self.theta_bar = self._perturb(self.theta, self.state)
+            with torch.no_grad():
+                sol = mpc(self.state, theta=self.theta_bar)
+        except MPCSolveError as err:
+            self._fail(err, err.rows, self.state, 0)
         greedy, v_bar = sol.action, sol.value
         states = torch.empty(A, b, mpc.n_state, dtype=self.theta.dtype)
         actions = torch.empty(A, b, mpc.n_action, dtype=self.theta.dtype)
@@ -219,15 +261,20 @@ class LockstepQLearning:
             cost = task.stage_cost(s, a)
             states[:, j], actions[:, j], costs[:, j], values[:, j] = s, a, cost, v_bar
             last = j == b - 1
-            with torch.no_grad():  # V_theta_tilde(s+) for (14) and pi_theta_bar(s+) for the next step
-                rows = self.theta_tilde if last else torch.cat([self.theta_bar, self.theta_tilde])
-                nxt = mpc(s_next if last else torch.cat([s_next, s_next]), theta=rows)
+            try:
+                with torch.no_grad():  # V_theta_tilde(s+) for (14) and pi_theta_bar(s+) for the next step
+                    rows = self.theta_tilde if last else torch.cat([self.theta_bar, self.theta_tilde])
+                    nxt = mpc(s_next if last else torch.cat([s_next, s_next]), theta=rows)
+                theta_q = self.theta_tilde.detach().requires_grad_(True)
+                q = mpc.q_value(s, a, theta=theta_q)
+            except MPCSolveError as err:
+                self._fail(err, err.rows, s, j)
             v_tilde_next = nxt.value[-A:]
-            theta_q = self.theta_tilde.detach().requires_grad_(True)
-            q = mpc.q_value(s, a, theta=theta_q)
             (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
             delta = td_error(cost, v_tilde_next, q.detach(), self.gamma)
             increment = self.alpha * delta[:, None] * grad_q  # (14)
+            if not torch.isfinite(increment).all():
+                self._fail(None, torch.nonzero(~torch.isfinite(increment).all(1)).flatten().tolist(), s, j)
             if self.update == "step":
                 self.theta_tilde = self.theta_tilde + increment
             else:
@@ -253,6 +300,15 @@ class LockstepQLearning:
             state_mean=states.mean(1), action_mean=actions.mean(1),
             seconds=time.perf_counter() - t0,
         )
+
+    def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
+        A = len(self.agents)
+        idx = sorted({r % A for r in rows})
+        names = [self.agents[i].name for i in idx]
+        states = "; ".join(f"{self.agents[i].name}: s = {s[i].tolist()}" for i in idx)
+        what = f"MPC solve failed ({err})" if err is not None else "non-finite theta update"
+        raise TrainingError(f"step {self.global_step + j} (batch {self.batch}): {what} for {names}; "
+                            f"states: {states}", self.global_step + j, names) from err
 
     def _perturb(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         theta_bar = theta.clone()
@@ -325,6 +381,7 @@ class LockstepQLearning:
             "generators": [g.get_state() for g in self.generators],
             "datasets": {i: ds.state_dict() for i, ds in self.datasets.items()},
             "history": self.history, "agents": [dataclasses.asdict(a) for a in self.agents],
+            "solver_stats": dict(self.mpc.solver_stats),
         }
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
@@ -339,6 +396,7 @@ class LockstepQLearning:
         for i, ds in self.datasets.items():
             ds.load_state_dict(sd["datasets"][i])
         self.history = list(sd["history"])
+        self.mpc.solver_stats.update(sd["solver_stats"])
 
     @property
     def explorers(self) -> dict[str, Any]:

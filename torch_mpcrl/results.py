@@ -108,14 +108,12 @@ def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_name
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
 
     n, m = len(state_names), len(action_names)
-    fig, axes = plt.subplots(n + m, 1, figsize=(8, 1.7 * (n + m)), sharex=True, squeeze=False)
+    fig = Figure(figsize=(8, 1.7 * (n + m)))
+    axes = fig.subplots(n + m, 1, sharex=True, squeeze=False)
     for explore, (states, actions) in groups.items():
         for j, (data, names, offset) in enumerate(((states, state_names, 0), (actions, action_names, n))):
             data = np.asarray(data, dtype=float)

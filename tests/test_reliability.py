@@ -1,0 +1,172 @@
+"""Checkpoints and exact resume, solver faults, and bad input to train.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import train
+from torch_mpcrl.qp import NativeQP, QPSolveError
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = ["--env", "lqr", "--explore", "all", "--seeds", "1", "--batches", "5", "--save-every", "1",
+        "--no-progress"]
+
+
+def cli(*argv, **kw):
+    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def finish(*argv) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+
+
+def results(run_dir: Path) -> list[dict]:
+    return json.loads((run_dir / "results.json").read_text())["agents"]
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("ref")
+    proc = finish(*ARGS, "--logdir", str(logdir))
+    assert proc.returncode == 0, proc.stderr
+    (run_dir,) = logdir.iterdir()
+    return run_dir
+
+
+def kill_when(proc, run_dir_parent: Path, condition, timeout=300.0) -> None:
+    start = time.time()
+    while time.time() - start < timeout:
+        dirs = list(run_dir_parent.iterdir())
+        if dirs and condition(dirs[0]):
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"finished before the kill point: {proc.stderr.read()}")
+        time.sleep(0.002)
+    raise AssertionError("kill point not reached")
+
+
+def n_ckpt(d: Path) -> int:
+    return len([p for p in d.glob("checkpoint_*.pt") if int(p.stem.split("_")[1]) > 0])
+
+
+@pytest.mark.parametrize("point", ["after_first_checkpoint", "mid_run", "during_checkpoint_write"])
+def test_sigkill_then_resume_equals_an_uninterrupted_run(point, reference_run, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    proc = cli(*ARGS, "--logdir", str(tmp_path))
+    conditions = {
+        "after_first_checkpoint": lambda d: n_ckpt(d) >= 1,
+        "mid_run": lambda d: n_ckpt(d) >= 2 and (d / "param_seed0").exists(),
+        "during_checkpoint_write": lambda d: any(d.glob("*.pt.tmp")),
+    }
+    kill_when(proc, tmp_path, conditions[point])
+    (run_dir,) = tmp_path.iterdir()
+    for _ in range(5):  # resume until done (a resumed run could be killed again; here it is not)
+        done = finish("--resume", str(run_dir), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        if (run_dir / "results.json").exists():
+            break
+    ref, got = results(reference_run), results(run_dir)
+    for a, b in zip(ref, got):
+        assert (a["explore"], a["seed"]) == (b["explore"], b["seed"])
+        assert a["theta"] == b["theta"]
+        assert a["exploration_cost"] == b["exploration_cost"]
+        assert a["exploitation_cost"] == b["exploitation_cost"]
+    acc = EventAccumulator(str(run_dir / "variance_seed0"))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("cost/batch")]
+    assert steps == [200, 400, 600, 800, 1000], steps  # no duplicated or missing steps
+
+
+def test_sigint_writes_a_checkpoint_and_stops(tmp_path):
+    proc = cli(*ARGS, "--logdir", str(tmp_path))
+    kill_when_ready = time.time()
+    while not (list(tmp_path.iterdir()) and n_ckpt(next(tmp_path.iterdir())) >= 1):
+        time.sleep(0.01)
+        assert time.time() - kill_when_ready < 300
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "checkpoint written" in err and "--resume" in err
+
+
+def test_truncated_checkpoint_gives_a_clear_error_and_keeps_the_previous(reference_run, tmp_path):
+    run_dir = tmp_path / "run"
+    subprocess.run(["cp", "-r", str(reference_run), str(run_dir)], check=True)
+    ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
+    assert len(ckpts) == 2
+    data = ckpts[-1].read_bytes()
+    ckpts[-1].write_bytes(data[: len(data) // 3])
+    proc = finish("--resume", str(run_dir), "--no-progress")
+    assert proc.returncode == 2
+    assert "unreadable" in proc.stderr and ckpts[-2].name in proc.stderr
+    assert ckpts[-2].exists() and ckpts[-2].stat().st_size > 0
+    torch.load(ckpts[-2], weights_only=False)  # the previous one is intact
+
+
+@pytest.mark.parametrize("case", ["not_a_run", "other_configuration", "conflicting_flag"])
+def test_bad_resume_folders_exit_with_code_2(case, reference_run, tmp_path):
+    run_dir = tmp_path / "run"
+    if case == "not_a_run":
+        run_dir.mkdir()
+        argv = ["--resume", str(run_dir)]
+        message = "not a run folder"
+    else:
+        subprocess.run(["cp", "-r", str(reference_run), str(run_dir)], check=True)
+        argv = ["--resume", str(run_dir)]
+        message = "another configuration"
+        if case == "other_configuration":
+            cfg = json.loads((run_dir / "config.json").read_text())
+            cfg["alpha"] = 0.5
+            (run_dir / "config.json").write_text(json.dumps(cfg))
+        else:
+            argv += ["--sigma", "0.3"]
+            message = "do not pass --sigma"
+    proc = finish(*argv, "--no-progress")
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+
+
+def test_injected_solver_failures_retry_count_and_stop_cleanly(tmp_path, monkeypatch, capsys):
+    real = NativeQP.solve_torch_batch
+    calls = {"n": 0}
+
+    def flaky(self, P, q, A, dims, solver_args, needs_grad):
+        calls["n"] += 1
+        if calls["n"] == 3:  # one transient failure: the retry with more iterations succeeds
+            raise QPSolveError([0], ["max_iter"])
+        if calls["n"] >= 700:  # persistent: the retry fails too
+            raise QPSolveError([1], ["max_iter"])
+        return real(self, P, q, A, dims, solver_args, needs_grad)
+
+    monkeypatch.setattr(NativeQP, "solve_torch_batch", flaky)
+    code = train.main(["--env", "lqr", "--explore", "param", "--seeds", "2", "--batches", "3",
+                       "--logdir", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 3
+    (run_dir,) = tmp_path.iterdir()
+    assert "MPC solve failed" in err and "param_seed1" in err and "s = [" in err and "step " in err
+    ckpt = torch.load(sorted(run_dir.glob("checkpoint_*.pt"))[-1], weights_only=False)
+    # the failed batch was rolled back: the checkpoint sits at a batch boundary, theta finite
+    assert ckpt["trainer"]["global_step"] % 200 == 0
+    assert torch.isfinite(ckpt["trainer"]["theta_tilde"]).all()
+    assert ckpt["trainer"]["solver_stats"]["retries"] >= 2 and ckpt["trainer"]["solver_stats"]["failures"] == 1
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "param_seed0"))
+    acc.Reload()
+    assert [e.value for e in acc.Scalars("solver/retries")][0] == 1.0
+    assert os.path.exists(run_dir / "config.json") and not (run_dir / "results.json").exists()
