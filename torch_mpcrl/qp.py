@@ -72,7 +72,13 @@ class _Structure:
     b_rows: torch.Tensor  # the rows of b they fill
     A_in: torch.Tensor  # (m_in, n)
     Z: torch.Tensor  # (n, d) orthonormal basis of null(A_eq)
-    Y: torch.Tensor  # (n, m_eq) pseudo-inverse of A_eq: x_p = -Y b_eq
+    Yb: torch.Tensor  # (n, nb) columns of the pseudo-inverse Y of A_eq at the rows b can fill
+    b_eq_pos: torch.Tensor  # positions in the [A|b] values of those b entries
+    A_in_Yb: torch.Tensor  # (m_in, nb): A_in x_p = -A_in_Yb b
+    b_in_pos: torch.Tensor  # positions in the [A|b] values of the inequality b entries
+    b_in_rows: torch.Tensor  # their rows among the inequalities
+    Y_dual: torch.Tensor  # (n, k_eq) columns of Y for the equality duals the layer returns
+    dual_rows: torch.Tensor  # (k_eq,) those equality rows
     A_eq: torch.Tensor  # (m_eq, n)
     P_basis: torch.Tensor  # (nnz_P, r) orthonormal basis of the values P can take
     T: torch.Tensor  # (r, d*d): H = (P_values @ P_basis) @ T
@@ -190,13 +196,22 @@ class NativeQP(SolverInterface):
         keep = np.flatnonzero(np.abs(G).max(axis=1, initial=0.0) > 1e-10 * scale)
         fixed = np.setdiff1d(np.arange(A_in.shape[0]), keep)
         b_pos = np.arange(n_mat, len(indices))
+        b_rows = indices[n_mat:]
+        eq_b, in_b = b_rows < m_eq, b_rows >= m_eq
+        # the layer reads only some equality duals (e.g. of x_0 = s and u_0 = a): compute those
+        wanted = sorted({i for v in ctx.var_recover if v.dual is not None
+                         for i in range(v.dual.start, v.dual.stop) if i < m_eq})
         t = lambda a, dt=torch.float64: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
         self._base = _Structure(
             n=n, m_eq=m_eq, m_in=m - m_eq,
             P_rows=t(P_rows, torch.long), P_cols=t(P_cols, torch.long),
             P_mirror=t(mirror, torch.bool),
-            b_pos=t(b_pos, torch.long), b_rows=t(indices[n_mat:], torch.long),
-            A_in=t(A_in), Z=t(Z), Y=t(Y), A_eq=t(A_eq),
+            b_pos=t(b_pos, torch.long), b_rows=t(b_rows, torch.long),
+            A_in=t(A_in), Z=t(Z), A_eq=t(A_eq),
+            Yb=t(Y[:, b_rows[eq_b]]), b_eq_pos=t(b_pos[eq_b], torch.long),
+            A_in_Yb=t(A_in @ Y[:, b_rows[eq_b]]), b_in_pos=t(b_pos[in_b], torch.long),
+            b_in_rows=t(b_rows[in_b] - m_eq, torch.long),
+            Y_dual=t(Y[:, wanted]), dual_rows=t(np.asarray(wanted, dtype=int), torch.long),
             P_basis=t(P_basis), T=t(T), check_eq=bool(m_eq and rank < m_eq),
             G=t(G[keep]), keep=t(keep, torch.long), fixed=t(fixed, torch.long),
         )
@@ -216,21 +231,18 @@ class NativeQP(SolverInterface):
     # ------------------------------------------------------------ reduction
     @staticmethod
     def _reduce(st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor):
-        """(P, q, [A|b]) values -> reduced data (H, g, h) and the map back."""
+        """(P, q, [A|b]) values -> reduced data (H, g, h) and the particular solution x_p."""
         B = q.shape[0]
-        b = q.new_zeros(B, st.m_eq + st.m_in)
-        b = b.index_copy(1, st.b_rows, A[:, st.b_pos]) if st.b_pos.numel() else b
-        b_eq, b_in = b[:, : st.m_eq], b[:, st.m_eq:]
-        x_p = -b_eq @ st.Y.T
+        b_eq = A[:, st.b_eq_pos]  # the entries of b_eq that can be nonzero
+        x_p = -b_eq @ st.Yb.T
         d = st.Z.shape[1]
         q = q[:, : st.n]
         if P is not None and P.shape[1]:
             H = ((P @ st.P_basis) @ st.T).reshape(B, d, d)
         else:
             H = q.new_zeros(B, d, d)
-        Px_p = NativeQP._P_times(st, P, x_p)
-        g = (Px_p + q) @ st.Z
-        h_all = x_p @ st.A_in.T + b_in
+        g = (NativeQP._P_times(st, P, x_p) + q) @ st.Z
+        h_all = (-b_eq @ st.A_in_Yb.T).index_add(1, st.b_in_rows, A[:, st.b_in_pos])
         return H, g, h_all, x_p, q
 
     @staticmethod
@@ -266,7 +278,7 @@ class NativeQP(SolverInterface):
                 x_try = x_p + w @ st.Z.T
                 b_eq = A.new_zeros(q.shape[0], st.m_eq + st.m_in).index_copy(
                     1, st.b_rows, A[:, st.b_pos])[:, : st.m_eq]
-                res = (x_try @ st.A_eq.T + b_eq).abs().amax(dim=1)
+                res = (x_try @ st.A_eq.T + b_eq).abs().amax(dim=1)  # (only if A_eq is rank deficient)
                 bad = res > 1e-8 * (1 + b_eq.abs().amax(dim=1))
                 for r in torch.nonzero(bad).flatten().tolist():
                     status[r] = "infeasible"
@@ -279,11 +291,15 @@ class NativeQP(SolverInterface):
         return primal, dual, state
 
     def _recover(self, st, P, q_n, x_p, w, z):
+        """Primal x and duals [y_eq, y_in]; of y_eq only the entries the layer returns are
+        computed (the others are returned as 0 and never read)."""
         x = x_p + w @ st.Z.T
         lam = z.new_zeros(z.shape[0], st.m_in).index_copy(1, st.keep, z)
-        # stationarity P x + q - A_eq' y_eq - A_in' y_in = 0 gives y_eq
-        r = self._P_times(st, P, x) + q_n - lam @ st.A_in
-        y_eq = r @ st.Y
+        y_eq = z.new_zeros(z.shape[0], st.m_eq)
+        if st.dual_rows.numel():
+            # stationarity P x + q - A_eq' y_eq - A_in' y_in = 0 gives y_eq = Y' (P x + q - A_in' y_in)
+            r = self._P_times(st, P, x) + q_n - lam @ st.A_in
+            y_eq = y_eq.index_copy(1, st.dual_rows, r @ st.Y_dual)
         return x, torch.cat([y_eq, lam], dim=1)
 
     # ------------------------------------------------------------- backward
