@@ -48,7 +48,7 @@ class TrainArgs:
     explore: Literal["variance", "param", "action", "none", "variance-nograd", "all"] = _arg("variance", "explorer; 'all' runs the paper's three (variance, param, action) in lockstep")
     seeds: int = _arg(1, "number of seeds per explorer")
     seed: int = _arg(0, "first seed (agents use seed, seed+1, ...)")
-    sigma: float | None = _arg(None, "noise level sigma_a or sigma_p (default: the paper's best for each explorer)")
+    sigma: str | None = _arg(None, "noise level sigma_a or sigma_p, or a comma-separated list for a sweep (default: the paper's best for each explorer)")
     batches: int | None = _arg(None, "number of batches (LQR 25 x 200 steps; cartpole 1000 episodes x 300 steps)")
     alpha: float | None = _arg(None, "learning rate of (14) (LQR 0.1, cartpole 0.5)")
     p: int | None = _arg(None, "steps of the V-targets (26) (LQR 10, cartpole 110)")
@@ -57,6 +57,7 @@ class TrainArgs:
     stage_cost_scale: float | None = _arg(None, "LQR only: MPC stage weights of (36), 1.0 as printed or 0.5 to match L's 1/2")
     noise_scale: Literal["absolute", "normalised"] = _arg("absolute", "parameter noise on theta itself, or scaled by half the width of the parameter bounds")
     weighting: Literal["exp", "inverse"] = _arg("exp", "IDW weighting function: (21) exp(-d^2)/d^2, or (20) 1/d^2")
+    variance_states: Literal["batch_start", "previous_batch"] = _arg("batch_start", "where the variance gradient (29) is evaluated: the state at the batch start (literal), or averaged over the previous batch's states")
     beta_a: float = _arg(1.0, "GLIE decay of the variance perturbation, beta = beta_a exp(-omega k) (section V-B)")
     omega: float = _arg(0.0, "GLIE decay rate omega")
     exploitation_steps: int | None = _arg(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
@@ -94,8 +95,13 @@ def _validate(args: TrainArgs) -> list[str]:
     out = []
     if args.seeds < 1:
         out.append(f"--seeds must be >= 1; got {args.seeds}")
-    if args.sigma is not None and not args.sigma >= 0:
-        out.append(f"--sigma must be >= 0; got {args.sigma}")
+    if args.sigma is not None:
+        try:
+            sigmas = parse_sigmas(args.sigma)
+        except ValueError:
+            sigmas = [-1.0]
+        if not sigmas or min(sigmas) < 0:
+            out.append(f"--sigma must be numbers >= 0 (comma-separated for a sweep); got {args.sigma}")
     if args.batches is not None and args.batches < 1:
         out.append(f"--batches must be >= 1; got {args.batches}")
     if args.alpha is not None and not args.alpha > 0:
@@ -125,21 +131,29 @@ def _validate(args: TrainArgs) -> list[str]:
     return out
 
 
+def parse_sigmas(text: str) -> list[float]:
+    """``"0.1"`` -> [0.1]; ``"0.05,0.1,0.2"`` -> a sweep (ValueError for non-numbers)."""
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
 def build(args: TrainArgs):
     """Task, agents and trainer from the arguments (used again on --resume)."""
     overrides = {} if args.stage_cost_scale is None else {"stage_cost_scale": args.stage_cost_scale}
     task = make(args.env, **overrides)
     names = PAPER_EXPLORERS if args.explore == "all" else (args.explore,)
     cfg = task.config
+    sweep = parse_sigmas(args.sigma) if args.sigma is not None else None
     agents = []
     for name in names:
         default = cfg.action_noise_std if name == "action" else (0.0 if name == "none" else cfg.parameter_noise_std)
-        sigma = default if args.sigma is None else args.sigma
-        agents += [AgentSpec(name, args.seed + i, float(sigma)) for i in range(args.seeds)]
+        for sigma in sweep or [default]:
+            agents += [AgentSpec(name, args.seed + i, float(sigma), sweep=bool(sweep and len(sweep) > 1))
+                       for i in range(args.seeds)]
     trainer = LockstepQLearning(
         task, agents, alpha=args.alpha or task.alpha, batch_length=task.batch_length, p=args.p or task.p_step,
         max_samples=args.max_samples or task.idw_max_points, update=args.update or task.config.q_update,
-        weighting=args.weighting, noise_scale=args.noise_scale, beta_a=args.beta_a, omega=args.omega)
+        weighting=args.weighting, noise_scale=args.noise_scale, beta_a=args.beta_a, omega=args.omega,
+        variance_states=args.variance_states)
     return task, trainer
 
 
@@ -348,10 +362,12 @@ def _figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_ac
     a_names = [f"a{i}" for i in range(m)]
     stride = max(1, explo_s.shape[1] // 20000)
     groups_explo, groups_exploit = {}, {}
-    for name, (_, rows) in trainer.groups.items():
+    sweep = len({sigma for _, sigma in trainer.groups}) > len({name for name, _ in trainer.groups})
+    for (name, sigma), (_, rows) in trainer.groups.items():
         r = rows.cpu()
-        groups_explo[name] = (explo_s[r, ::stride].numpy(), explo_a[r, ::stride].numpy())
-        groups_exploit[name] = (ex_states[r].numpy(), ex_actions[r].numpy())
+        label = f"{name} sigma={sigma:g}" if sweep else name
+        groups_explo[label] = (explo_s[r, ::stride].numpy(), explo_a[r, ::stride].numpy())
+        groups_exploit[label] = (ex_states[r].numpy(), ex_actions[r].numpy())
     first = writers[trainer.agents[0].name]
     for tag, groups in (("exploration", groups_explo), ("exploitation", groups_exploit)):
         fig = trajectory_figure(groups, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names)

@@ -140,7 +140,25 @@ def test_batch_update_keeps_theta_tilde_fixed_within_a_batch():
 def test_trainer_rejects_bad_settings():
     with pytest.raises(ValueError, match="p must satisfy"):
         short_trainer("lqr", [AgentSpec("none", 0, 0.0)], p=12)
-    with pytest.raises(ValueError, match="share one sigma"):
-        short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.2)])
+    with pytest.raises(ValueError, match="variance_states"):
+        short_trainer("lqr", [AgentSpec("none", 0, 0.0)], variance_states="everywhere")
     with pytest.raises(ValueError, match="unknown explorer"):
         short_trainer("lqr", [AgentSpec("boltzmann", 0, 0.1)])
+
+
+def test_a_sigma_sweep_gives_each_sigma_its_own_explorer():
+    agents = [AgentSpec("param", 0, 0.01, sweep=True), AgentSpec("param", 0, 1.0, sweep=True)]
+    tr = short_trainer("lqr", agents)
+    log = tr.run_batch()
+    assert set(tr.groups) == {("param", 0.01), ("param", 1.0)}
+    assert log.perturbation_norm[1] > 20 * log.perturbation_norm[0]
+    assert [a.name for a in agents] == ["param_sigma0.01_seed0", "param_sigma1_seed0"]
+
+
+def test_variance_gradient_over_the_previous_batch_states():
+    tr = short_trainer("cartpole", [AgentSpec("variance", 0, 0.1)], variance_states="previous_batch")
+    tr.run_batch()
+    assert tr.previous_states.shape == (1, 12, 4)
+    tr.run_batch()
+    (ex, _), = tr.groups.values()
+    assert ex.last_gradient is not None and bool((ex.last_gradient != 0).any())

@@ -83,7 +83,8 @@ def test_tensorboard_tags(lqr_run):
 @pytest.mark.parametrize("argv, message", [
     (["--env", "pong"], "invalid choice"),
     (["--explore", "boltzmann"], "invalid choice"),
-    (["--sigma", "-1"], "--sigma must be >= 0"),
+    (["--sigma", "-1"], "--sigma must be numbers >= 0"),
+    (["--sigma", "0.1,abc"], "--sigma must be numbers >= 0"),
     (["--env", "lqr", "--p", "200"], "--p must satisfy"),
     (["--max-samples", "0"], "--max-samples must be >= 1"),
     (["--seeds", "0"], "--seeds must be >= 1"),
@@ -94,3 +95,15 @@ def test_bad_arguments_exit_with_code_2(argv, message, tmp_path):
     proc = run_cli(*[a.format(file=tmp_path / "file") for a in argv], check=False)
     assert proc.returncode == 2
     assert message in proc.stderr
+
+
+def test_sigma_sweep_marks_the_best_sigma(tmp_path):
+    proc = run_cli("--env", "lqr", "--explore", "param", "--sigma", "0.05,0.2", "--batches", "1",
+                   "--logdir", str(tmp_path), "--no-progress")
+    (run_dir,) = tmp_path.iterdir()
+    agents = json.loads((run_dir / "results.json").read_text())["agents"]
+    assert sorted(a["name"] for a in agents) == ["param_sigma0.05_seed0", "param_sigma0.2_seed0"]
+    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("param ")]
+    assert len(rows) == 2 and sum("<- best sigma" in r for r in rows) == 1
+    best = min(agents, key=lambda a: a["exploration_cost"])
+    assert next(r for r in rows if "<- best sigma" in r).split()[1] == f"{best['sigma']:g}"

@@ -194,17 +194,18 @@ class VarianceExploration(ParameterNoise):
     def variance_gradient(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """grad_theta r^2(eta) of (28) at eta = (theta, s), one row per agent, (A, p).
 
-        Rows whose data set is still empty get a zero gradient.
+        ``state`` is (A, n), or (A, K, n) to average r^2 over K states per agent
+        (one batched MPC call for all of them). Rows whose data set is still
+        empty get a zero gradient.
         """
+        states = state[:, None, :] if state.dim() == 2 else state
+        A, K, n = states.shape
         theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
-            v_hat = self.value(state, theta)
-            r2 = []
-            for i, ds in enumerate(self.datasets):
-                if ds.n_points == 0:
-                    continue
-                eta = torch.cat([theta[i], state[i]])
-                r2.append(ds(eta, v_hat[i]))
+            rows = theta[:, None, :].expand(A, K, -1)
+            v_hat = self.value(states.reshape(A * K, n), rows.reshape(A * K, -1)).reshape(A, K)
+            r2 = [ds(torch.cat([rows[i], states[i]], dim=1), v_hat[i]).mean()
+                  for i, ds in enumerate(self.datasets) if ds.n_points]
             if not r2:
                 return torch.zeros_like(theta.detach())
             (grad,) = torch.autograd.grad(torch.stack(r2).sum(), theta)

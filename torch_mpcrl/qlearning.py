@@ -63,10 +63,13 @@ class AgentSpec:
     explore: str
     seed: int
     sigma: float
+    sweep: bool = False  #: part of a sigma sweep: the name carries sigma
 
     @property
     def name(self) -> str:
-        """Run name of the agent, e.g. ``variance_seed0``."""
+        """Run name of the agent, e.g. ``variance_seed0`` (``variance_sigma0.1_seed0`` in a sweep)."""
+        if self.sweep:
+            return f"{self.explore}_sigma{self.sigma:g}_seed{self.seed}"
         return f"{self.explore}_seed{self.seed}"
 
 
@@ -125,7 +128,8 @@ def p_step_targets(costs: torch.Tensor, values: torch.Tensor, gamma: float, p: i
 
 def _agent_seed(spec: AgentSpec) -> int:
     """A seed that depends only on the agent (its explorer and seed), not on its neighbours."""
-    return zlib.crc32(f"{spec.explore}/{spec.seed}".encode()) ^ (spec.seed * 0x9E3779B1 & 0xFFFFFFFF)
+    key = f"{spec.explore}/{spec.seed}" + (f"/{spec.sigma!r}" if spec.sweep else "")
+    return zlib.crc32(key.encode()) ^ (spec.seed * 0x9E3779B1 & 0xFFFFFFFF)
 
 
 class LockstepQLearning:
@@ -158,25 +162,32 @@ class LockstepQLearning:
         task's parameter bounds (section III, "normalized parameters").
     beta_a, omega : float
         GLIE decay of the variance perturbation (section V-B).
+    variance_states : {"batch_start", "previous_batch"}
+        Where grad_theta r^2 of (29) is evaluated: at the state of the batch
+        start (literal: r^2(theta, s) at the current s), or averaged over the
+        states visited in the previous batch (a smoother direction).
     """
 
     def __init__(self, task: Any, agents: Sequence[AgentSpec], alpha: float, batch_length: int,
                  p: int, max_samples: int = 5000, update: Literal["step", "batch"] = "step",
                  weighting: Literal["exp", "inverse"] = "exp",
                  noise_scale: Literal["absolute", "normalised"] = "absolute",
-                 beta_a: float = 1.0, omega: float = 0.0) -> None:
+                 beta_a: float = 1.0, omega: float = 0.0,
+                 variance_states: Literal["batch_start", "previous_batch"] = "batch_start") -> None:
         if not agents:
             raise ValueError("agents must not be empty")
         if not 1 <= p < batch_length:
             raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
         if update not in ("step", "batch"):
             raise ValueError(f"update must be 'step' or 'batch'; got {update!r}")
+        if variance_states not in ("batch_start", "previous_batch"):
+            raise ValueError(f"variance_states must be 'batch_start' or 'previous_batch'; got {variance_states!r}")
         if noise_scale not in ("absolute", "normalised"):
             raise ValueError(f"noise_scale must be 'absolute' or 'normalised'; got {noise_scale!r}")
         self.task, self.mpc = task, task.mpc
         self.agents = list(agents)
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
-        self.update = update
+        self.update, self.variance_states = update, variance_states
         self.gamma = float(task.gamma)
         A = len(self.agents)
         theta0 = self.mpc.theta.detach()
@@ -185,13 +196,10 @@ class LockstepQLearning:
         s_low, s_high = task.state_bounds()
         scale = None if noise_scale == "absolute" else ((high - low) / 2).to(theta0)
         self.generators = [torch.Generator(device=device).manual_seed(_agent_seed(a)) for a in self.agents]
-        self.groups: dict[str, tuple[Any, torch.Tensor]] = {}
+        self.groups: dict[tuple[str, float], tuple[Any, torch.Tensor]] = {}
         self.datasets: dict[int, IDWVariance] = {}
-        for name in dict.fromkeys(a.explore for a in self.agents):
-            rows = [i for i, a in enumerate(self.agents) if a.explore == name]
-            sigmas = {self.agents[i].sigma for i in rows}
-            if len(sigmas) != 1:
-                raise ValueError(f"agents of explorer {name!r} must share one sigma; got {sorted(sigmas)}")
+        for name, sigma in dict.fromkeys((a.explore, a.sigma) for a in self.agents):
+            rows = [i for i, a in enumerate(self.agents) if (a.explore, a.sigma) == (name, sigma)]
             datasets = []
             if name.startswith("variance"):
                 for i in rows:
@@ -199,11 +207,11 @@ class LockstepQLearning:
                                                    weighting=weighting, max_samples=max_samples,
                                                    dtype=dtype, device=device)
                     datasets.append(self.datasets[i])
-            explorer = make_explorer(name, sigmas.pop(), action_low=task.action_low,
+            explorer = make_explorer(name, sigma, action_low=task.action_low,
                                      action_high=task.action_high, scale=scale,
                                      value=lambda s, th: self.mpc.value(s, theta=th),
                                      datasets=datasets, beta_a=beta_a, omega=omega)
-            self.groups[name] = (explorer, torch.tensor(rows, dtype=torch.long, device=device))
+            self.groups[(name, sigma)] = (explorer, torch.tensor(rows, dtype=torch.long, device=device))
         self.theta = theta0.expand(A, -1).clone()
         self.theta_tilde = self.theta.clone()
         self.theta_bar = self.theta.clone()
@@ -212,6 +220,7 @@ class LockstepQLearning:
         self.batch = 0
         self.exploration_cost = torch.zeros(A, dtype=dtype, device=device)
         self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32)
+        self.previous_states = self.state[:, None, :].clone()  # (A, K, n) for variance_states
 
     # ---------------------------------------------------------------- batch
     def run_batch(self) -> BatchLog:
@@ -290,6 +299,7 @@ class LockstepQLearning:
         self.exploration_cost += costs.sum(1)
         var_mean, var_std, n_points = self._collect_targets(states, costs, values)
         self.history.append({"states": states.float(), "actions": actions.float()})
+        self.previous_states = states
         self.batch += 1
         return BatchLog(
             batch=self.batch - 1, global_step=self.global_step, cost=costs.sum(1),
@@ -312,9 +322,10 @@ class LockstepQLearning:
 
     def _perturb(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         theta_bar = theta.clone()
+        where = state if self.variance_states == "batch_start" else self.previous_states
         for explorer, rows in self.groups.values():
             gens = [self.generators[i] for i in rows.tolist()]
-            theta_bar[rows] = explorer.perturb(theta[rows], state[rows], gens, self.global_step)
+            theta_bar[rows] = explorer.perturb(theta[rows], where[rows], gens, self.global_step)
         return theta_bar
 
     def _act(self, greedy: torch.Tensor) -> torch.Tensor:
@@ -377,7 +388,7 @@ class LockstepQLearning:
         return {
             "theta": self.theta, "theta_tilde": self.theta_tilde, "theta_bar": self.theta_bar,
             "state": self.state, "global_step": self.global_step, "batch": self.batch,
-            "exploration_cost": self.exploration_cost,
+            "exploration_cost": self.exploration_cost, "previous_states": self.previous_states,
             "generators": [g.get_state() for g in self.generators],
             "datasets": {i: ds.state_dict() for i, ds in self.datasets.items()},
             "history": self.history, "agents": [dataclasses.asdict(a) for a in self.agents],
@@ -388,7 +399,7 @@ class LockstepQLearning:
         """Restore :meth:`state_dict`; the agents must be the same."""
         if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
             raise ValueError("checkpoint agents differ from this trainer's agents")
-        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost"):
+        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost", "previous_states"):
             setattr(self, key, sd[key].clone())
         self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
         for g, st in zip(self.generators, sd["generators"]):
@@ -399,7 +410,7 @@ class LockstepQLearning:
         self.mpc.solver_stats.update(sd["solver_stats"])
 
     @property
-    def explorers(self) -> dict[str, Any]:
-        """Explorer name -> explorer object."""
-        return {name: ex for name, (ex, _) in self.groups.items()}
+    def explorers(self) -> dict[tuple[str, float], Any]:
+        """(explorer name, sigma) -> explorer object."""
+        return {key: ex for key, (ex, _) in self.groups.items()}
 

@@ -54,7 +54,13 @@ def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
     head = (f"{'explorer':<16}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
             f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}  {'paper: exploration / exploitation':>34}")
     lines = [head, "-" * len(head)]
-    for row in summarise(records):
+    rows = summarise(records)
+    best = {}  # in a sigma sweep: the sigma of least mean exploration cost, per explorer
+    for row in rows:
+        if row["explore"] not in best or row["exploration_mean"] < best[row["explore"]]["exploration_mean"]:
+            best[row["explore"]] = row
+    swept = {r["explore"] for r in rows if sum(x["explore"] == r["explore"] for x in rows) > 1}
+    for row in rows:
         p = paper.get(row["explore"])
         ref = f"{p[1]:.2f} ({p[2]:.2f}) / {p[3]:.3f} (sigma {p[0]:g})" if p else "-"
         lines.append(
@@ -62,7 +68,8 @@ def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
             f"{row['exploration_mean']:>14.3f} ({row['exploration_std']:>9.3f})"
             f"{row['exploration_median']:>11.3f}  "
             f"{row['exploitation_mean']:>12.4f} ({row['exploitation_std']:>8.4f})"
-            f"{row['exploitation_median']:>9.4f}  {ref:>34}")
+            f"{row['exploitation_median']:>9.4f}  {ref:>34}"
+            + ("  <- best sigma" if row["explore"] in swept and best[row["explore"]] is row else ""))
     return "\n".join(lines)
 
 
