@@ -45,7 +45,7 @@ class TrainArgs:
     """Command-line arguments; ``None`` means the task's paper default."""
 
     env: Literal["lqr", "cartpole"] = _arg("cartpole", "the task: LQR (eqs. 32-36) or cart pendulum (37-41)")
-    explore: Literal["variance", "param", "action", "none", "variance-nograd", "all"] = _arg("variance", "explorer; 'all' runs the paper's three (variance, param, action) in lockstep")
+    explore: Literal["variance", "param", "action", "none", "variance-nograd", "all", "all+nograd"] = _arg("variance", "explorer; 'all' runs the paper's three (variance, param, action) in lockstep, 'all+nograd' adds the ablation variance-nograd")
     seeds: int = _arg(1, "number of seeds per explorer")
     seed: int = _arg(0, "first seed (agents use seed, seed+1, ...)")
     sigma: str | None = _arg(None, "noise level sigma_a or sigma_p, or a comma-separated list for a sweep (default: the paper's best for each explorer)")
@@ -65,6 +65,7 @@ class TrainArgs:
     save_every: int = _arg(25, "write a checkpoint every this many batches (and at the end)")
     resume: str | None = _arg(None, "continue the run in this run folder from its latest checkpoint")
     progress: bool = _arg(True, "show a progress bar (--no-progress to hide it)")
+    threads: int = _arg(1, "torch CPU threads; the MPC's small batched kernels run fastest on 1 (benchmarks/README.md)")
 
 
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
@@ -110,6 +111,8 @@ def _validate(args: TrainArgs) -> list[str]:
         out.append(f"--max-samples must be >= 1; got {args.max_samples}")
     if args.exploitation_steps is not None and args.exploitation_steps < 1:
         out.append(f"--exploitation-steps must be >= 1; got {args.exploitation_steps}")
+    if args.threads < 1:
+        out.append(f"--threads must be >= 1; got {args.threads}")
     if args.save_every < 1:
         out.append(f"--save-every must be >= 1; got {args.save_every}")
     if args.omega < 0:
@@ -140,7 +143,8 @@ def build(args: TrainArgs):
     """Task, agents and trainer from the arguments (used again on --resume)."""
     overrides = {} if args.stage_cost_scale is None else {"stage_cost_scale": args.stage_cost_scale}
     task = make(args.env, **overrides)
-    names = PAPER_EXPLORERS if args.explore == "all" else (args.explore,)
+    names = {"all": PAPER_EXPLORERS, "all+nograd": PAPER_EXPLORERS + ("variance-nograd",)}.get(
+        args.explore, (args.explore,))
     cfg = task.config
     sweep = parse_sigmas(args.sigma) if args.sigma is not None else None
     agents = []
@@ -159,7 +163,7 @@ def build(args: TrainArgs):
 
 def run_config(args: TrainArgs) -> dict:
     """The configuration that defines a run (what --resume restores), as a dict."""
-    return dataclasses.asdict(dataclasses.replace(args, resume=None, progress=True))
+    return dataclasses.asdict(dataclasses.replace(args, resume=None, progress=True, threads=1))
 
 
 def save_checkpoint(run_dir: Path, trainer: LockstepQLearning, args: TrainArgs, keep: int = 2) -> Path:
@@ -189,7 +193,7 @@ def open_run(run_dir: Path, args: TrainArgs) -> tuple[TrainArgs, dict | None]:
     if not run_dir.is_dir() or not config.exists():
         raise ValueError(f"--resume {run_dir}: no config.json and checkpoint_*.pt in it (not a run folder)")
     given = [f.name for f in dataclasses.fields(TrainArgs)
-             if f.name not in ("resume", "progress") and getattr(args, f.name) != f.default]
+             if f.name not in ("resume", "progress", "threads") and getattr(args, f.name) != f.default]
     if given:
         raise ValueError(f"--resume {run_dir} continues that run with its own configuration; "
                          f"do not pass --{given[0].replace('_', '-')}")
@@ -249,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             print(f"train.py: error: {err}", file=sys.stderr)
             return 2
-        args = dataclasses.replace(saved, resume=args.resume, progress=args.progress)
+        args = dataclasses.replace(saved, resume=args.resume, progress=args.progress, threads=args.threads)
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as err:  # pragma: no cover
@@ -260,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(args.threads)
 
     task, trainer = build(args)
     total = args.batches or task.total_batches

@@ -27,7 +27,7 @@ def run_cli(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
 def test_registries_match_the_cli_choices():
     hints = typing.get_type_hints(train.TrainArgs)
     assert set(typing.get_args(hints["env"])) == set(ENVS)
-    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all"}
+    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all", "all+nograd"}
 
 
 @pytest.fixture(scope="module")

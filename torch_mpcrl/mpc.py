@@ -31,7 +31,9 @@ from typing import Literal, NamedTuple
 import cvxpy as cp
 import numpy as np
 import torch
+from cvxpylayers.interfaces.custom_if import _CvxpyLayer as _CustomLayerFunction
 from cvxpylayers.torch import CvxpyLayer
+from cvxpylayers.torch.cvxpylayer import _flatten_and_batch_params, _recover_results
 
 from torch_mpcrl.qp import NativeQP, QPSolveError
 
@@ -231,7 +233,7 @@ class MPC(torch.nn.Module):
         self.register_buffer("_c", torch.as_tensor(c, dtype=dtype), persistent=False)
         self.register_buffer("_u_min", torch.as_tensor(u_min, dtype=dtype), persistent=False)
         self.register_buffer("_u_max", torch.as_tensor(u_max, dtype=dtype), persistent=False)
-        self.register_buffer("_discount", dtype_pow(self.gamma, self.horizon, dtype), persistent=False)
+        self.register_buffer("_discount", _discounts(self.gamma, self.horizon, dtype), persistent=False)
 
     # ----------------------------------------------------------------- public
     def forward(
@@ -348,15 +350,16 @@ class MPC(torch.nn.Module):
 
     def _call_layer(self, layer: CvxpyLayer, params: list, solver_args: dict, B: int):
         """Solve; on an iteration-limit failure retry once with 4x the limit (the retry policy)."""
+        solve = _native_layer_call if self.backend == "native" else _layer_call
         try:
-            return layer(*params, solver_args=solver_args)
+            return solve(layer, params, solver_args)
         except QPSolveError as err:
             failure = err
             if self.backend == "native" and "max_iter" in err.status:
                 self.solver_stats["retries"] += 1
                 limit = 4 * int(self.solver_options.get("max_iter", NativeQP().max_iter))
                 try:
-                    return layer(*params, solver_args={**solver_args, "max_iter": limit})
+                    return solve(layer, params, {**solver_args, "max_iter": limit})
                 except QPSolveError as err2:
                     failure = err2
             self.solver_stats["failures"] += 1
@@ -376,8 +379,9 @@ class MPC(torch.nn.Module):
             t = getattr(qc, name)
             if tuple(t.shape) != shape:
                 raise ValueError(f"cost(theta).{name} must have shape {shape}; got {tuple(t.shape)}")
-            if not torch.isfinite(t).all():
-                raise ValueError(f"cost(theta).{name} is not finite")
+        if not bool(torch.isfinite(torch.cat([t.detach().reshape(B, -1) for t in qc], 1)).all()):
+            bad = [name for name in expected if not torch.isfinite(getattr(qc, name)).all()]
+            raise ValueError(f"cost(theta).{bad[0]} is not finite")
         W = qc.stage_weight
         if not torch.allclose(W, W.mT, rtol=1e-10, atol=1e-12):
             raise ValueError("cost(theta).stage_weight must be symmetric")
@@ -471,7 +475,36 @@ class MPC(torch.nn.Module):
         return layer, len(variables)
 
 
-def dtype_pow(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:
+def _layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:
+    return layer(*params, solver_args=solver_args)
+
+
+def _native_layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:
+    """``layer(*params)`` for a layer with a SolverInterface, without its per-call overhead.
+
+    Does what ``CvxpyLayer.forward`` does on this path (cvxpylayers 1.2.0) but
+    maps the parameters to P, q, [A|b] with dense torch matrices built once
+    (instead of scipy sparse products and numpy copies of every parameter on
+    every call); the autograd Function and the recovery are cvxpylayers' own.
+    Tested equal to ``layer(*params)``.
+    """
+    ctx = layer.ctx
+    key = (params[0].dtype, params[0].device)
+    cache = layer.__dict__.setdefault("_dense_maps", {})
+    if key not in cache:
+        cache[key] = tuple(None if m is None else torch.as_tensor(m.toarray(), dtype=key[0], device=key[1])
+                           for m in (layer._P_scipy, layer._q_scipy, layer._A_scipy))
+    P_map, q_map, A_map = cache[key]
+    batch = ctx.validate_params(list(params))
+    p_stack = _flatten_and_batch_params(tuple(params), ctx, batch)
+    needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in params)
+    primal, dual, _, _ = _CustomLayerFunction.apply(
+        None if P_map is None else P_map @ p_stack, q_map @ p_stack, A_map @ p_stack,
+        ctx, solver_args, needs_grad, None)
+    return _recover_results(primal, dual, ctx, batch)
+
+
+def _discounts(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:
     """gamma^k for k = 0..N, the discount of (5a)."""
     return torch.as_tensor(gamma, dtype=dtype) ** torch.arange(N + 1, dtype=dtype)
 

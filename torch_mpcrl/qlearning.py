@@ -257,11 +257,12 @@ class LockstepQLearning:
         except MPCSolveError as err:
             self._fail(err, err.rows, self.state, 0)
         greedy, v_bar = sol.action, sol.value
-        states = torch.empty(A, b, mpc.n_state, dtype=self.theta.dtype)
-        actions = torch.empty(A, b, mpc.n_action, dtype=self.theta.dtype)
-        costs = torch.empty(A, b, dtype=self.theta.dtype)
-        values = torch.empty(A, b, dtype=self.theta.dtype)
-        tds = torch.empty(A, b, dtype=self.theta.dtype)
+        like = {"dtype": self.theta.dtype, "device": self.theta.device}
+        states = torch.empty(A, b, mpc.n_state, **like)
+        actions = torch.empty(A, b, mpc.n_action, **like)
+        costs = torch.empty(A, b, **like)
+        values = torch.empty(A, b, **like)
+        tds = torch.empty(A, b, **like)
         increment_sum = torch.zeros_like(self.theta)
         s = self.state
         for j in range(b):
@@ -372,7 +373,7 @@ class LockstepQLearning:
         s = self.task.initial_state(A).to(self.theta)
         theta = self.theta_tilde
         states, actions = [s], []
-        cost = torch.zeros(A, dtype=s.dtype)
+        cost = torch.zeros(A, dtype=s.dtype, device=s.device)
         with torch.no_grad():
             for _ in range(steps):
                 a = self.mpc(s, theta=theta).action
