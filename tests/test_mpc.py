@@ -361,3 +361,22 @@ def test_mpc_inside_a_model_trains_end_to_end_with_adam(lqr):
         losses.append(loss.item())
     assert model.mpc.theta.grad is not None and model.encoder.weight.grad is not None
     assert losses[-1] < 0.05 * losses[0], losses
+
+
+def test_lean_native_call_equals_the_cvxpylayer_forward(cartpole):
+    """MPC's native fast path gives what CvxpyLayer.forward gives, values and gradients."""
+    from torch_mpcrl.mpc import _native_layer_call
+
+    mpc = cartpole.mpc
+    states = torch.cat([FALLING, cartpole_states(2, np.random.default_rng(9), 0.02)])
+    mpc(states)
+    layer, _ = mpc._layer(False)
+    theta = cartpole.theta0.expand(5, -1).clone().requires_grad_(True)
+    W, z_ref, P, x_ref, _ = cartpole.cost(theta)
+    params = [W, P, -2 * torch.einsum("bij,bj->bi", W, z_ref), -2 * torch.einsum("bij,bj->bi", P, x_ref), states]
+    lean, ref = _native_layer_call(layer, params, {}), layer(*params)
+    for a, b in zip(lean, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    g_lean = torch.autograd.grad(lean[1].sum(), theta)[0]
+    g_ref = torch.autograd.grad(ref[1].sum(), theta)[0]
+    torch.testing.assert_close(g_lean, g_ref, rtol=1e-9, atol=1e-11)
