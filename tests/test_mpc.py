@@ -377,6 +377,6 @@ def test_lean_native_call_equals_the_cvxpylayer_forward(cartpole):
     lean, ref = _native_layer_call(layer, params, {}), layer(*params)
     for a, b in zip(lean, ref):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    g_lean = torch.autograd.grad(lean[1].sum(), theta)[0]
+    g_lean = torch.autograd.grad(lean[1].sum(), theta, retain_graph=True)[0]
     g_ref = torch.autograd.grad(ref[1].sum(), theta)[0]
     torch.testing.assert_close(g_lean, g_ref, rtol=1e-9, atol=1e-11)
