@@ -1,0 +1,109 @@
+"""Write the README's figures (docs/*.png) from finished run folders.
+
+    python notebooks/make_figures.py --lqr RUN_DIR [RUN_DIR ...] --cartpole RUN_DIR [RUN_DIR ...]
+
+Per-seed exploration and exploitation costs (strip plots, one panel per run),
+the IDW variance statistics over batches (Fig. 2), the parameter-update norms
+(Fig. 3/5 bottom) and, for the cart pendulum, the learned cart reference theta_c.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+
+from torch_mpcrl.results import PAPER_TABLES  # noqa: E402
+
+ORDER = ["variance", "variance-nograd", "param", "action", "none"]
+
+
+def scalars(run_dir: Path, agent: str, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    acc = EventAccumulator(str(run_dir / agent), size_guidance={"scalars": 0})
+    acc.Reload()
+    if tag not in acc.Tags()["scalars"]:
+        return np.zeros(0), np.zeros(0)
+    ev = acc.Scalars(tag)
+    return np.array([e.step for e in ev]), np.array([e.value for e in ev])
+
+
+def strip(ax, run_dir: Path, key: str, env: str, title: str) -> None:
+    agents = json.loads((run_dir / "results.json").read_text())["agents"]
+    names = [e for e in ORDER if any(a["explore"] == e for a in agents)]
+    rng = np.random.default_rng(0)
+    for i, e in enumerate(names):
+        v = np.array([a[key] for a in agents if a["explore"] == e])
+        ax.scatter(i + rng.uniform(-0.15, 0.15, v.size), v, s=12, alpha=0.7)
+        ax.plot([i - 0.25, i + 0.25], [np.median(v)] * 2, color="k", lw=1.5)
+        ref = PAPER_TABLES.get(env, {}).get(e)
+        if ref is not None:
+            ax.scatter([i], [ref[1] if key == "exploration_cost" else ref[3]], marker="x", color="r", s=50, zorder=5)
+    ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
+    ax.set_yscale("log")
+    ax.set_title(title, fontsize=9)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--lqr", nargs="*", default=[], type=Path)
+    parser.add_argument("--cartpole", nargs="*", default=[], type=Path)
+    parser.add_argument("--out", default=Path("docs"), type=Path)
+    opts = parser.parse_args()
+    opts.out.mkdir(exist_ok=True)
+    for env, runs in (("lqr", opts.lqr), ("cartpole", opts.cartpole)):
+        if not runs:
+            continue
+        fig, axes = plt.subplots(2, len(runs), figsize=(3.6 * len(runs), 5.5), squeeze=False)
+        for j, run in enumerate(runs):
+            cfg = json.loads((run / "config.json").read_text())
+            label = ", ".join(f"{k}={v}" for k, v in cfg.items()
+                              if k in ("update", "stage_cost_scale", "variance_states") and v not in (None, "batch_start"))
+            strip(axes[0, j], run, "exploration_cost", env, f"exploration cost\n{label or 'literal'}")
+            strip(axes[1, j], run, "exploitation_cost", env, "exploitation cost")
+        fig.suptitle(f"{env}: per-seed costs (dots), median (bar), paper mean (red x)", fontsize=10)
+        fig.tight_layout()
+        fig.savefig(opts.out / f"{env}_seeds.png", dpi=80)
+        plt.close(fig)
+        run = runs[0]
+        agents = json.loads((run / "results.json").read_text())["agents"]
+        names = [a["name"] for a in agents]
+        fig, axes = plt.subplots(1, 3 if env == "cartpole" else 2, figsize=(12 if env == "cartpole" else 8, 3))
+        for name in names:
+            if name.startswith("variance_"):
+                s, m = scalars(run, name, "idw/variance_mean")
+                _, sd = scalars(run, name, "idw/variance_std")
+                if s.size:
+                    axes[0].plot(s, m, lw=0.8)
+                    axes[0].fill_between(s, np.maximum(m - 2 * sd, 1e-12), m + 2 * sd, alpha=0.15)
+        axes[0].set_yscale("log")
+        axes[0].set_title("Fig. 2: IDW variance, mean +- 2 std (variance agents)", fontsize=9)
+        for e in [x for x in ORDER if any(a["explore"] == x for a in agents)]:
+            curves = [scalars(run, a["name"], "params/update_norm") for a in agents if a["explore"] == e]
+            s = curves[0][0]
+            axes[1].plot(s, np.mean([c[1] for c in curves], 0), lw=0.8, label=e)
+            if env == "cartpole":
+                th = [scalars(run, a["name"], "theta/theta_c") for a in agents if a["explore"] == e]
+                axes[2].plot(th[0][0], np.mean([t[1] for t in th], 0), lw=0.8, label=e)
+        axes[1].set_yscale("log")
+        axes[1].set_title("parameter-update norm, mean over seeds", fontsize=9)
+        axes[1].legend(fontsize=7)
+        if env == "cartpole":
+            axes[2].axhline(0.5, color="k", ls=":", lw=1)
+            axes[2].set_title("learned cart reference theta_c (true 0.5)", fontsize=9)
+        for ax in axes:
+            ax.set_xlabel("step", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(opts.out / f"{env}_learning.png", dpi=80)
+        plt.close(fig)
+        print(f"wrote {opts.out / (env + '_seeds.png')} and {opts.out / (env + '_learning.png')}")
+
+
+if __name__ == "__main__":
+    main()
