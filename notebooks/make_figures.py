@@ -60,12 +60,13 @@ def main() -> None:
     for env, runs in (("lqr", opts.lqr), ("cartpole", opts.cartpole)):
         if not runs:
             continue
-        fig, axes = plt.subplots(2, len(runs), figsize=(3.6 * len(runs), 5.5), squeeze=False)
+        fig, axes = plt.subplots(2, len(runs), figsize=(max(5.0, 3.6 * len(runs)), 5.5), squeeze=False)
         for j, run in enumerate(runs):
             cfg = json.loads((run / "config.json").read_text())
             label = ", ".join(f"{k}={v}" for k, v in cfg.items()
                               if k in ("update", "stage_cost_scale", "variance_states") and v not in (None, "batch_start"))
-            strip(axes[0, j], run, "exploration_cost", env, f"exploration cost\n{label or 'literal'}")
+            default = "literal" if env == "lqr" else "defaults: alpha 0.05, batch update"
+            strip(axes[0, j], run, "exploration_cost", env, f"exploration cost\n{label or default}")
             strip(axes[1, j], run, "exploitation_cost", env, "exploitation cost")
         fig.suptitle(f"{env}: per-seed costs (dots), median (bar), paper mean (red x)", fontsize=10)
         fig.tight_layout()
@@ -81,9 +82,9 @@ def main() -> None:
                 _, sd = scalars(run, name, "idw/variance_std")
                 if s.size:
                     axes[0].plot(s, m, lw=0.8)
-                    axes[0].fill_between(s, np.maximum(m - 2 * sd, 1e-12), m + 2 * sd, alpha=0.15)
+                    axes[0].fill_between(s, np.maximum(m - 2 * sd, 0.05 * m), m + 2 * sd, alpha=0.15)
         axes[0].set_yscale("log")
-        axes[0].set_title("Fig. 2: IDW variance, mean +- 2 std (variance agents)", fontsize=9)
+        axes[0].set_title("Fig. 2: IDW variance, mean (+2 std) per variance agent", fontsize=9)
         for e in [x for x in ORDER if any(a["explore"] == x for a in agents)]:
             curves = [scalars(run, a["name"], "params/update_norm") for a in agents if a["explore"] == e]
             s = curves[0][0]
