@@ -162,7 +162,9 @@ class MPC(torch.nn.Module):
     >>> sol = mpc(torch.zeros(3, 1, dtype=torch.float64))   # V(s), pi(s)
     >>> sol.value.shape, sol.action.shape
     (torch.Size([3]), torch.Size([3, 1]))
-    >>> q = mpc.q_value(torch.zeros(1), torch.tensor([0.2], dtype=torch.float64))
+    >>> q = mpc.q_value(torch.zeros(1, dtype=torch.float64), torch.tensor([0.2], dtype=torch.float64))
+    >>> float(q) > float(mpc.value(torch.zeros(1, dtype=torch.float64)))
+    True
     """
 
     def __init__(

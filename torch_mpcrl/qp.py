@@ -264,8 +264,7 @@ class NativeQP(SolverInterface):
         with torch.no_grad():
             H, g, h_all, x_p, q_n = self._reduce(st, P, q, A)
             h = h_all[:, st.keep]
-            w, z, s, converged = _solve_reduced(H, g, st.G, h, tol, max_iter)
-            self.last_iterations = _solve_reduced.iterations
+            w, z, s, converged, self.last_iterations = _solve_reduced(H, g, st.G, h, tol, max_iter)
             status = ["solved"] * q.shape[0]
             for r in torch.nonzero(~converged).flatten().tolist():
                 status[r] = "max_iter"
@@ -326,11 +325,11 @@ class NativeQP(SolverInterface):
 
 
 def _solve_reduced(H, g, G, h, tol, max_iter):
-    """min 1/2 w'Hw + g'w s.t. G w <= h for a batch: (w, z, s, converged).
+    """min 1/2 w'Hw + g'w s.t. G w <= h for a batch: (w, z, s, converged, iterations).
 
     Rows whose unconstrained minimiser -H^{-1} g satisfies every inequality are
     solved exactly by it (all multipliers zero, KKT holds); only the other rows
-    go to the interior-point method. Sets ``_solve_reduced.iterations``.
+    go to the interior-point method, whose iteration count is returned.
     """
     B, d = g.shape
     L, info = torch.linalg.cholesky_ex(H)
@@ -339,14 +338,14 @@ def _solve_reduced(H, g, G, h, tol, max_iter):
     free = (info == 0) & torch.isfinite(w).all(1) & (s >= -tol * (1.0 + h.abs())).all(1)
     z = torch.zeros_like(s)
     converged = free.clone()
-    _solve_reduced.iterations = 0
+    iterations = 0
     rows = torch.nonzero(~free).flatten()
     if rows.numel():
         w_c, z_c, s_c, (ok, it) = _interior_point(H[rows], g[rows], G, h[rows], tol, max_iter)
         w, z, s = w.index_copy(0, rows, w_c), z.index_copy(0, rows, z_c), s.index_copy(0, rows, s_c)
         converged = converged.index_copy(0, rows, ok)
-        _solve_reduced.iterations = it
-    return w, z, s.clamp(min=0.0), converged
+        iterations = it
+    return w, z, s.clamp(min=0.0), converged, iterations
 
 
 def _interior_point(H, g, G, h, tol, max_iter):
