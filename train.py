@@ -170,13 +170,17 @@ def save_checkpoint(run_dir: Path, trainer: LockstepQLearning, args: TrainArgs, 
     """Write the trainer's whole state atomically: temporary file, fsync, rename."""
     path = run_dir / f"checkpoint_{trainer.global_step:08d}.pt"
     tmp = path.with_suffix(".pt.tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"args": run_config(args), "trainer": trainer.state_dict(),
-                    "python_random": random.getstate(), "numpy_random": np.random.get_state(),
-                    "torch_random": torch.get_rng_state()}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"args": run_config(args), "trainer": trainer.state_dict(),
+                        "python_random": random.getstate(), "numpy_random": np.random.get_state(),
+                        "torch_random": torch.get_rng_state()}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a kill: the previous checkpoint stays the newest
+        raise
     for old in sorted(run_dir.glob("checkpoint_*.pt"))[:-keep]:
         old.unlink()
     return path
@@ -316,7 +320,11 @@ def main(argv: list[str] | None = None) -> int:
             if trainer.batch % args.save_every == 0 or trainer.batch == total or interrupted:
                 for w in writers.values():
                     w.flush()
-                save_checkpoint(run_dir, trainer, args)
+                try:
+                    save_checkpoint(run_dir, trainer, args)
+                except OSError as err:  # e.g. a full disk: keep training, the last good checkpoint stays
+                    print(f"\ntrain.py: warning: checkpoint at step {trainer.global_step} not written ({err}); "
+                          "training goes on and tries again at the next interval", file=sys.stderr)
             if interrupted:
                 print(f"\ninterrupted: checkpoint written at step {trainer.global_step}; "
                       f"continue with: python train.py --resume {run_dir}", file=sys.stderr)

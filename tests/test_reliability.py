@@ -170,3 +170,25 @@ def test_injected_solver_failures_retry_count_and_stop_cleanly(tmp_path, monkeyp
     acc.Reload()
     assert [e.value for e in acc.Scalars("solver/retries")][0] == 1.0
     assert os.path.exists(run_dir / "config.json") and not (run_dir / "results.json").exists()
+
+
+def test_a_full_disk_at_a_checkpoint_does_not_cost_the_run(tmp_path, monkeypatch, capsys):
+    real_save = torch.save
+    calls = {"n": 0}
+
+    def full_disk(obj, f, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the second periodic checkpoint
+            f.write(b"partial")
+            raise OSError(28, "No space left on device")
+        return real_save(obj, f, *a, **kw)
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    code = train.main(["--env", "lqr", "--explore", "param", "--batches", "3", "--save-every", "1",
+                       "--logdir", str(tmp_path), "--no-progress"])
+    assert code == 0
+    assert "not written" in capsys.readouterr().err
+    (run_dir,) = tmp_path.iterdir()
+    assert (run_dir / "results.json").exists() and not list(run_dir.glob("*.tmp"))
+    assert [p.name for p in sorted(run_dir.glob("checkpoint_*.pt"))] == ["checkpoint_00000200.pt",
+                                                                           "checkpoint_00000600.pt"]
