@@ -307,9 +307,10 @@ class MPC(torch.nn.Module):
         theta = theta.expand(B, -1)
         if action is not None:
             action = action.expand(B, m)
-            if bool(((action < self._u_min - 1e-9) | (action > self._u_max + 1e-9)).any()):
-                rows = torch.nonzero(((action < self._u_min - 1e-9) | (action > self._u_max + 1e-9)).any(1))
-                raise ValueError(f"action outside the input bounds in batch rows {rows.flatten().tolist()}")
+            outside = ((action < self._u_min - 1e-9) | (action > self._u_max + 1e-9)).any(1)
+            if bool(outside.any()):
+                rows = torch.nonzero(outside).flatten().tolist()
+                raise ValueError(f"action outside the input bounds in batch rows {rows}")
         qc = self._cost(theta, B)
         W, z_ref, P, x_ref, V0 = qc
 
