@@ -12,17 +12,15 @@ Every explorer has the same two methods, called by the trainer on the rows
 Each agent owns a ``torch.Generator``, so an agent's noise does not depend on
 which other agents run beside it.
 
-=================  ====================================================  =========
-name               scheme                                                paper
-=================  ====================================================  =========
-``none``           greedy, no exploration                                 -
-``action``         a = pi_theta(s) + zeta_a, clipped to the action bounds  (15)
-``param``          theta_bar = theta + zeta_p, greedy in Q_theta_bar       (16)-(17)
-``variance``       theta_bar = theta + beta (sat(grad r^2, +-2 sigma)       (29)-(31)
-                   + zeta_p / 2)
-``variance-nograd``  theta_bar = theta + beta zeta_p / 2 (ablation of the    -
-                   gradient term of (29))
-=================  ====================================================  =========
+===================  ==========================================================  ===========
+name                 scheme                                                      paper
+===================  ==========================================================  ===========
+``none``             greedy, no exploration                                      -
+``action``           a = pi_theta(s) + zeta_a, clipped to the action bounds      (15)
+``param``            theta_bar = theta + zeta_p, greedy in Q_theta_bar           (16)-(17)
+``variance``         theta_bar = theta + beta (sat(grad r^2, +-2 sigma) + zeta/2)  (29)-(31)
+``variance-nograd``  theta_bar = theta + beta zeta_p / 2 (ablation: no gradient)  -
+===================  ==========================================================  ===========
 """
 
 from __future__ import annotations
