@@ -163,7 +163,7 @@ class MPC(torch.nn.Module):
     >>> sol.value.shape, sol.action.shape
     (torch.Size([3]), torch.Size([3, 1]))
     >>> q = mpc.q_value(torch.zeros(1, dtype=torch.float64), torch.tensor([0.2], dtype=torch.float64))
-    >>> float(q) > float(mpc.value(torch.zeros(1, dtype=torch.float64)))
+    >>> bool(q > mpc.value(torch.zeros(1, dtype=torch.float64)))
     True
     """
 
