@@ -50,7 +50,7 @@ class TrainArgs:
     seed: int = _arg(0, "first seed (agents use seed, seed+1, ...)")
     sigma: str | None = _arg(None, "noise level sigma_a or sigma_p, or a comma-separated list for a sweep (default: the paper's best for each explorer)")
     batches: int | None = _arg(None, "number of batches (LQR 25 x 200 steps; cartpole 1000 episodes x 300 steps)")
-    alpha: float | None = _arg(None, "learning rate of (14) (LQR 0.1, cartpole 0.5)")
+    alpha: float | None = _arg(None, "learning rate of (14) (LQR 0.1 as in the paper; cartpole 0.05, the paper's 0.5 diverges, see envs/cartpole.py)")
     p: int | None = _arg(None, "steps of the V-targets (26) (LQR 10, cartpole 110)")
     max_samples: int | None = _arg(None, "M_max, the size of the IDW data set (27) (5000)")
     update: Literal["step", "batch"] | None = _arg(None, "theta~ update of (14): every step (literal; LQR default), or the batch mean applied at the boundary (cartpole default)")
@@ -68,11 +68,18 @@ class TrainArgs:
     threads: int = _arg(1, "torch CPU threads; the MPC's small batched kernels run fastest on 1 (benchmarks/README.md)")
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows '(default: ...)' except for the flags whose default is the task's (``None``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
     """Build the CLI from :class:`TrainArgs` (one flag per field); bad values exit with code 2."""
     hints = typing.get_type_hints(TrainArgs)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=_HelpFormatter)
     for f in dataclasses.fields(TrainArgs):
         flag, tp = "--" + f.name.replace("_", "-"), hints[f.name]
         kwargs: dict = {"default": f.default, "help": f.metadata["help"]}
