@@ -76,15 +76,21 @@ def main() -> None:
         agents = json.loads((run / "results.json").read_text())["agents"]
         names = [a["name"] for a in agents]
         fig, axes = plt.subplots(1, 3 if env == "cartpole" else 2, figsize=(12 if env == "cartpole" else 8, 3))
-        for name in names:
-            if name.startswith("variance_"):
-                s, m = scalars(run, name, "idw/variance_mean")
-                _, sd = scalars(run, name, "idw/variance_std")
-                if s.size:
-                    axes[0].plot(s, m, lw=0.8)
-                    axes[0].fill_between(s, np.maximum(m - 2 * sd, 0.05 * m), m + 2 * sd, alpha=0.15)
+        stats = [(scalars(run, n, "idw/variance_mean"), scalars(run, n, "idw/variance_std")[1])
+                 for n in names if n.startswith("variance_")]
+        stats = [(s, m, sd) for (s, m), sd in stats if s.size]
+        if len(stats) > 3:  # many seeds: one curve, the per-batch statistics averaged over agents
+            n_min = min(len(s) for s, _, _ in stats)
+            s = stats[0][0][:n_min]
+            m, sd = (np.mean([x[i][:n_min] for x in stats], 0) for i in (1, 2))
+            stats, what = [(s, m, sd)], f"averaged over {len(stats)} agents"
+        else:
+            what = "per variance agent"
+        for s, m, sd in stats:
+            axes[0].plot(s, m, lw=0.8)
+            axes[0].fill_between(s, np.maximum(m - 2 * sd, 0.05 * m), m + 2 * sd, alpha=0.15)
         axes[0].set_yscale("log")
-        axes[0].set_title("Fig. 2: IDW variance, mean (+2 std) per variance agent", fontsize=9)
+        axes[0].set_title(f"Fig. 2: IDW variance, mean (+2 std), {what}", fontsize=9)
         for e in [x for x in ORDER if any(a["explore"] == x for a in agents)]:
             curves = [scalars(run, a["name"], "params/update_norm") for a in agents if a["explore"] == e]
             s = curves[0][0]
@@ -100,6 +106,7 @@ def main() -> None:
             axes[2].set_title("learned cart reference theta_c (true 0.5)", fontsize=9)
         for ax in axes:
             ax.set_xlabel("step", fontsize=8)
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         fig.tight_layout()
         fig.savefig(opts.out / f"{env}_learning.png", dpi=80)
         plt.close(fig)
