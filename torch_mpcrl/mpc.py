@@ -35,9 +35,9 @@ from cvxpylayers.interfaces.custom_if import _CvxpyLayer as _CustomLayerFunction
 from cvxpylayers.torch import CvxpyLayer
 from cvxpylayers.torch.cvxpylayer import _flatten_and_batch_params, _recover_results
 
-from torch_mpcrl.qp import NativeQP, QPSolveError
+from torch_mpcrl.qp import NativeQP, QPSolveError, _interior_point, _schur_solve, _solve_active_set
 
-__all__ = ["MPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints"]
+__all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints"]
 
 
 class QuadraticCost(NamedTuple):
@@ -127,19 +127,27 @@ class MPC(torch.nn.Module):
     storage : callable, optional
         Storage function ``lambda_theta(s)`` as ``storage(theta, state) -> (B,)``;
         subtracted from the value as in (5a). It does not change the minimiser.
-    backend : {"native", "diffcp"}
-        ``"native"``: :class:`~torch_mpcrl.qp.NativeQP`, batched in torch (default).
+    backend : {"native", "native-layer", "diffcp"}
+        ``"native"`` (default): the QP (5) reduced once to its free directions and
+        solved batched in torch by a warm-started active-set method (each row starts
+        from the active set of the previous call with the same batch size, so an
+        agent's consecutive solves usually take one linear solve), with an
+        interior-point fallback; values and duals are exact (a KKT check), the
+        action's gradient is the active-set KKT derivative. MPCs with soft
+        constraints use ``"native-layer"``.
+        ``"native-layer"``: the ``CvxpyLayer`` of (5) with
+        :class:`~torch_mpcrl.qp.NativeQP`, the batched interior-point backend.
         ``"diffcp"``: cvxpylayers' default backend (Clarabel inside diffcp), the
         reference; its action gradients use ``mode="dense"`` (the default lsqr
-        mode gives wrong gradients, DESIGN.md).
+        mode gave action gradients 60-140 % off on the cart pendulum).
     solver_options : dict, optional
-        Keyword arguments of :class:`~torch_mpcrl.qp.NativeQP` (``tol``,
-        ``max_iter``) for the native backend. Retry policy: a call whose native
-        solve runs out of iterations is solved once more with four times the
-        iteration limit (``solver_stats["retries"]``); if that fails too, or the
-        problem is infeasible, ``solver_stats["failures"]`` grows and
-        :class:`MPCSolveError` is raised. Solutions that violate the MPC's own
-        constraints are never returned.
+        For the native backends: ``tol`` (KKT tolerance, 1e-10), ``max_iter``
+        (interior-point iterations, 60) and, for ``"native"``,
+        ``active_set_iterations`` (8). Retry policy: a solve that runs out of
+        interior-point iterations is solved once more with four times the limit
+        (``solver_stats["retries"]``); if that fails too, ``solver_stats["failures"]``
+        grows and :class:`MPCSolveError` is raised. Solutions that violate the MPC's
+        own constraints are never returned.
     dtype : torch.dtype
         Floating type of theta and of all computations (float64 by default).
 
@@ -181,7 +189,7 @@ class MPC(torch.nn.Module):
         u_max: np.typing.ArrayLike | None = None,
         soft: SoftConstraints | None = None,
         storage: StorageFn | None = None,
-        backend: Literal["native", "diffcp"] = "native",
+        backend: Literal["native", "native-layer", "diffcp"] = "native",
         solver_options: dict | None = None,
         dtype: torch.dtype = torch.float64,
     ) -> None:
@@ -195,8 +203,8 @@ class MPC(torch.nn.Module):
             raise ValueError(f"horizon must be an integer >= 1; got {horizon}")
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must lie in (0, 1]; got {gamma}")
-        if backend not in ("native", "diffcp"):
-            raise ValueError(f"backend must be 'native' or 'diffcp'; got {backend!r}")
+        if backend not in ("native", "native-layer", "diffcp"):
+            raise ValueError(f"backend must be 'native', 'native-layer' or 'diffcp'; got {backend!r}")
         c = np.zeros(n) if c is None else np.asarray(c, dtype=float).reshape(-1)
         if c.shape != (n,):
             raise ValueError(f"c must have shape ({n},); got {c.shape}")
@@ -220,8 +228,20 @@ class MPC(torch.nn.Module):
         self.solver_options = dict(solver_options or {})
         #: counts of native solves retried with a larger iteration limit, and of failed calls
         self.solver_stats = {"retries": 0, "failures": 0}
-        if backend == "native":
-            NativeQP(**self.solver_options)  # validate the options now
+        unknown = sorted(set(self.solver_options) - {"tol", "max_iter", "active_set_iterations"})
+        if unknown:
+            raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations")
+        if backend != "diffcp":
+            NativeQP(**{k: v for k, v in self.solver_options.items() if k != "active_set_iterations"})
+        if int(self.solver_options.get("active_set_iterations", 8)) < 0:
+            raise ValueError("solver_options['active_set_iterations'] must be >= 0")
+        if backend == "native" and soft is not None:
+            backend = "native-layer"  # the slacks have no curvature: the reduced H would be singular
+            self.backend = backend
+        #: the structured path of backend "native"
+        self._structured = backend == "native"
+        self._programs: dict = {}
+        self._warm: dict[int, torch.Tensor] = {}  # batch size -> active set of the last solve
         self.theta_names = names
         self.cost = cost
         self.storage = storage
@@ -243,6 +263,7 @@ class MPC(torch.nn.Module):
         state: torch.Tensor,
         action: torch.Tensor | None = None,
         theta: torch.Tensor | None = None,
+        fixed: torch.Tensor | None = None,
     ) -> MPCSolution:
         """Solve (5) for V_theta(s), or (7) for Q_theta(s, a) when ``action`` is given.
 
@@ -254,6 +275,10 @@ class MPC(torch.nn.Module):
             (B, m) or (m,): fix u_0 = a and return Q_theta(s, a) as ``value``.
         theta : torch.Tensor, optional
             Parameter rows (B, p) or one vector (p,); default the module's ``theta``.
+        fixed : torch.Tensor, optional
+            (B,) bool, with ``action``: the rows that fix u_0 = a and give Q (7); the
+            other rows give V (5) and ignore their action. V and Q rows are solved in
+            one batched call (the trainer's step does this). Default: every row.
 
         Returns
         -------
@@ -271,7 +296,7 @@ class MPC(torch.nn.Module):
         MPCSolveError
             If the QP of any batch row is not solved to tolerance.
         """
-        return self._solve(state, action, theta, differentiable_action=True)
+        return self._solve(state, action, theta, differentiable_action=True, fixed=fixed)
 
     def value(self, state: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
         """V_theta(s) of (5a), (B,); exact gradient via the envelope theorem."""
@@ -287,8 +312,12 @@ class MPC(torch.nn.Module):
         """pi_theta(s) = u_0 of (6), (B, m), differentiable through the solver."""
         return self._solve(state, None, theta, differentiable_action=True).action
 
+    def at(self, theta: torch.Tensor) -> "FixedThetaMPC":
+        """The MPC at fixed parameter rows (R, p), for many fast solves: :class:`FixedThetaMPC`."""
+        return FixedThetaMPC(self, theta)
+
     # ---------------------------------------------------------------- private
-    def _solve(self, state, action, theta, differentiable_action: bool) -> MPCSolution:
+    def _solve(self, state, action, theta, differentiable_action: bool, fixed=None) -> MPCSolution:
         n, m, N = self.n_state, self.n_action, self.horizon
         dtype = self.theta.dtype
         unbatched = state.dim() == 1
@@ -305,19 +334,36 @@ class MPC(torch.nn.Module):
             raise ValueError(f"batch sizes of state, action and theta must agree or be 1; got {batch}")
         state = state.expand(B, n)
         theta = theta.expand(B, -1)
+        if fixed is not None:
+            if action is None:
+                raise ValueError("fixed needs an action")
+            fixed = torch.as_tensor(fixed, device=state.device)
+            if fixed.dtype != torch.bool or fixed.shape != (B,):
+                raise ValueError(f"fixed must be a bool tensor of shape ({B},); got {fixed.dtype} {tuple(fixed.shape)}")
         if action is not None:
             action = action.expand(B, m)
             outside = ((action < self._u_min - 1e-9) | (action > self._u_max + 1e-9)).any(1)
+            if fixed is not None:
+                outside &= fixed
             if bool(outside.any()):
                 rows = torch.nonzero(outside).flatten().tolist()
                 raise ValueError(f"action outside the input bounds in batch rows {rows}")
         qc = self._cost(theta, B)
+        if self._structured:
+            if action is not None and fixed is None:
+                fixed = torch.ones(B, dtype=torch.bool, device=state.device)
+            sol = self._solve_program(state, theta, action, fixed, qc, differentiable_action)
+            if unbatched and B == 1:
+                sol = MPCSolution(*(t[0] for t in sol))
+            return sol
+        if fixed is not None and not bool(fixed.all()):
+            raise ValueError(f"mixed V and Q rows (fixed) need the structured native backend; this MPC uses {self.backend!r}")
         W, z_ref, P, x_ref, V0 = qc
 
         layer, n_out = self._layer(action is not None)
         w_lin = -2.0 * torch.einsum("bij,bj->bi", W, z_ref)
         p_lin = -2.0 * torch.einsum("bij,bj->bi", P, x_ref)
-        if self.backend == "native":
+        if self.backend != "diffcp":
             weights = (W, P)
         else:
             weights = (torch.linalg.cholesky(W).mT, _psd_factor(P))
@@ -351,14 +397,149 @@ class MPC(torch.nn.Module):
             sol = MPCSolution(*(t[0] for t in sol))
         return sol
 
+    def _solve_program(self, state, theta, action, fixed, qc, differentiable_action: bool) -> MPCSolution:
+        """The structured native path: reduced QP, warm-started active set, envelope values."""
+        n, m, N = self.n_state, self.n_action, self.horizon
+        B = state.shape[0]
+        prog = self._program(state.dtype, state.device)
+        W, z_ref, P, x_ref, V0 = qc
+        opts = self.solver_options
+        tol = float(opts.get("tol", 1e-10))
+        with torch.no_grad():
+            Wd, zd, Pd, xd = W.detach(), z_ref.detach(), P.detach(), x_ref.detach()
+            s = state.detach()
+            xi_p = s @ prog.Y_s.T + prog.xi_c
+            H = prog.hessian(Wd, Pd)
+            g = prog.gradient(Wd, zd, Pd, xd, xi_p)
+            h = prog.h0 - s @ prog.Gs.T
+            if action is not None:
+                f = action.detach() - (s @ prog.F_s.T + prog.F_c)
+                exclude = fixed[:, None] & prog.u0_rows[None, :]
+            else:
+                f, exclude = None, None
+            guess = self._warm.get(B)
+            if guess is None or guess.shape != h.shape:
+                guess = torch.zeros_like(h, dtype=torch.bool)
+            w, lam, nu, active, ok = _solve_active_set(
+                H, g, prog.G, h, guess, prog.F, f, fixed, exclude, tol=tol,
+                iterations=int(opts.get("active_set_iterations", 8)))
+            if not bool(ok.all()):
+                w, lam, nu, active = self._fallback(prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol)
+            self._warm[B] = active
+            xi = xi_p + w @ prog.Z.T
+        if differentiable_action and torch.is_grad_enabled() and (
+                state.requires_grad or W.requires_grad or z_ref.requires_grad or P.requires_grad
+                or x_ref.requires_grad or (action is not None and action.requires_grad)):
+            # the same solution, recomputed on its active set with autograd: the exact KKT derivative
+            xi_p_ = state @ prog.Y_s.T + prog.xi_c
+            H_ = prog.hessian(W, P)
+            g_ = prog.gradient(W, z_ref, P, x_ref, xi_p_)
+            h_ = prog.h0 - state @ prog.Gs.T
+            f_ = None if action is None else action - (state @ prog.F_s.T + prog.F_c)
+            L_ = torch.linalg.cholesky(H_)
+            w_, _, _, _ = _schur_solve(L_, g_, prog.G, h_, active, prog.F, f_, fixed)
+            xi_out = xi_p_ + w_ @ prog.Z.T
+        else:
+            xi_out = xi
+        x = xi_out[:, : prog.nx].reshape(B, N + 1, n)
+        u = xi_out[:, prog.nx:].reshape(B, N, m)
+        if not bool(torch.isfinite(xi).all()):
+            rows = torch.nonzero(~torch.isfinite(xi).all(1)).flatten().tolist()
+            raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
+
+        # objective (5a) at the detached optimum: exact value, envelope gradients
+        xd_, ud_ = x.detach(), u.detach()
+        zz = torch.cat([xd_[:, :N], ud_], dim=2) - z_ref[:, None, :]
+        stage = torch.einsum("bki,bij,bkj->bk", zz, W, zz) @ self._discount[:N]
+        e_N = xd_[:, N] - x_ref
+        value = V0 + stage + self._discount[N] * torch.einsum("bi,bij,bj->b", e_N, P, e_N)
+        if self.storage is not None:
+            value = value - self.storage(theta, state)
+        if state.requires_grad or (action is not None and action.requires_grad):
+            with torch.no_grad():
+                r = prog.objective_slope(Wd, zd, Pd, xd, xi) + lam @ (prog.G_xi) + nu @ prog.E_u0
+                dV_ds = r @ prog.Y_x0  # -nu_{x_0}: minus the multiplier of x_0 = s
+            value = value + ((state - state.detach()) * dV_ds).sum(1)
+            if action is not None:
+                value = value - ((action - action.detach()) * nu).sum(1)  # dQ/da = -mu of u_0 = a
+        return MPCSolution(value, u[:, 0], x, u)
+
+    def _fallback(self, prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol):
+        """Rows the warm-started active set did not settle: interior point, then polish.
+
+        The interior-point solution (V rows on the reduced QP; Q rows after eliminating
+        u_0 = a) gives the active set, on which the row is solved exactly once more.
+        Iteration-limit failures are retried once with four times the limit.
+        """
+        max_iter = int(self.solver_options.get("max_iter", 60))
+        rows = torch.nonzero(~ok).flatten()
+        is_q = fixed[rows] if fixed is not None else torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
+        guess = active.clone()
+        failed, status = [], []
+        for q_rows in (False, True):
+            sub = rows[is_q == q_rows] if rows.numel() else rows
+            if not sub.numel():
+                continue
+            Hs, gs, hs = H[sub], g[sub], h[sub]
+            if q_rows:  # w = F^+ f + F_null v; the bounds on u_0 drop out
+                keep = ~prog.u0_rows
+                w_f = f[sub] @ prog.F_pinv.T
+                Hv = prog.F_null.T @ Hs @ prog.F_null
+                gv = (torch.einsum("bij,bj->bi", Hs, w_f) + gs) @ prog.F_null
+                Gv = prog.G[keep] @ prog.F_null
+                hv = hs[:, keep] - w_f @ prog.G[keep].T
+            else:
+                Hv, gv, Gv, hv = Hs, gs, prog.G, hs
+            v, z, sl, (conv, _) = _interior_point(Hv, gv, Gv, hv, tol, max_iter)
+            if not bool(conv.all()):  # the retry policy: once more with four times the limit
+                self.solver_stats["retries"] += 1
+                v, z, sl, (conv, _) = _interior_point(Hv, gv, Gv, hv, tol, 4 * max_iter)
+            act = (z > sl) & conv.unsqueeze(1)
+            if q_rows:
+                full = torch.zeros(sub.numel(), prog.G.shape[0], dtype=torch.bool, device=h.device)
+                full[:, keep] = act
+                act = full
+            guess[sub] = act
+            bad = sub[~conv]
+            failed += bad.tolist()
+            status += ["max_iter"] * bad.numel()
+        if failed:
+            self.solver_stats["failures"] += 1
+            order = sorted(range(len(failed)), key=failed.__getitem__)
+            failed, status = [failed[i] for i in order], [status[i] for i in order]
+            raise MPCSolveError(failed, status, f"MPC solve failed: {QPSolveError(failed, status)}")
+        # polish every fallback row exactly on the active set the interior point found
+        fs = None if f is None else f[rows]
+        ex = None if exclude is None else exclude[rows]
+        w_r, lam_r, nu_r, act_r, ok_r = _solve_active_set(
+            H[rows], g[rows], prog.G, h[rows], guess[rows], prog.F, fs,
+            fixed[rows] if fixed is not None else None, ex, tol=tol, iterations=8)
+        if not bool(ok_r.all()):
+            bad = rows[~ok_r].tolist()
+            self.solver_stats["failures"] += 1
+            raise MPCSolveError(bad, ["inaccurate"] * len(bad),
+                                f"MPC solve failed: no exact active set found in batch rows {bad}")
+        w, lam, nu, active = w.clone(), lam.clone(), nu.clone(), active.clone()
+        w[rows], lam[rows], active[rows] = w_r, lam_r, act_r
+        if nu.shape[1]:
+            nu[rows] = nu_r
+        return w, lam, nu, active
+
+    def _program(self, dtype, device) -> "_Program":
+        key = (dtype, device)
+        if key not in self._programs:
+            (A, B, c), (u_min, u_max) = self._model, self._u_bounds
+            self._programs[key] = _Program(A, B, c, self.horizon, self.gamma, u_min, u_max, dtype, device)
+        return self._programs[key]
+
     def _call_layer(self, layer: CvxpyLayer, params: list, solver_args: dict, B: int):
         """Solve; on an iteration-limit failure retry once with 4x the limit (the retry policy)."""
-        solve = _native_layer_call if self.backend == "native" else _layer_call
+        solve = _native_layer_call if self.backend != "diffcp" else _layer_call
         try:
             return solve(layer, params, solver_args)
         except QPSolveError as err:
             failure = err
-            if self.backend == "native" and "max_iter" in err.status:
+            if self.backend != "diffcp" and "max_iter" in err.status:
                 self.solver_stats["retries"] += 1
                 limit = 4 * int(self.solver_options.get("max_iter", NativeQP().max_iter))
                 try:
@@ -427,7 +608,7 @@ class MPC(torch.nn.Module):
         """The cvxpy problem (5) or (7), DPP in the cost data, state and action."""
         (A, B, c), (u_min, u_max) = self._model, self._u_bounds
         n, m, N, g = self.n_state, self.n_action, self.horizon, self.gamma
-        native = self.backend == "native"
+        native = self.backend != "diffcp"
         x, u = cp.Variable((N + 1, n)), cp.Variable((N, m))
         nz = n + m
         if native:
@@ -472,10 +653,353 @@ class MPC(torch.nn.Module):
                 obj += sf.psi_N @ sig[N * n_c:]
             variables.append(sig)
         prob = cp.Problem(cp.Minimize(obj), cons)
-        solver = NativeQP(**self.solver_options) if native else None
+        solver = NativeQP(**{k: v for k, v in self.solver_options.items() if k != "active_set_iterations"}) if native else None
         solver_args = {} if native else {"solve_method": "Clarabel"}
         layer = CvxpyLayer(prob, params, variables, solver=solver, solver_args=solver_args)
         return layer, len(variables)
+
+
+
+class FixedThetaMPC:
+    """The MPC at fixed parameter rows: everything that depends on theta alone, once.
+
+    Returned by :meth:`MPC.at`. With theta fixed, the reduced QP of every row is
+    min 1/2 w'H w + g(s)'w s.t. C_S w = rhs_S(s, a) on its active set S, and the
+    unconstrained minimiser, the constraint residuals and the predicted trajectory are
+    affine in (s, a). Construction forms those affine maps, the Cholesky factor of H and
+    the Schur complements of all constraint rows; :meth:`solve` then costs a few batched
+    products per call. The active set of each row starts from the previous call's (its
+    factorisation is reused while it does not change); a row whose exact KKT check
+    fails goes through the primal-dual active-set iteration and, if needed, the
+    interior-point fallback of :class:`MPC`. Values, actions and dV/dtheta equal those of
+    :meth:`MPC.forward` (tested to 1e-12). Use it where theta stays fixed across many
+    solves: within a batch of Algorithm 1, or for a rollout.
+
+    Parameters
+    ----------
+    mpc : MPC
+        An MPC with the structured native backend (no soft constraints).
+    theta : torch.Tensor
+        (R, p) parameter rows; row r of every later :meth:`solve` uses theta[r].
+
+    Raises
+    ------
+    ValueError
+        If the MPC uses another backend, or for a bad theta or cost (as :class:`MPC`).
+    """
+
+    def __init__(self, mpc: "MPC", theta: torch.Tensor) -> None:
+        if not mpc._structured:
+            raise ValueError(f"MPC.at needs the structured native backend; this MPC uses {mpc.backend!r}")
+        theta = _as_batch(theta, "theta", mpc.theta.numel(), mpc.theta.dtype)
+        R = theta.shape[0]
+        self.mpc, self.rows = mpc, R
+        prog = self.prog = mpc._program(theta.dtype, theta.device)
+        self.theta = theta.detach().requires_grad_(True)
+        with torch.enable_grad():
+            self.qc = mpc._cost(self.theta, R)  # kept with its graph for dV/dtheta
+        W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
+        self.W, self.z_ref, self.P, self.x_ref, self.V0 = W, z_ref, P, x_ref, V0
+        H = prog.hessian(W, P)
+        L, info = torch.linalg.cholesky_ex(H)
+        if bool((info != 0).any()):
+            rows = torch.nonzero(info != 0).flatten().tolist()
+            raise ValueError(f"the reduced Hessian of the MPC is not positive definite in batch rows {rows}")
+        self.H, self.L = H, L
+        disc, N, k, m = prog.disc, prog.N, prog.k, prog.m
+        # g = s @ Kg + kg, the slope of (5a) at the particular solution xi_p(s)
+        WZ = torch.einsum("bij,kja->bkia", W, prog.Zz) * disc[:N, None, None]  # (R, N, n+m, d)
+        PZ = torch.einsum("bij,ja->bia", P, prog.ZN) * disc[N]
+        self.Kg = 2.0 * (torch.einsum("kin,bkia->bna", prog.Ys_z, WZ) + torch.einsum("in,bia->bna", prog.Ys_N, PZ))
+        self.kg = 2.0 * (torch.einsum("bki,bkia->ba", prog.xic_z - z_ref[:, None, :], WZ)
+                         + torch.einsum("bi,bia->ba", prog.xic_N - x_ref, PZ))
+        Kw = -torch.cholesky_solve(self.Kg.mT, L).mT  # w_free = s @ Kw + kw
+        kw = -torch.cholesky_solve(self.kg.unsqueeze(-1), L).squeeze(-1)
+        C = prog.C  # (k + m, d): the bounds G, then u_0 = F w + u_0,p(s)
+        self.HiC = torch.cholesky_solve(C.T.expand(R, -1, -1), L)  # (R, d, k + m)
+        self.M = C @ self.HiC  # Schur complements of all constraint rows
+        # affine maps of (s, a): the free trajectory xi_free and the residuals C w_free - rhs
+        self.X = prog.Y_s.T + Kw @ prog.Z.T  # (R, n, n_xi)
+        self.x0 = (prog.xi_c + kw @ prog.Z.T).unsqueeze(1)  # (R, 1, n_xi)
+        S_full = torch.cat([prog.Gs, prog.F_s])  # rhs = [h0; -F_c] - s @ S_full' + [0; a]
+        top = Kw @ C.T + S_full.T  # (R, n, k + m)
+        bottom = torch.cat([prog.G.new_zeros(m, k), -torch.eye(m, dtype=C.dtype, device=C.device)], 1)
+        self.T = torch.cat([top, bottom.expand(R, m, k + m)], 1)  # (R, n + m, k + m)
+        self.t0 = (kw @ C.T - torch.cat([prog.h0, -prog.F_c])).unsqueeze(1)  # (R, 1, k + m)
+        self.ZHiC = prog.Z @ self.HiC  # (R, n_xi, k + m)
+        # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
+        self.cw = torch.cat([W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1),
+                             torch.zeros_like(x_ref), V0[:, None]], 1)
+        self.sqrt_disc = disc[:N].sqrt()[:, None]
+        self._J: torch.Tensor | None = None
+        self._arange = torch.arange(R, device=theta.device)
+        self._factor: tuple | None = None  # (active pattern, order, valid, Minv, M_S, ZHiC_S)
+
+    def _jacobian(self) -> torch.Tensor:
+        """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
+        if self._J is None:
+            R, p = self.theta.shape
+            flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
+            O = flat.shape[1]
+            if not flat.requires_grad:
+                self._J = flat.new_zeros(R, O, p)
+            else:
+                go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, R, O)
+                (J,) = torch.autograd.grad(flat, self.theta, go, is_grads_batched=True, allow_unused=True)
+                self._J = flat.new_zeros(R, O, p) if J is None else J.permute(1, 0, 2).contiguous()
+        return self._J
+
+    def _factorise(self, act: torch.Tensor) -> tuple:
+        """Schur system of the active rows ``act`` (R, k + m), compacted and inverted."""
+        n_act = act.sum(1)
+        K = int(n_act.max())
+        order = torch.argsort((~act).to(torch.int8), dim=1, stable=True)[:, :K]
+        valid = (torch.arange(K, device=act.device) < n_act[:, None]).to(self.W.dtype)
+        Msub = self.M[self._arange[:, None, None], order[:, :, None], order[:, None, :]]
+        Msub = Msub * (valid[:, :, None] * valid[:, None, :]) + torch.diag_embed(1.0 - valid)
+        Minv, info = torch.linalg.inv_ex(Msub)
+        M_S = torch.gather(self.M, 2, order[:, None, :].expand(-1, self.M.shape[1], -1))
+        ZHiC_S = torch.gather(self.ZHiC, 2, order[:, None, :].expand(-1, self.ZHiC.shape[1], -1))
+        return act, order, valid, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
+
+    def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
+              fixed: torch.Tensor | None = None, theta_gradient: bool = False):
+        """V (5) and Q (7) rows at the fixed theta rows.
+
+        Parameters
+        ----------
+        state : torch.Tensor
+            (R, n).
+        action : torch.Tensor, optional
+            (R, m); ``fixed`` (R,) bool marks the rows that fix u_0 = a (Q rows,
+            default all); the other rows give V and ignore their action.
+        theta_gradient : bool
+            Also return d value / d theta (R, p), exact by the envelope theorem.
+
+        Returns
+        -------
+        value : torch.Tensor
+            (R,) V or Q, detached.
+        action : torch.Tensor
+            (R, m) u_0 (the given action on Q rows), detached.
+        grad : torch.Tensor or None
+            (R, p) when ``theta_gradient``.
+
+        Raises
+        ------
+        ValueError
+            For a bad shape, dtype, non-finite input or an action outside the bounds.
+        MPCSolveError
+            If a row is not solved (after the fallback and its retry).
+        """
+        mpc, prog, R = self.mpc, self.prog, self.rows
+        m = prog.m
+        s = _as_batch(state, "state", prog.n, self.W.dtype).detach()
+        if s.shape[0] != R:
+            raise ValueError(f"state must have {R} rows (the rows of theta); got {s.shape[0]}")
+        if action is not None:
+            a = _as_batch(action, "action", m, self.W.dtype).detach().expand(R, m)
+            if fixed is None:
+                fixed = torch.ones(R, dtype=torch.bool, device=s.device)
+            elif fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
+                raise ValueError(f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}")
+            outside = ((a < mpc._u_min - 1e-9) | (a > mpc._u_max + 1e-9)).any(1) & fixed
+            if bool(outside.any()):
+                raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
+        else:
+            a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
+        with torch.no_grad():
+            value, u0, stats = self._solve(s, a, fixed)
+        grad = None
+        if theta_gradient:
+            grad = torch.bmm(stats.unsqueeze(1), self._jacobian()).squeeze(1)
+        if mpc.storage is not None:
+            with torch.enable_grad():
+                st = mpc.storage(self.theta, s)
+            value = value - st.detach()
+            if theta_gradient and st.requires_grad:
+                (g_st,) = torch.autograd.grad(st.sum(), self.theta, allow_unused=True)
+                grad = grad if g_st is None else grad - g_st
+        return value, u0, grad
+
+    def _solve(self, s, a, fixed):
+        """(value, u_0, envelope statistics) for validated, detached inputs."""
+        mpc, prog, R = self.mpc, self.prog, self.rows
+        k, m, N = prog.k, prog.m, prog.N
+        s_aug = torch.cat([s, a], 1).unsqueeze(1)
+        xi = torch.baddbmm(self.x0, s.unsqueeze(1), self.X).squeeze(1)  # free trajectory
+        res = torch.baddbmm(self.t0, s_aug, self.T).squeeze(1)  # C w_free - rhs
+        warm = mpc._warm.get(R)
+        if warm is None or warm.shape != (R, k):
+            warm = torch.zeros(R, k, dtype=torch.bool, device=s.device)
+        free = ~(fixed[:, None] & prog.u0_rows)
+        act = torch.cat([warm & free, fixed[:, None].expand(R, m)], 1)
+        tol = float(mpc.solver_options.get("tol", 1e-10))
+        f = self._factor
+        if f is None or not torch.equal(f[0], act):
+            f = self._factor = self._factorise(act) if bool(act.any()) else (act, None)
+        if f[1] is not None:
+            _, order, valid, Minv, M_S, ZHiC_S, singular = f
+            mu = torch.bmm(Minv, torch.gather(res, 1, order).unsqueeze(-1))  # (R, K, 1)
+            xi = xi - torch.bmm(ZHiC_S, mu).squeeze(-1)
+            res = res - torch.bmm(M_S, mu).squeeze(-1)
+            neg = ((mu.squeeze(-1) < -tol) & (order < k) & (valid > 0)).any(1) | singular
+        else:
+            neg = torch.zeros(R, dtype=torch.bool, device=s.device)
+        h_scale = 1.0 + prog.h0.abs().max() + s.abs().amax(1) * prog.Gs.abs().sum(1).max() if k else None
+        viol = ((res[:, :k] > tol * h_scale[:, None]) & free & ~act[:, :k]).any(1) if k else neg
+        ok = ~(viol | neg)
+        act_G = act[:, :k]
+        if not bool(ok.all()):
+            xi, act_G = self._repair(s, a, fixed, ok, xi, act_G, free, tol)
+        mpc._warm[R] = act_G
+        if not bool(torch.isfinite(xi).all()):
+            rows = torch.nonzero(~torch.isfinite(xi).all(1)).flatten().tolist()
+            raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
+        # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
+        zz = xi[:, prog.z_index] - self.z_ref[:, None, :]  # (R, N, n+m)
+        zd = zz * self.sqrt_disc
+        s1 = torch.einsum("k,bki->bi", prog.disc[:N], zz)
+        eN = xi[:, prog.ix_N] - self.x_ref
+        gN = prog.disc[N] * eN
+        stats = torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * torch.einsum("bij,bj->bi", self.W, s1),
+                           (gN[:, :, None] * eN[:, None, :]).reshape(R, -1),
+                           -2.0 * torch.einsum("bij,bj->bi", self.P, gN), torch.ones_like(self.V0)[:, None]], 1)
+        value = (stats * self.cw).sum(1)
+        return value, xi[:, prog.nx: prog.nx + m], stats
+
+    def _repair(self, s, a, fixed, ok, xi, act_G, free, tol):
+        """Rows whose warm-started active set failed the KKT check: active-set iteration, fallback."""
+        mpc, prog = self.mpc, self.prog
+        rows = torch.nonzero(~ok).flatten()
+        sr, ar, fr = s[rows], a[rows], fixed[rows]
+        g = torch.einsum("bn,bna->ba", sr, self.Kg[rows]) + self.kg[rows]
+        h = prog.h0 - sr @ prog.Gs.T
+        f = ar - (sr @ prog.F_s.T + prog.F_c)
+        exclude = ~free[rows]
+        H = self.H[rows]
+        w, lam, nu, act, ok_r = _solve_active_set(
+            H, g, prog.G, h, act_G[rows], prog.F, f, fr, exclude, tol=tol,
+            iterations=int(mpc.solver_options.get("active_set_iterations", 8)))
+        if not bool(ok_r.all()):
+            w, lam, nu, act = mpc._fallback(prog, H, g, h, f, fr, exclude, ok_r, w, lam, nu, act, tol)
+        xi, act_G = xi.clone(), act_G.clone()
+        xi[rows] = sr @ prog.Y_s.T + prog.xi_c + w @ prog.Z.T
+        act_G[rows] = act
+        return xi, act_G
+
+
+# ----------------------------------------------------------------------------------------------
+# The structured native path: (5) reduced once to a small QP in the free directions
+# ----------------------------------------------------------------------------------------------
+class _Program:
+    """Constant data of the MPC's QP (5), reduced once to its free directions.
+
+    Decision vector xi = [x_0..x_N, u_0..u_{N-1}] (MPCs without soft constraints). The equalities (5b), x_0 = s and
+    x_{k+1} = A x_k + B u_k + c, are eliminated with an orthonormal basis Z of their null
+    space (an SVD: condensing in input coordinates is ill-conditioned for unstable
+    models) and the minimum-norm particular solution, xi = xi_p(s) + Z w. What is left is
+
+        min_w 1/2 w'H w + g'w   s.t.  G w <= h(s)    [and F w = a - u_0,p(s) for Q rows (7)]
+
+    with H = Z' P_xi Z linear in the cost weights, g linear in the weights times the
+    offsets from the references, G constant. V rows (5) and Q rows (7) share H, g, G; a Q
+    row adds the equality u_0 = a and drops the now redundant bounds on u_0. Every
+    quantity the layer returns is recovered from (w, multipliers) with constant maps.
+    """
+
+    def __init__(self, A, B, c, N, gamma, u_min, u_max, dtype, device):
+        n, m = B.shape
+        nx, nu_ = (N + 1) * n, N * m
+        n_xi = nx + nu_
+        ix = lambda k: np.arange(k * n, (k + 1) * n)  # noqa: E731
+        iu = lambda k: nx + np.arange(k * m, (k + 1) * m)  # noqa: E731
+        # equalities A_eq xi = b_eq = [s; c; ...; c]
+        A_eq = np.zeros(((N + 1) * n, n_xi))
+        A_eq[np.ix_(ix(0), ix(0))] = np.eye(n)
+        for k in range(N):
+            r = ix(k + 1)
+            A_eq[np.ix_(r, ix(k + 1))] = np.eye(n)
+            A_eq[np.ix_(r, ix(k))] = -A
+            A_eq[np.ix_(r, iu(k))] = -B
+        U, S, Vt = np.linalg.svd(A_eq)
+        rank = int((S > S[0] * max(A_eq.shape) * np.finfo(float).eps).sum())
+        if rank < A_eq.shape[0]:
+            raise ValueError("the prediction model's equalities are rank deficient")
+        Z = Vt[rank:].T  # (n_xi, d)
+        Y = Vt[:rank].T @ np.diag(1.0 / S[:rank]) @ U[:, :rank].T  # pinv(A_eq)
+        Y_s = Y[:, :n]  # xi_p = Y_s s + xi_c
+        xi_c = Y[:, n:] @ np.tile(c, N)
+        d = Z.shape[1]
+        Zz = np.stack([Z[np.concatenate([ix(k), iu(k)])] for k in range(N)])  # (N, n+m, d)
+        ZN = Z[ix(N)]  # (n, d)
+        disc = gamma ** np.arange(N + 1)
+        # H = 2 sum_k g^k Zz_k' W Zz_k + 2 g^N ZN' P ZN as (W, P) flattened @ maps
+        S_W = 2 * np.einsum("k,kia,kjb->ijab", disc[:N], Zz, Zz).reshape((n + m) ** 2, d * d)
+        S_P = 2 * disc[N] * np.einsum("ia,jb->ijab", ZN, ZN).reshape(n * n, d * d)
+        # inequalities G_xi xi <= h_xi: the input bounds (5d)
+        rows, rhs, kind = [], [], []  # kind: index of the u_0 entry a row bounds, else -1
+        for k in range(N):
+            for j in range(m):
+                e = np.zeros(n_xi)
+                e[iu(k)[j]] = 1.0
+                if np.isfinite(u_max[j]):
+                    rows.append(e), rhs.append(u_max[j]), kind.append(j if k == 0 else -1)
+                if np.isfinite(u_min[j]):
+                    rows.append(-e), rhs.append(-u_min[j]), kind.append(j if k == 0 else -1)
+        G_xi = np.array(rows).reshape(-1, n_xi)
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)  # noqa: E731
+        self.n, self.m, self.N, self.d = n, m, N, d
+        self.Z, self.Y_s, self.xi_c = t(Z), t(Y_s), t(xi_c)
+        self.Zz, self.ZN = t(Zz), t(ZN)
+        self.S_W, self.S_P = t(S_W), t(S_P)
+        self.disc = t(disc)
+        self.G = t(G_xi @ Z)  # (k, d)
+        self.h0 = t(np.asarray(rhs, dtype=float) - G_xi @ xi_c)  # h = h0 - Gs s
+        self.Gs = t(G_xi @ Y_s)  # (k, n)
+        self.u0_rows = torch.as_tensor(np.asarray(kind) >= 0, device=device)  # bounds on u_0
+        self.F = t(Z[iu(0)])  # u_0 = F w + u0_p(s)
+        self.F_s, self.F_c = t(Y_s[iu(0)]), t(xi_c[iu(0)])
+        # the dual of x_0 = s from stationarity: nu = -pinv(A_eq)' r  (first n rows)
+        self.Y_x0 = t(Y[:, :n])  # (n_xi, n)
+        self.G_xi = t(G_xi)
+        self.E_u0 = t(np.eye(n_xi)[iu(0)])  # (m, n_xi)
+        self.ix_N, self.nx, self.nu = ix(N), nx, nu_
+        self.z_index = torch.as_tensor(np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)]),
+                                       device=device)
+        Uf, Sf, Vft = np.linalg.svd(Z[iu(0)])
+        self.F_null = t(Vft[m:].T)  # (d, d - m): w = F_pinv f + F_null v on Q rows
+        self.F_pinv = t(Vft[:m].T @ np.diag(1.0 / Sf) @ Uf.T)  # (d, m)
+        # for MPC.at: g = s @ Kg(W, P) + kg(W, z_ref, P, x_ref); all constraint rows C = [G; F]
+        zi = np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)])
+        self.Ys_z, self.Ys_N = t(Y_s[zi]), t(Y_s[ix(N)])  # (N, n+m, n), (n, n)
+        self.xic_z, self.xic_N = t(xi_c[zi]), t(xi_c[ix(N)])
+        self.C = torch.cat([self.G, self.F])  # (k + m, d)
+        self.k = self.G.shape[0]
+
+    def hessian(self, W: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+        """H = Z' P_xi Z (B, d, d), linear in the stage and terminal weights."""
+        B = W.shape[0]
+        return (W.reshape(B, -1) @ self.S_W + P.reshape(B, -1) @ self.S_P).reshape(B, self.d, self.d)
+
+    def gradient(self, W, z_ref, P, x_ref, xi_p) -> torch.Tensor:
+        """g = Z' (P_xi xi_p + q) (B, d): the objective's slope at the particular solution."""
+        e = xi_p[:, self.z_index] - z_ref[:, None, :]  # (B, N, n+m)
+        We = torch.einsum("bij,bkj->bki", W, e) * self.disc[: self.N, None]
+        eN = xi_p[:, self.ix_N] - x_ref
+        return 2.0 * (torch.einsum("bki,kia->ba", We, self.Zz)
+                      + self.disc[self.N] * (torch.einsum("bij,bj->bi", P, eN) @ self.ZN))
+
+    def objective_slope(self, W, z_ref, P, x_ref, xi) -> torch.Tensor:
+        """d objective / d xi (B, n_xi) at xi (the stationarity residual without multipliers)."""
+        B = xi.shape[0]
+        e = xi[:, self.z_index] - z_ref[:, None, :]
+        We = 2.0 * torch.einsum("bij,bkj->bki", W, e) * self.disc[: self.N, None]
+        eN = xi[:, self.ix_N] - x_ref
+        r = xi.new_zeros(B, xi.shape[1])
+        r = r.index_add(1, self.z_index.reshape(-1), We.reshape(B, -1))
+        return r.index_add(1, torch.as_tensor(self.ix_N, device=xi.device),
+                           2.0 * self.disc[self.N] * torch.einsum("bij,bj->bi", P, eN))
 
 
 def _layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:

@@ -257,6 +257,10 @@ class LockstepQLearning:
         except MPCSolveError as err:
             self._fail(err, err.rows, self.state, 0)
         greedy, v_bar = sol.action, sol.value
+        self._prepared = None
+        if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
+            rows = [self.theta_bar] if self.update == "step" else [self.theta_bar, self.theta_tilde, self.theta_tilde]
+            self._prepared = mpc.at(torch.cat(rows))
         like = {"dtype": self.theta.dtype, "device": self.theta.device}
         states = torch.empty(A, b, mpc.n_state, **like)
         actions = torch.empty(A, b, mpc.n_action, **like)
@@ -271,17 +275,11 @@ class LockstepQLearning:
             cost = task.stage_cost(s, a)
             states[:, j], actions[:, j], costs[:, j], values[:, j] = s, a, cost, v_bar
             last = j == b - 1
-            try:
-                with torch.no_grad():  # V_theta_tilde(s+) for (14) and pi_theta_bar(s+) for the next step
-                    rows = self.theta_tilde if last else torch.cat([self.theta_bar, self.theta_tilde])
-                    nxt = mpc(s_next if last else torch.cat([s_next, s_next]), theta=rows)
-                theta_q = self.theta_tilde.detach().requires_grad_(True)
-                q = mpc.q_value(s, a, theta=theta_q)
+            try:  # pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+) and Q_theta_tilde(s, a) with its gradient
+                nxt_action, nxt_value, v_tilde_next, q, grad_q = self._step_values(s, a, s_next, last)
             except MPCSolveError as err:
                 self._fail(err, err.rows, s, j)
-            v_tilde_next = nxt.value[-A:]
-            (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
-            delta = td_error(cost, v_tilde_next, q.detach(), self.gamma)
+            delta = td_error(cost, v_tilde_next, q, self.gamma)
             increment = self.alpha * delta[:, None] * grad_q  # (14)
             if not torch.isfinite(increment).all():
                 self._fail(None, torch.nonzero(~torch.isfinite(increment).all(1)).flatten().tolist(), s, j)
@@ -291,7 +289,7 @@ class LockstepQLearning:
                 increment_sum += increment
             tds[:, j] = delta
             if not last:
-                greedy, v_bar = nxt.action[:A], nxt.value[:A]
+                greedy, v_bar = nxt_action, nxt_value
             s = s_next
         if self.update == "batch":
             self.theta_tilde = self.theta + increment_sum / b
@@ -311,6 +309,43 @@ class LockstepQLearning:
             state_mean=states.mean(1), action_mean=actions.mean(1),
             seconds=time.perf_counter() - t0,
         )
+
+    def _step_values(self, s, a, s_next, last):
+        """The MPC solves of one step of Algorithm 1 for all agents.
+
+        Returns pi_theta_bar(s+) and V_theta_bar(s+) (the next step's action and the value
+        stored for the targets (26)), V_theta_tilde(s+) and Q_theta_tilde(s, a) for (14),
+        and grad_theta Q_theta_tilde(s, a) (A, p), exact by the envelope theorem. With the
+        structured native backend the rows at fixed parameters reuse the factorisations
+        made at the batch start (:meth:`MPC.at`); V and Q rows are one solve.
+        """
+        A, mpc = len(self.agents), self.mpc
+        if self._prepared is None:
+            with torch.no_grad():
+                rows = self.theta_tilde if last else torch.cat([self.theta_bar, self.theta_tilde])
+                nxt = mpc(s_next if last else torch.cat([s_next, s_next]), theta=rows)
+            theta_q = self.theta_tilde.detach().requires_grad_(True)
+            q = mpc.q_value(s, a, theta=theta_q)
+            (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
+            return nxt.action[:A], nxt.value[:A], nxt.value[-A:], q.detach(), grad_q
+        fixed = self._fixed_rows(A)
+        if self.update == "step":  # theta_tilde moves every step: V and Q rows in one direct solve
+            theta_q = self.theta_tilde.detach().requires_grad_(True)
+            sol = mpc._solve(torch.cat([s_next, s]), torch.cat([a, a]), torch.cat([theta_q, theta_q]),
+                             differentiable_action=False, fixed=fixed[A:])
+            (grad_q,) = torch.autograd.grad(sol.value[A:].sum(), theta_q)
+            v = sol.value.detach()
+            v_bar, u_bar, _ = self._prepared.solve(s_next)
+            return u_bar, v_bar, v[:A], v[A:], grad_q
+        value, u, grad = self._prepared.solve(torch.cat([s_next, s_next, s]), torch.cat([a, a, a]),
+                                              fixed, theta_gradient=True)
+        return u[:A], value[:A], value[A:2 * A], value[2 * A:], grad[2 * A:]
+
+    def _fixed_rows(self, A: int) -> torch.Tensor:
+        """Row mask [V rows (2A), Q rows (A)] of the step's joint solve."""
+        if getattr(self, "_fixed_mask", None) is None or self._fixed_mask.shape[0] != 3 * A:
+            self._fixed_mask = torch.arange(3 * A, device=self.theta.device) >= 2 * A
+        return self._fixed_mask
 
     def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
         A = len(self.agents)

@@ -452,3 +452,102 @@ class _ReducedKKT(torch.autograd.Function):
         dH = -a.unsqueeze(2) * w.unsqueeze(1)
         dG = -(z.unsqueeze(2) * a.unsqueeze(1) + c.unsqueeze(2) * w.unsqueeze(1)).sum(0)
         return dH, -a, dG, c, None, None, None
+
+
+# ----------------------------------------------------------------------------------------------
+# Warm-started active-set solves of the reduced QP (used by torch_mpcrl.mpc's structured path)
+# ----------------------------------------------------------------------------------------------
+def _schur_solve(L, g, G, h, act, F, f, has_eq):
+    """Minimiser of 1/2 w'Hw + g'w s.t. G_S w = h_S (S = ``act``) and F w = f (rows ``has_eq``).
+
+    H = L L' (Cholesky). Solved through the Schur complement of the KKT system on the
+    active rows only: with C the stacked active rows of a batch row (padded to the
+    largest count in the batch) and d their right-hand sides,
+
+        (C H^-1 C') mu = C w_free - d,   w = w_free - H^-1 C' mu,   w_free = -H^-1 g.
+
+    Differentiable by autograd in L, g, h and f: on a fixed active set this *is* the
+    implicit-function derivative of the KKT conditions.
+
+    Returns w (B, d), lam (B, k) (0 off the active set), nu (B, m_f) (the multipliers
+    of F w = f) and ``singular`` (B,): rows whose active constraints are dependent.
+    """
+    B, d = g.shape
+    k = G.shape[0]
+    m_f = 0 if F is None else F.shape[0]
+    w = -torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
+    lam = g.new_zeros(B, k)
+    nu = g.new_zeros(B, m_f)
+    singular = torch.zeros(B, dtype=torch.bool, device=g.device)
+    n_act = act.sum(1)
+    K_in = int(n_act.max()) if k else 0
+    with_eq = bool(m_f) and has_eq is not None and bool(has_eq.any())
+    if K_in == 0 and not with_eq:
+        return w, lam, nu, singular
+    # the active inequality rows of each batch row first, in index order, padded
+    order = torch.argsort((~act).to(torch.int8), dim=1, stable=True)[:, :K_in]
+    valid = torch.arange(K_in, device=g.device) < n_act.unsqueeze(1)
+    C = G[order] * valid.unsqueeze(-1).to(g.dtype)  # (B, K_in, d)
+    rhs_d = torch.gather(h, 1, order)
+    if with_eq:  # then the equality rows F w = f of the rows that have them
+        C = torch.cat([C, F.expand(B, m_f, d) * has_eq.to(g.dtype)[:, None, None]], 1)
+        rhs_d = torch.cat([rhs_d, f], 1)
+        valid = torch.cat([valid, has_eq[:, None].expand(B, m_f)], 1)
+    vf = valid.to(g.dtype)
+    HiCt = torch.cholesky_solve(C.mT, L)  # (B, d, K)
+    M = (C @ HiCt) * (vf.unsqueeze(1) * vf.unsqueeze(2)) + torch.diag_embed(1.0 - vf)
+    rhs = ((C @ w.unsqueeze(-1)).squeeze(-1) - rhs_d) * vf
+    mu, info = torch.linalg.solve_ex(M, rhs.unsqueeze(-1))
+    mu = mu.squeeze(-1) * vf
+    singular = info != 0
+    w = w - (HiCt @ mu.unsqueeze(-1)).squeeze(-1)
+    if K_in:
+        lam = lam.scatter_add(1, order, mu[:, :K_in])
+    if with_eq:
+        nu = mu[:, K_in:]
+    return w, lam, nu, singular
+
+
+def _solve_active_set(H, g, G, h, guess, F=None, f=None, has_eq=None, exclude=None,
+                      tol=1e-10, iterations=10):
+    """Warm-started primal-dual active-set method for min 1/2 w'Hw + g'w s.t. G w <= h [, F w = f].
+
+    Starting from the active set ``guess`` (B, k) (e.g. the previous solve's), each
+    iteration solves the equality-constrained QP on the current set exactly and updates
+    the set the primal-dual way (Hintermueller, Ito and Kunisch 2002): violated rows in,
+    rows with negative multipliers out. A row whose KKT conditions hold (feasible, all
+    multipliers >= 0) is optimal, and is solved to rounding, not to a tolerance.
+    ``exclude`` (B, k) marks inequality rows that the equalities make redundant (they
+    stay inactive and unchecked). Rows not settled after ``iterations`` updates of the
+    set come back with ``ok = False`` for another method to solve.
+
+    Returns w, lam (B, k), nu (B, m_f), active (B, k) and ok (B,), all detached.
+    """
+    B, d = g.shape
+    k = G.shape[0]
+    L, info = torch.linalg.cholesky_ex(H)
+    if bool((info != 0).any()):
+        rows = torch.nonzero(info != 0).flatten().tolist()
+        raise QPSolveError(rows, ["not_positive_definite"] * len(rows),
+                           "the reduced Hessian is not positive definite")
+    if has_eq is None:
+        has_eq = torch.zeros(B, dtype=torch.bool, device=g.device)
+    free = torch.ones(B, k, dtype=torch.bool, device=g.device) if exclude is None else ~exclude
+    act = guess & free
+    tol_p = tol * (1.0 + h.abs().amax(1, keepdim=True)) if k else None
+    ok = torch.zeros(B, dtype=torch.bool, device=g.device)
+    w = lam = nu = None
+    for _ in range(int(iterations) + 1):  # the guess, then up to ``iterations`` updates
+        w, lam, nu, singular = _schur_solve(L, g, G, h, act, F, f, has_eq)
+        if k == 0:
+            ok = ~singular
+            break
+        viol = (w @ G.T - h) > tol_p
+        viol &= free & ~act
+        neg = act & (lam < 0)
+        ok = ~(viol.any(1) | neg.any(1) | singular)
+        if bool(ok.all()):
+            break
+        act = torch.where(ok.unsqueeze(1), act, (act & ~neg) | viol)
+    active = act if k else torch.zeros(B, 0, dtype=torch.bool, device=g.device)
+    return w, lam.clamp(min=0.0), nu, active, ok
