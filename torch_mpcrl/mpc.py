@@ -25,6 +25,7 @@ The action u_0 is differentiated through the layer's backward pass.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple
 
@@ -318,6 +319,10 @@ class MPC(torch.nn.Module):
 
     # ---------------------------------------------------------------- private
     def _solve(self, state, action, theta, differentiable_action: bool, fixed=None) -> MPCSolution:
+        with _one_thread():
+            return self._solve_in_thread(state, action, theta, differentiable_action, fixed)
+
+    def _solve_in_thread(self, state, action, theta, differentiable_action: bool, fixed=None) -> MPCSolution:
         n, m, N = self.n_state, self.n_action, self.horizon
         dtype = self.theta.dtype
         unbatched = state.dim() == 1
@@ -689,17 +694,42 @@ class FixedThetaMPC:
     """
 
     def __init__(self, mpc: "MPC", theta: torch.Tensor) -> None:
+        with _one_thread():
+            self._build(mpc, theta)
+
+    def _build(self, mpc: "MPC", theta: torch.Tensor) -> None:
         if not mpc._structured:
             raise ValueError(f"MPC.at needs the structured native backend; this MPC uses {mpc.backend!r}")
         theta = _as_batch(theta, "theta", mpc.theta.numel(), mpc.theta.dtype)
         R = theta.shape[0]
         self.mpc, self.rows = mpc, R
         prog = self.prog = mpc._program(theta.dtype, theta.device)
+        self._arange = torch.arange(R, device=theta.device)
+        self._masks: tuple | None = None  # (fixed, free rows, active equality rows)
+        k = prog.k
+        self._tol = float(mpc.solver_options.get("tol", 1e-10))
+        # |h| <= h0max + |s|max * gsmax bounds the scale of the bound residuals
+        self._h0max = float(prog.h0.abs().max()) if k else 0.0
+        self._gsmax = float(prog.Gs.abs().sum(1).max()) if k else 0.0
+        self._set_theta(theta)
+
+    def _set_theta(self, theta: torch.Tensor) -> None:
+        """Everything that depends on theta: the weights' factorisations and the offsets."""
+        mpc, prog, R = self.mpc, self.prog, self.rows
         self.theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
             self.qc = mpc._cost(self.theta, R)  # kept with its graph for dV/dtheta
         W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
-        self.W, self.z_ref, self.P, self.x_ref, self.V0 = W, z_ref, P, x_ref, V0
+        self.z_ref, self.x_ref, self.V0 = z_ref, x_ref, V0
+        self._J = None
+        self._vjp = False
+        if getattr(self, "W", None) is not None and torch.equal(W, self.W) and torch.equal(P, self.P):
+            self._set_offsets()  # the weights did not move: H and its factorisations stay
+            return
+        self.W, self.P = W, P
+        self._ref_maps = None
+        self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]],
+                                    device=W.device)
         H = prog.hessian(W, P)
         L, info = torch.linalg.cholesky_ex(H)
         if bool((info != 0).any()):
@@ -707,33 +737,66 @@ class FixedThetaMPC:
             raise ValueError(f"the reduced Hessian of the MPC is not positive definite in batch rows {rows}")
         self.H, self.L = H, L
         disc, N, k, m = prog.disc, prog.N, prog.k, prog.m
+        R = self.rows
         # g = s @ Kg + kg, the slope of (5a) at the particular solution xi_p(s)
         WZ = torch.einsum("bij,kja->bkia", W, prog.Zz) * disc[:N, None, None]  # (R, N, n+m, d)
         PZ = torch.einsum("bij,ja->bia", P, prog.ZN) * disc[N]
         self.Kg = 2.0 * (torch.einsum("kin,bkia->bna", prog.Ys_z, WZ) + torch.einsum("in,bia->bna", prog.Ys_N, PZ))
-        self.kg = 2.0 * (torch.einsum("bki,bkia->ba", prog.xic_z - z_ref[:, None, :], WZ)
-                         + torch.einsum("bi,bia->ba", prog.xic_N - x_ref, PZ))
-        Kw = -torch.cholesky_solve(self.Kg.mT, L).mT  # w_free = s @ Kw + kw
-        kw = -torch.cholesky_solve(self.kg.unsqueeze(-1), L).squeeze(-1)
+        self.WZ, self.PZ = WZ, PZ
+        self.Kw = Kw = -torch.cholesky_solve(self.Kg.mT, L).mT  # w_free = s @ Kw + kw
         C = prog.C  # (k + m, d): the bounds G, then u_0 = F w + u_0,p(s)
         self.HiC = torch.cholesky_solve(C.T.expand(R, -1, -1), L)  # (R, d, k + m)
         self.M = C @ self.HiC  # Schur complements of all constraint rows
         # affine maps of (s, a): the free trajectory xi_free and the residuals C w_free - rhs
         self.X = prog.Y_s.T + Kw @ prog.Z.T  # (R, n, n_xi)
-        self.x0 = (prog.xi_c + kw @ prog.Z.T).unsqueeze(1)  # (R, 1, n_xi)
         S_full = torch.cat([prog.Gs, prog.F_s])  # rhs = [h0; -F_c] - s @ S_full' + [0; a]
         top = Kw @ C.T + S_full.T  # (R, n, k + m)
         bottom = torch.cat([prog.G.new_zeros(m, k), -torch.eye(m, dtype=C.dtype, device=C.device)], 1)
         self.T = torch.cat([top, bottom.expand(R, m, k + m)], 1)  # (R, n + m, k + m)
-        self.t0 = (kw @ C.T - torch.cat([prog.h0, -prog.F_c])).unsqueeze(1)  # (R, 1, k + m)
         self.ZHiC = prog.Z @ self.HiC  # (R, n_xi, k + m)
-        # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
-        self.cw = torch.cat([W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1),
-                             torch.zeros_like(x_ref), V0[:, None]], 1)
         self.sqrt_disc = disc[:N].sqrt()[:, None]
-        self._J: torch.Tensor | None = None
-        self._arange = torch.arange(R, device=theta.device)
         self._factor: tuple | None = None  # (active pattern, order, valid, Minv, M_S, ZHiC_S)
+        self._set_offsets()
+
+    def _set_offsets(self) -> None:
+        """The parts that move with the references and V0 only (cheap: used by :meth:`update`).
+
+        kg, and so w_free, the free trajectory and the residuals, are affine in
+        ref = [z_ref, x_ref] for fixed weights; the maps are formed with the weights.
+        """
+        prog, R = self.prog, self.rows
+        if getattr(self, "_ref_maps", None) is None:
+            c_ref = -2.0 * torch.cat([self.WZ.sum(1), self.PZ], 1)  # kg = kg_c + ref @ c_ref
+            kg_c = 2.0 * (torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ) + torch.einsum("i,bia->ba", prog.xic_N, self.PZ))
+            Hi_ref = -torch.cholesky_solve(c_ref.mT, self.L).mT  # kw = kw_c + ref @ Hi_ref
+            kw_c = -torch.cholesky_solve(kg_c.unsqueeze(-1), self.L).squeeze(-1)
+            const = torch.cat([prog.h0, -prog.F_c])
+            self._kg_maps = (kg_c, c_ref)
+            self._ref_maps = (
+                (prog.xi_c + kw_c @ prog.Z.T).unsqueeze(1), Hi_ref @ prog.Z.T,  # x0 = x0_c + ref @ X_ref
+                (kw_c @ prog.C.T - const).unsqueeze(1), Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
+                torch.cat([self.W.reshape(R, -1), torch.zeros_like(self.z_ref), self.P.reshape(R, -1),
+                           torch.zeros_like(self.x_ref), torch.zeros_like(self.V0)[:, None]], 1))
+        x0_c, X_ref, t0_c, T_ref, cw = self._ref_maps
+        ref = torch.cat([self.z_ref, self.x_ref], 1).unsqueeze(1)
+        self.x0 = torch.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
+        self.t0 = torch.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
+        # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
+        self.cw = cw.index_copy(1, self._v0_col, self.V0[:, None])
+
+    def update(self, theta: torch.Tensor) -> None:
+        """Move to new parameter rows (R, p), reusing the factorisations when the weights
+        W(theta), P(theta) did not change (e.g. theta holding only references and V0).
+
+        dV/dtheta after an update is a vector-Jacobian product through the cost (one
+        backward per :meth:`solve`) instead of the Jacobian formed once.
+        """
+        theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype)
+        if theta.shape[0] != self.rows:
+            raise ValueError(f"theta must have {self.rows} rows; got {theta.shape[0]}")
+        with _one_thread():
+            self._set_theta(theta)
+        self._vjp = True
 
     def _jacobian(self) -> torch.Tensor:
         """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
@@ -763,7 +826,7 @@ class FixedThetaMPC:
         return act, order, valid, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
 
     def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
-              fixed: torch.Tensor | None = None, theta_gradient: bool = False):
+              fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True):
         """V (5) and Q (7) rows at the fixed theta rows.
 
         Parameters
@@ -775,6 +838,9 @@ class FixedThetaMPC:
             default all); the other rows give V and ignore their action.
         theta_gradient : bool
             Also return d value / d theta (R, p), exact by the envelope theorem.
+        validate : bool
+            Check shapes, dtypes, finiteness and the action bounds (skip only for
+            inputs known to be valid, as the trainer's).
 
         Returns
         -------
@@ -794,24 +860,32 @@ class FixedThetaMPC:
         """
         mpc, prog, R = self.mpc, self.prog, self.rows
         m = prog.m
-        s = _as_batch(state, "state", prog.n, self.W.dtype).detach()
-        if s.shape[0] != R:
-            raise ValueError(f"state must have {R} rows (the rows of theta); got {s.shape[0]}")
+        if validate:
+            state = _as_batch(state, "state", prog.n, self.W.dtype)
+            if state.shape[0] != R:
+                raise ValueError(f"state must have {R} rows (the rows of theta); got {state.shape[0]}")
+        s = state.detach()
         if action is not None:
-            a = _as_batch(action, "action", m, self.W.dtype).detach().expand(R, m)
+            a = action.detach()
             if fixed is None:
                 fixed = torch.ones(R, dtype=torch.bool, device=s.device)
-            elif fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
-                raise ValueError(f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}")
-            outside = ((a < mpc._u_min - 1e-9) | (a > mpc._u_max + 1e-9)).any(1) & fixed
-            if bool(outside.any()):
-                raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
+            if validate:
+                a = _as_batch(a, "action", m, self.W.dtype).expand(R, m)
+                if fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
+                    raise ValueError(f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}")
+                outside = ((a < mpc._u_min - 1e-9) | (a > mpc._u_max + 1e-9)).any(1) & fixed
+                if bool(outside.any()):
+                    raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
-        with torch.no_grad():
+        with torch.no_grad(), _one_thread():
             value, u0, stats = self._solve(s, a, fixed)
         grad = None
-        if theta_gradient:
+        if theta_gradient and self._vjp:
+            flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
+            grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
+                    if flat.requires_grad else torch.zeros_like(self.theta))
+        elif theta_gradient:
             grad = torch.bmm(stats.unsqueeze(1), self._jacobian()).squeeze(1)
         if mpc.storage is not None:
             with torch.enable_grad():
@@ -832,9 +906,11 @@ class FixedThetaMPC:
         warm = mpc._warm.get(R)
         if warm is None or warm.shape != (R, k):
             warm = torch.zeros(R, k, dtype=torch.bool, device=s.device)
-        free = ~(fixed[:, None] & prog.u0_rows)
-        act = torch.cat([warm & free, fixed[:, None].expand(R, m)], 1)
-        tol = float(mpc.solver_options.get("tol", 1e-10))
+        if self._masks is None or self._masks[0] is not fixed:
+            self._masks = (fixed, ~(fixed[:, None] & prog.u0_rows), fixed[:, None].expand(R, m))
+        _, free, eq = self._masks
+        act = torch.cat([warm & free, eq], 1)
+        tol = self._tol
         f = self._factor
         if f is None or not torch.equal(f[0], act):
             f = self._factor = self._factorise(act) if bool(act.any()) else (act, None)
@@ -846,16 +922,16 @@ class FixedThetaMPC:
             neg = ((mu.squeeze(-1) < -tol) & (order < k) & (valid > 0)).any(1) | singular
         else:
             neg = torch.zeros(R, dtype=torch.bool, device=s.device)
-        h_scale = 1.0 + prog.h0.abs().max() + s.abs().amax(1) * prog.Gs.abs().sum(1).max() if k else None
-        viol = ((res[:, :k] > tol * h_scale[:, None]) & free & ~act[:, :k]).any(1) if k else neg
-        ok = ~(viol | neg)
+        if k:
+            tol_p = (tol * (1.0 + self._h0max)) + (tol * self._gsmax) * s.abs().amax(1, keepdim=True)
+            viol = ((res[:, :k] > tol_p) & free & ~act[:, :k]).any(1) | neg
+        else:
+            viol = neg
+        ok = ~viol
         act_G = act[:, :k]
         if not bool(ok.all()):
             xi, act_G = self._repair(s, a, fixed, ok, xi, act_G, free, tol)
         mpc._warm[R] = act_G
-        if not bool(torch.isfinite(xi).all()):
-            rows = torch.nonzero(~torch.isfinite(xi).all(1)).flatten().tolist()
-            raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
         # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
         zz = xi[:, prog.z_index] - self.z_ref[:, None, :]  # (R, N, n+m)
         zd = zz * self.sqrt_disc
@@ -866,6 +942,9 @@ class FixedThetaMPC:
                            (gN[:, :, None] * eN[:, None, :]).reshape(R, -1),
                            -2.0 * torch.einsum("bij,bj->bi", self.P, gN), torch.ones_like(self.V0)[:, None]], 1)
         value = (stats * self.cw).sum(1)
+        if not bool(torch.isfinite(value).all()):  # NaN anywhere in xi reaches the value
+            rows = torch.nonzero(~torch.isfinite(value)).flatten().tolist()
+            raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
         return value, xi[:, prog.nx: prog.nx + m], stats
 
     def _repair(self, s, a, fixed, ok, xi, act_G, free, tol):
@@ -873,7 +952,9 @@ class FixedThetaMPC:
         mpc, prog = self.mpc, self.prog
         rows = torch.nonzero(~ok).flatten()
         sr, ar, fr = s[rows], a[rows], fixed[rows]
-        g = torch.einsum("bn,bna->ba", sr, self.Kg[rows]) + self.kg[rows]
+        kg_c, c_ref = self._kg_maps
+        ref = torch.cat([self.z_ref[rows], self.x_ref[rows]], 1)
+        g = torch.einsum("bn,bna->ba", sr, self.Kg[rows]) + kg_c[rows] + torch.einsum("bi,bia->ba", ref, c_ref[rows])
         h = prog.h0 - sr @ prog.Gs.T
         f = ar - (sr @ prog.F_s.T + prog.F_c)
         exclude = ~free[rows]
@@ -1000,6 +1081,26 @@ class _Program:
         r = r.index_add(1, self.z_index.reshape(-1), We.reshape(B, -1))
         return r.index_add(1, torch.as_tensor(self.ix_N, device=xi.device),
                            2.0 * self.disc[self.N] * torch.einsum("bij,bj->bi", P, eN))
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """Run the solver's small kernels on one intra-op thread, then restore the caller's count.
+
+    On a shared machine, torch's default thread pool made these small batched kernels
+    up to 40x slower than one thread (threads wake, spin and wait for microsecond-long
+    operations); the batch dimension, not intra-op threads, is where this layer's
+    parallelism lies. Costs ~2 us per call.
+    """
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def _layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:

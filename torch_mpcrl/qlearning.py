@@ -259,8 +259,7 @@ class LockstepQLearning:
         greedy, v_bar = sol.action, sol.value
         self._prepared = None
         if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
-            rows = [self.theta_bar] if self.update == "step" else [self.theta_bar, self.theta_tilde, self.theta_tilde]
-            self._prepared = mpc.at(torch.cat(rows))
+            self._prepared = mpc.at(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]))
         like = {"dtype": self.theta.dtype, "device": self.theta.device}
         states = torch.empty(A, b, mpc.n_state, **like)
         actions = torch.empty(A, b, mpc.n_action, **like)
@@ -316,8 +315,9 @@ class LockstepQLearning:
         Returns pi_theta_bar(s+) and V_theta_bar(s+) (the next step's action and the value
         stored for the targets (26)), V_theta_tilde(s+) and Q_theta_tilde(s, a) for (14),
         and grad_theta Q_theta_tilde(s, a) (A, p), exact by the envelope theorem. With the
-        structured native backend the rows at fixed parameters reuse the factorisations
-        made at the batch start (:meth:`MPC.at`); V and Q rows are one solve.
+        structured native backend all rows are one solve of a :class:`FixedThetaMPC` made
+        at the batch start (theta_bar is fixed for the batch, and so is theta_tilde unless
+        ``update == "step"``, where only the offsets that move with theta are redone).
         """
         A, mpc = len(self.agents), self.mpc
         if self._prepared is None:
@@ -329,16 +329,10 @@ class LockstepQLearning:
             (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
             return nxt.action[:A], nxt.value[:A], nxt.value[-A:], q.detach(), grad_q
         fixed = self._fixed_rows(A)
-        if self.update == "step":  # theta_tilde moves every step: V and Q rows in one direct solve
-            theta_q = self.theta_tilde.detach().requires_grad_(True)
-            sol = mpc._solve(torch.cat([s_next, s]), torch.cat([a, a]), torch.cat([theta_q, theta_q]),
-                             differentiable_action=False, fixed=fixed[A:])
-            (grad_q,) = torch.autograd.grad(sol.value[A:].sum(), theta_q)
-            v = sol.value.detach()
-            v_bar, u_bar, _ = self._prepared.solve(s_next)
-            return u_bar, v_bar, v[:A], v[A:], grad_q
+        if self.update == "step":  # theta_tilde moved since the last step: new offsets, same factorisations
+            self._prepared.update(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]))
         value, u, grad = self._prepared.solve(torch.cat([s_next, s_next, s]), torch.cat([a, a, a]),
-                                              fixed, theta_gradient=True)
+                                              fixed, theta_gradient=True, validate=False)
         return u[:A], value[:A], value[A:2 * A], value[2 * A:], grad[2 * A:]
 
     def _fixed_rows(self, A: int) -> torch.Tensor:

@@ -309,17 +309,19 @@ class CartPole:
         _check_pair(state, action, 4, 1)
         return self._ode(state, action[:, 0].to(state.dtype))
 
-    def _ode(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def _ode(self, x, u):
+        """(37) for torch tensors or numpy arrays (the same arithmetic on either)."""
+        xp = np if isinstance(x, np.ndarray) else torch
         a, b, d, g = self._a, self._b, self._d, self._g
         z_d, phi, phi_d = x[:, 1], x[:, 2], x[:, 3]
-        c, s = torch.cos(phi), torch.sin(phi)
+        c, s = xp.cos(phi), xp.sin(phi)
         bc = b * c
         det = a * d - bc * bc
         r1 = b * phi_d * phi_d * s + u
         r2 = b * g * s
         z_dd = (d * r1 - bc * r2) / det
         phi_dd = (a * r2 - bc * r1) / det
-        return torch.stack([z_d, z_dd, phi_d, phi_dd], dim=-1)
+        return xp.stack([z_d, z_dd, phi_d, phi_dd], -1)
 
     def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
                       device: torch.device | str | None = None) -> torch.Tensor:
@@ -369,6 +371,14 @@ class CartPole:
         _check_pair(state, action, 4, 1)
         u = action[:, 0].to(state.dtype)
         h = self.dt
+        if state.device.type == "cpu" and not (state.requires_grad or u.requires_grad):
+            # numpy: the same RK4, without torch's per-operation overhead on small batches
+            x, un = state.numpy(), u.numpy()
+            k1 = self._ode(x, un)
+            k2 = self._ode(x + 0.5 * h * k1, un)
+            k3 = self._ode(x + 0.5 * h * k2, un)
+            k4 = self._ode(x + h * k3, un)
+            return torch.from_numpy(x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
         k1 = self._ode(state, u)
         k2 = self._ode(state + 0.5 * h * k1, u)
         k3 = self._ode(state + 0.5 * h * k2, u)
@@ -395,9 +405,11 @@ class CartPole:
             If a shape is wrong or the batch sizes differ.
         """
         _check_pair(state, action, 4, 1)
-        kw = dict(dtype=state.dtype, device=state.device)
-        s_ref = torch.tensor(self.config.state_ref, **kw)
-        q = torch.tensor(self.config.state_weight, **kw)
+        key = (state.dtype, state.device)
+        if getattr(self, "_cost_data", (None,))[0] != key:
+            self._cost_data = (key, torch.tensor(self.config.state_ref, dtype=state.dtype, device=state.device),
+                               torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device))
+        _, s_ref, q = self._cost_data
         return ((state - s_ref) ** 2 * q).sum(-1) + self.config.action_weight * (action[:, 0] ** 2)
 
     @property

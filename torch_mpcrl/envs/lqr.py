@@ -291,9 +291,8 @@ class LQR:
             If a shape is not (B, 2) or the batch sizes differ.
         """
         _check_pair(state, action, 2, 2)
-        A = torch.as_tensor(self._A, dtype=state.dtype, device=state.device)
-        B = torch.as_tensor(self._B, dtype=state.dtype, device=state.device)
-        return state @ A.T + action.to(state.dtype) @ B.T
+        _, At, Bt, s_ref, a_ref = self._tensors(state)
+        return torch.addmm(state @ At, action.to(state.dtype), Bt)
 
     def stage_cost(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Baseline stage cost L of (34).
@@ -315,9 +314,18 @@ class LQR:
             If a shape is not (B, 2) or the batch sizes differ.
         """
         _check_pair(state, action, 2, 2)
-        s_ref = torch.as_tensor(self._s_ref, dtype=state.dtype, device=state.device)
-        a_ref = torch.as_tensor(self._a_ref, dtype=state.dtype, device=state.device)
+        _, _, _, s_ref, a_ref = self._tensors(state)
         return 0.5 * ((state - s_ref) ** 2).sum(-1) + 0.5 * ((action - a_ref) ** 2).sum(-1)
+
+    def _tensors(self, like: torch.Tensor) -> tuple:
+        """A', B', s_ref, a_ref as tensors on ``like``'s dtype and device (made once)."""
+        key = (like.dtype, like.device)
+        cached = getattr(self, "_tensor_cache", None)
+        if cached is None or cached[0] != key:
+            t = lambda a: torch.as_tensor(a, dtype=like.dtype, device=like.device)  # noqa: E731
+            self._tensor_cache = (key, t(self._A).T.contiguous(), t(self._B).T.contiguous(),
+                                  t(self._s_ref), t(self._a_ref))
+        return self._tensor_cache
 
     # ------------------------------------------------------------------ MPC ingredients
     def prediction_model(self) -> tuple[np.ndarray, np.ndarray]:
