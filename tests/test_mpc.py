@@ -308,7 +308,7 @@ def test_not_positive_definite_stage_weight_raises():
 def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
     mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
               theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"max_iter": 1, "active_set_iterations": 0})
+              solver_options={"max_iter": 1, "active_set_iterations": 0, "fallback": "ipm"})
     near_upright = cartpole_states(2, np.random.default_rng(8), 0.01)
     states = torch.cat([near_upright, FALLING[:1]])  # only the falling row needs iterations
     with pytest.raises(MPCSolveError, match=r"batch rows 2 \(max_iter\)") as err:
@@ -322,7 +322,7 @@ def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
 def test_retry_with_a_larger_iteration_limit_recovers(cartpole):
     mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
               theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"max_iter": 6, "active_set_iterations": 0})
+              solver_options={"max_iter": 6, "active_set_iterations": 0, "fallback": "ipm"})
     sol = mpc(FALLING)  # the interior point needs more than 6 but at most 24 iterations
     ref = cartpole.mpc(FALLING)
     assert mpc.solver_stats == {"retries": 1, "failures": 0}

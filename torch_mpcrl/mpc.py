@@ -36,7 +36,8 @@ from cvxpylayers.interfaces.custom_if import _CvxpyLayer as _CustomLayerFunction
 from cvxpylayers.torch import CvxpyLayer
 from cvxpylayers.torch.cvxpylayer import _flatten_and_batch_params, _recover_results
 
-from torch_mpcrl.qp import NativeQP, QPSolveError, _interior_point, _schur_solve, _solve_active_set
+from torch_mpcrl.qp import (NativeQP, QPSolveError, _daqp_active_set, _interior_point, _schur_solve,
+                            _solve_active_set)
 
 __all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints"]
 
@@ -144,7 +145,9 @@ class MPC(torch.nn.Module):
     solver_options : dict, optional
         For the native backends: ``tol`` (KKT tolerance, 1e-10), ``max_iter``
         (interior-point iterations, 60) and, for ``"native"``,
-        ``active_set_iterations`` (8). Retry policy: a solve that runs out of
+        ``active_set_iterations`` (8) and ``fallback`` (``"daqp"``: the compiled
+        DAQP solver for rows whose warm start fails, on CPU; ``"ipm"``: the batched
+        interior point only). Retry policy: a solve that runs out of
         interior-point iterations is solved once more with four times the limit
         (``solver_stats["retries"]``); if that fails too, ``solver_stats["failures"]``
         grows and :class:`MPCSolveError` is raised. Solutions that violate the MPC's
@@ -229,11 +232,13 @@ class MPC(torch.nn.Module):
         self.solver_options = dict(solver_options or {})
         #: counts of native solves retried with a larger iteration limit, and of failed calls
         self.solver_stats = {"retries": 0, "failures": 0}
-        unknown = sorted(set(self.solver_options) - {"tol", "max_iter", "active_set_iterations"})
+        unknown = sorted(set(self.solver_options) - {"tol", "max_iter", "active_set_iterations", "fallback"})
         if unknown:
-            raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations")
+            raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations, fallback")
+        if self.solver_options.get("fallback", "daqp") not in ("daqp", "ipm"):
+            raise ValueError(f"solver_options['fallback'] must be 'daqp' or 'ipm'; got {self.solver_options['fallback']!r}")
         if backend != "diffcp":
-            NativeQP(**{k: v for k, v in self.solver_options.items() if k != "active_set_iterations"})
+            NativeQP(**{k: v for k, v in self.solver_options.items() if k in ("tol", "max_iter")})
         if int(self.solver_options.get("active_set_iterations", 8)) < 0:
             raise ValueError("solver_options['active_set_iterations'] must be >= 0")
         if backend == "native" and soft is not None:
@@ -470,19 +475,33 @@ class MPC(torch.nn.Module):
         return MPCSolution(value, u[:, 0], x, u)
 
     def _fallback(self, prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol):
-        """Rows the warm-started active set did not settle: interior point, then polish.
+        """Rows the warm-started active set did not settle: a cold solve, then polish.
 
-        The interior-point solution (V rows on the reduced QP; Q rows after eliminating
-        u_0 = a) gives the active set, on which the row is solved exactly once more.
-        Iteration-limit failures are retried once with four times the limit.
+        On CPU the cold solve is DAQP (compiled dual active set; ``solver_options
+        ["fallback"] = "ipm"`` to skip it); elsewhere, and for rows DAQP does not solve,
+        the batched interior point (V rows on the reduced QP; Q rows after eliminating
+        u_0 = a). Its active set is where the row is solved exactly once more, with the
+        KKT check. Interior-point iteration-limit failures are retried once with four
+        times the limit.
         """
         max_iter = int(self.solver_options.get("max_iter", 60))
         rows = torch.nonzero(~ok).flatten()
         is_q = fixed[rows] if fixed is not None else torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         guess = active.clone()
         failed, status = [], []
+        compiled = None
+        if h.device.type == "cpu" and self.solver_options.get("fallback", "daqp") == "daqp":
+            compiled = _daqp_active_set(H[rows], g[rows], prog.G, h[rows], prog.F,
+                                        None if f is None else f[rows], is_q,
+                                        None if exclude is None else exclude[rows])
+        if compiled is not None:  # rows DAQP solved take its active set; the rest go to the interior point
+            act_c, ok_c = compiled
+            guess[rows[ok_c]] = act_c[ok_c]
+            rows_ipm, is_q_ipm = rows[~ok_c], is_q[~ok_c]
+        else:
+            rows_ipm, is_q_ipm = rows, is_q
         for q_rows in (False, True):
-            sub = rows[is_q == q_rows] if rows.numel() else rows
+            sub = rows_ipm[is_q_ipm == q_rows] if rows_ipm.numel() else rows_ipm
             if not sub.numel():
                 continue
             Hs, gs, hs = H[sub], g[sub], h[sub]
@@ -658,7 +677,7 @@ class MPC(torch.nn.Module):
                 obj += sf.psi_N @ sig[N * n_c:]
             variables.append(sig)
         prob = cp.Problem(cp.Minimize(obj), cons)
-        solver = NativeQP(**{k: v for k, v in self.solver_options.items() if k != "active_set_iterations"}) if native else None
+        solver = NativeQP(**{k: v for k, v in self.solver_options.items() if k in ("tol", "max_iter")}) if native else None
         solver_args = {} if native else {"solve_method": "Clarabel"}
         layer = CvxpyLayer(prob, params, variables, solver=solver, solver_args=solver_args)
         return layer, len(variables)

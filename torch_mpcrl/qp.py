@@ -551,3 +551,43 @@ def _solve_active_set(H, g, G, h, guess, F=None, f=None, has_eq=None, exclude=No
         act = torch.where(ok.unsqueeze(1), act, (act & ~neg) | viol)
     active = act if k else torch.zeros(B, 0, dtype=torch.bool, device=g.device)
     return w, lam.clamp(min=0.0), nu, active, ok
+
+
+def _daqp_active_set(H, g, G, h, F=None, f=None, has_eq=None, exclude=None):
+    """Active sets of min 1/2 w'Hw + g'w s.t. G w <= h [, F w = f] from DAQP, row by row (CPU).
+
+    DAQP (a dual active-set solver in C, ``pip install daqp``) was the fastest and most
+    accurate cold solver measured on this project's reduced MPC problems
+    (benchmarks/README.md, "Peers and QP cores"). Only its active set is used: the
+    caller re-solves each row exactly on it and checks the KKT conditions.
+
+    Returns ``active`` (B, k) bool and ``ok`` (B,) bool; ``None`` if DAQP is missing.
+    """
+    try:
+        import daqp
+    except ImportError:
+        return None
+    B, k = h.shape
+    m_f = 0 if F is None else F.shape[0]
+    Hn, gn, hn = H.detach().cpu().numpy(), g.detach().cpu().numpy(), h.detach().cpu().numpy()
+    Gn = G.detach().cpu().numpy()
+    Fn = None if F is None else F.detach().cpu().numpy()
+    fn = None if f is None else f.detach().cpu().numpy()
+    eqn = np.zeros(B, bool) if has_eq is None else has_eq.cpu().numpy()
+    exn = np.zeros((B, k), bool) if exclude is None else exclude.cpu().numpy()
+    active = np.zeros((B, k), bool)
+    ok = np.zeros(B, bool)
+    for b in range(B):
+        rows = np.flatnonzero(~exn[b])
+        A_, up = Gn[rows], hn[b, rows]
+        sense = np.zeros(rows.size, np.int32)
+        if eqn[b] and m_f:
+            A_ = np.vstack([A_, Fn])
+            up = np.concatenate([up, fn[b]])
+            sense = np.concatenate([sense, np.full(m_f, 5, np.int32)])  # 5: equality
+        lo = np.where(sense == 5, up, -np.inf)
+        _, _, flag, info = daqp.solve(Hn[b], gn[b], np.ascontiguousarray(A_), up, lo, sense)
+        if flag >= 1:
+            active[b, rows] = np.asarray(info["lam"])[: rows.size] > 0
+            ok[b] = True
+    return torch.from_numpy(active).to(h.device), torch.from_numpy(ok).to(h.device)

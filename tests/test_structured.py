@@ -1,0 +1,186 @@
+"""The structured native path of the MPC: V and Q rows in one solve, MPC.at, warm starts.
+
+References: cvxpy + Clarabel on the same MPC written with numbers (``reference`` of
+test_mpc.py), the CvxpyLayer path with NativeQP (backend "native-layer"), central
+finite differences.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
+from torch_mpcrl.envs import make
+from torch_mpcrl.mpc import MPC, SoftConstraints
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+
+DT = torch.float64
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    return make("cartpole")
+
+
+@pytest.fixture(scope="module")
+def lqr():
+    return make("lqr")
+
+
+def _rows(task, n, seed):
+    rng = np.random.default_rng(seed)
+    if task.name == "cartpole":
+        states = torch.cat([FALLING, cartpole_states(n - 3, rng, 0.03)])
+    else:
+        states = torch.tensor(rng.normal(scale=0.5, size=(n, 2)), dtype=DT)
+    thetas = torch.stack([perturbed_theta(task, rng, 0.02) for _ in range(n)])
+    with torch.no_grad():
+        u = task.mpc(states, theta=thetas).action
+    lo, hi = task.action_low, task.action_high
+    actions = (u + torch.tensor(rng.normal(scale=0.3, size=u.shape), dtype=DT))
+    if lo is not None:
+        actions = torch.maximum(torch.minimum(actions, hi.to(DT)), lo.to(DT))
+    return states, actions, thetas
+
+
+@pytest.mark.parametrize("name", ["lqr", "cartpole"])
+def test_mixed_v_and_q_rows_match_cvxpy(name, lqr, cartpole):
+    task = {"lqr": lqr, "cartpole": cartpole}[name]
+    states, actions, thetas = _rows(task, 6, 3)
+    fixed = torch.tensor([True, False, True, False, True, False])
+    sol = task.mpc(states, actions, theta=thetas, fixed=fixed)
+    bounds = {} if name == "lqr" else dict(u_min=[-7.0], u_max=[7.0])
+    for i in range(6):
+        v, u0 = reference(task, states[i].numpy(), thetas[i], action=actions[i].numpy() if fixed[i] else None,
+                          **bounds)
+        assert sol.value[i].item() == pytest.approx(v, rel=1e-7, abs=1e-8)
+        np.testing.assert_allclose(sol.action[i].numpy(), u0, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["lqr", "cartpole"])
+def test_fixed_theta_equals_forward_values_actions_and_gradients(name, lqr, cartpole):
+    task = {"lqr": lqr, "cartpole": cartpole}[name]
+    states, actions, thetas = _rows(task, 8, 4)
+    fixed = torch.arange(8) % 3 == 0
+    at = task.mpc.at(thetas)
+    value, u0, grad = at.solve(states, actions, fixed, theta_gradient=True)
+    theta = thetas.clone().requires_grad_(True)
+    sol = task.mpc(states, actions, theta=theta, fixed=fixed)
+    (g_ref,) = torch.autograd.grad(sol.value.sum(), theta)
+    torch.testing.assert_close(value, sol.value.detach(), rtol=1e-12, atol=1e-10)
+    torch.testing.assert_close(u0, sol.action.detach(), rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(grad, g_ref, rtol=1e-10, atol=1e-10)
+
+
+def test_fixed_theta_gradient_matches_finite_differences(cartpole):
+    states, actions, thetas = _rows(cartpole, 4, 5)
+    fixed = torch.tensor([True, False, True, False])
+    _, _, grad = cartpole.mpc.at(thetas).solve(states, actions, fixed, theta_gradient=True)
+    eps = 1e-6
+    for j in (0, 3, 16):  # V0, an entry of L, theta_c
+        e = torch.zeros_like(thetas)
+        e[:, j] = eps
+        vp, _, _ = cartpole.mpc.at(thetas + e).solve(states, actions, fixed)
+        vm, _, _ = cartpole.mpc.at(thetas - e).solve(states, actions, fixed)
+        torch.testing.assert_close(grad[:, j], (vp - vm) / (2 * eps), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["lqr", "cartpole"])
+def test_update_equals_a_fresh_fixed_theta(name, lqr, cartpole):
+    """update() keeps the factorisations when the weights stay (LQR) and rebuilds when they move."""
+    task = {"lqr": lqr, "cartpole": cartpole}[name]
+    states, actions, thetas = _rows(task, 5, 6)
+    at = task.mpc.at(thetas)
+    at.solve(states, actions)
+    new = thetas + 0.01 * torch.randn(thetas.shape, generator=torch.Generator().manual_seed(0), dtype=DT)
+    at.update(new)
+    v1, u1, g1 = at.solve(states, actions, theta_gradient=True)
+    v2, u2, g2 = task.mpc.at(new).solve(states, actions, theta_gradient=True)
+    torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-11)
+    torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("fallback", ["daqp", "ipm"])
+def test_wrong_warm_start_and_the_cold_fallbacks_give_the_optimum(cartpole, fallback):
+    """A warm start that is wrong everywhere, and no active-set updates at all (straight to the
+    cold solver: DAQP or the interior point), end at the Clarabel optimum."""
+    states, actions, thetas = _rows(cartpole, 6, 7)
+    mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
+              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
+              solver_options={"active_set_iterations": 0, "fallback": fallback})
+    refs = [reference(cartpole, states[i].numpy(), thetas[i], u_min=[-7.0], u_max=[7.0])[0] for i in range(6)]
+    k = mpc._program(DT, torch.device("cpu")).k
+    for warm in (torch.ones(6, k, dtype=torch.bool), torch.zeros(6, k, dtype=torch.bool)):
+        mpc._warm[6] = warm
+        value, _, _ = mpc.at(thetas).solve(states)
+        np.testing.assert_allclose(value.numpy(), refs, rtol=1e-7)
+    assert mpc.solver_stats["failures"] == 0
+
+
+def test_the_callers_thread_count_is_restored(lqr):
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        lqr.mpc(torch.zeros(3, 2, dtype=DT))
+        lqr.mpc.at(lqr.theta0[None]).solve(torch.zeros(1, 2, dtype=DT))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_bad_inputs_of_fixed_theta_are_refused(lqr, cartpole):
+    at = cartpole.mpc.at(cartpole.theta0.expand(2, -1))
+    with pytest.raises(ValueError, match="must have 2 rows"):
+        at.solve(torch.zeros(3, 4, dtype=DT))
+    with pytest.raises(ValueError, match="outside the input bounds"):
+        at.solve(torch.zeros(2, 4, dtype=DT), torch.full((2, 1), 8.0, dtype=DT))
+    with pytest.raises(ValueError, match="fixed must be a bool tensor"):
+        at.solve(torch.zeros(2, 4, dtype=DT), torch.zeros(2, 1, dtype=DT), torch.zeros(2))
+    soft = MPC([[1.0]], [[1.0]], horizon=2, cost=_unit_cost, theta0=[0.0],
+               soft=SoftConstraints(C=[[1.0]], D=[[0.0]], e=[1.0], psi=[1.0]))
+    assert soft.backend == "native-layer"  # the slacks have no curvature: the layer path solves it
+    with pytest.raises(ValueError, match="structured native backend"):
+        soft.at(torch.zeros(1, 1, dtype=DT))
+
+
+def _unit_cost(theta):
+    from torch_mpcrl.mpc import QuadraticCost
+    b = theta.shape[0]
+    eye = torch.eye(2, dtype=theta.dtype).expand(b, 2, 2)
+    return QuadraticCost(eye, torch.zeros(b, 2, dtype=theta.dtype), eye[:, :1, :1], theta[:, :1], theta[:, 0])
+
+
+@pytest.mark.parametrize("name,update", [("lqr", "step"), ("cartpole", "batch")])
+def test_training_is_the_same_on_the_structured_and_the_layer_backend(name, update):
+    """Fixed seeds: theta after training equals across backends to solver tolerance."""
+    thetas = {}
+    for backend in ("native", "native-layer"):
+        task = make(name) if name == "lqr" else make(name, episode_length=40)
+        A, B = task.prediction_model()
+        bounds = {} if name == "lqr" else dict(u_min=[-7.0], u_max=[7.0])
+        task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
+                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
+        agents = [AgentSpec("variance", 0, 0.1), AgentSpec("param", 1, 0.1), AgentSpec("action", 2, 0.1)]
+        tr = LockstepQLearning(task, agents, alpha=task.alpha, batch_length=task.batch_length,
+                               p=min(task.p_step, task.batch_length - 1), update=update)
+        for _ in range(2):
+            tr.run_batch()
+        thetas[backend] = tr.theta_tilde
+    torch.testing.assert_close(thetas["native"], thetas["native-layer"], rtol=1e-8, atol=1e-9)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_structured_path_on_cuda(cartpole):
+    states, actions, thetas = _rows(cartpole, 6, 8)
+    mpc = cartpole.mpc
+    cpu = mpc(states, actions, theta=thetas).value
+    mpc.cuda()
+    try:
+        gpu = mpc(states.cuda(), actions.cuda(), theta=thetas.cuda()).value
+        v, _, _ = mpc.at(thetas.cuda()).solve(states.cuda(), actions.cuda())
+    finally:
+        mpc.cpu()
+    torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-10, atol=1e-9)
+    torch.testing.assert_close(v.cpu(), cpu, rtol=1e-10, atol=1e-9)
