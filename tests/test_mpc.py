@@ -293,6 +293,25 @@ def test_bad_inputs_raise_value_errors(lqr, cartpole):
         MPC(np.eye(3), np.eye(2), horizon=3, cost=lqr.cost, theta0=lqr.theta0)
 
 
+def test_array_likes_are_taken_and_other_types_refused(lqr):
+    mpc = lqr.mpc
+    ref = mpc.value(torch.tensor([[0.1, -0.2]], dtype=DT))
+    torch.testing.assert_close(mpc.value(np.array([[0.1, -0.2]])), ref)  # numpy
+    torch.testing.assert_close(mpc.value([[0.1, -0.2]]), ref)  # nested lists
+    torch.testing.assert_close(mpc.q_value([0.1, -0.2], np.array([0.3, 0.0])),
+                               mpc.q_value(torch.tensor([0.1, -0.2], dtype=DT), torch.tensor([0.3, 0.0], dtype=DT)))
+    for bad in ("0.1", None, np.array(["a", "b"]), {"s": 1}):
+        with pytest.raises(TypeError, match="state must be a torch.Tensor or an array of numbers"):
+            mpc(bad)
+
+
+def test_a_value_that_overflows_is_an_error_not_inf(lqr, cartpole):
+    with pytest.raises(MPCSolveError, match="not finite"):
+        lqr.mpc(torch.tensor([[1e300, 0.0]], dtype=DT))
+    with pytest.raises(MPCSolveError, match="not finite"):
+        lqr.mpc.at(lqr.theta0[None]).solve(torch.tensor([[1e300, 0.0]], dtype=DT))
+
+
 def test_not_positive_definite_stage_weight_raises():
     def cost(theta):
         b = theta.shape[0]

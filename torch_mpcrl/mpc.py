@@ -330,6 +330,7 @@ class MPC(torch.nn.Module):
     def _solve_in_thread(self, state, action, theta, differentiable_action: bool, fixed=None) -> MPCSolution:
         n, m, N = self.n_state, self.n_action, self.horizon
         dtype = self.theta.dtype
+        state = _as_tensor(state, "state", dtype, self.theta.device)
         unbatched = state.dim() == 1
         state = _as_batch(state, "state", n, dtype)
         batch = [state.shape[0]]
@@ -402,6 +403,7 @@ class MPC(torch.nn.Module):
         value = value - ((state - state.detach()) * nu_s.detach()).sum(1)
         if action is not None:
             value = value - ((action - action.detach()) * out[3].detach()).sum(1)
+        _check_finite(value)
         sol = MPCSolution(value, u[:, 0], x, u)
         if unbatched and B == 1:
             sol = MPCSolution(*(t[0] for t in sol))
@@ -472,6 +474,7 @@ class MPC(torch.nn.Module):
             value = value + ((state - state.detach()) * dV_ds).sum(1)
             if action is not None:
                 value = value - ((action - action.detach()) * nu).sum(1)  # dQ/da = -mu of u_0 = a
+        _check_finite(value)
         return MPCSolution(value, u[:, 0], x, u)
 
     def _fallback(self, prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol):
@@ -1151,6 +1154,15 @@ def _native_layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tu
     return _recover_results(primal, dual, ctx, batch)
 
 
+def _check_finite(value: torch.Tensor) -> None:
+    """Never return a non-finite value: e.g. a state of 1e300 overflows the quadratic cost."""
+    bad = ~torch.isfinite(value.detach())
+    if bool(bad.any()):
+        rows = torch.nonzero(bad).flatten().tolist()
+        raise MPCSolveError(rows, ["non_finite"] * len(rows),
+                            f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
+
+
 def _discounts(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:
     """gamma^k for k = 0..N, the discount of (5a)."""
     return torch.as_tensor(gamma, dtype=dtype) ** torch.arange(N + 1, dtype=dtype)
@@ -1162,9 +1174,23 @@ def _psd_factor(P: torch.Tensor) -> torch.Tensor:
     return (evecs * evals.clamp(min=0).sqrt()[:, None, :]) @ evecs.mT
 
 
-def _as_batch(t: torch.Tensor, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
-    if not isinstance(t, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor; got {type(t).__name__}")
+def _as_tensor(t, name: str, dtype: torch.dtype, device=None) -> torch.Tensor:
+    """Tensors pass; numpy arrays, lists and numbers become tensors of ``dtype``; else TypeError."""
+    if isinstance(t, torch.Tensor):
+        return t
+    if isinstance(t, (str, bytes, dict)) or t is None:
+        raise TypeError(f"{name} must be a torch.Tensor or an array of numbers; got {type(t).__name__}")
+    try:
+        arr = np.asarray(t)
+    except Exception as err:
+        raise TypeError(f"{name} must be a torch.Tensor or an array of numbers; got {type(t).__name__}") from err
+    if arr.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must be a torch.Tensor or an array of numbers; got an array of {arr.dtype}")
+    return torch.as_tensor(arr, dtype=dtype, device=device)
+
+
+def _as_batch(t, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
+    t = _as_tensor(t, name, dtype)
     if not t.is_floating_point():
         raise ValueError(f"{name} must be a floating tensor of dtype {dtype}; got {t.dtype}")
     if t.dtype != dtype:
