@@ -32,10 +32,11 @@ from typing import Literal, NamedTuple
 import cvxpy as cp
 import numpy as np
 import torch
-from cvxpylayers.interfaces.custom_if import _CvxpyLayer as _CustomLayerFunction
-from cvxpylayers.torch import CvxpyLayer
-from cvxpylayers.torch.cvxpylayer import _flatten_and_batch_params, _recover_results
 
+from torch_mpcrl._cvxpylayers import CustomLayerFunction as _CustomLayerFunction
+from torch_mpcrl._cvxpylayers import CvxpyLayer
+from torch_mpcrl._cvxpylayers import flatten_and_batch_params as _flatten_and_batch_params
+from torch_mpcrl._cvxpylayers import recover_results as _recover_results
 from torch_mpcrl.qp import (NativeQP, QPSolveError, _daqp_active_set, _interior_point, _schur_solve,
                             _solve_active_set)
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 import torch
-from cvxpylayers.interfaces.base import SolverInterface
+from torch_mpcrl._cvxpylayers import SolverInterface
 
 __all__ = ["NativeQP", "QPSolveError"]
 
