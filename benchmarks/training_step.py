@@ -1,61 +1,66 @@
 """Benchmark of the whole training step, ``LockstepQLearning.run_batch`` (not a test).
 
-Builds exactly what train.py runs with ``train.build(train.parse_args(...))``, the
-paper's protocol agents in lockstep:
+The protocols of the speed issue, each built from the task's defaults as train.py builds
+them (alpha, batch length, p, update rule, sigmas):
 
-  LQR       ``--env lqr --explore all --seeds 5``       15 agents, batches of 200 steps, Table I = 25 batches
-  cartpole  ``--env cartpole --explore all --seeds 3``   9 agents, episodes of 300 steps, Table II = 1000 episodes
+  main      cartpole, ``--explore variance``, 1 agent                       1000 x 300 steps   target <= 3 min
+  table2    cartpole, ``--explore all --seeds 3``, 9 agents                 1000 x 300 steps   target <= 5 min
+  seeds20   cartpole, ``--explore all+nograd --seeds 20``, 80 agents        1000 x 300 steps   target <= 20 min
+  table1    LQR, ``--explore all --seeds 5``, 15 agents                     25 x 200 steps
+  lqr1      LQR, ``--explore param``, 1 agent                               25 x 200 steps
 
-and reports agent-steps per second over a few batches after a warm-up batch (the
-first batch also builds the cvxpy layers). The cartpole batches slow down once
-the variance agents' IDW data sets are full (rule (27) from M_max = 5000 points,
-after ceil(5000 / (300 - 110)) = 27 episodes), so one cartpole batch is also timed
-with data sets filled to M_max by random points eta = (theta, s) in the IDW box.
-Wall times of the full protocols are extrapolated from these (Table I: build and
-first batch + 24 measured; Table II: build and first batch + 26 growing batches at
-the mean of the empty and full cost + the rest at the full cost; the final
-exploitation runs of 20 / 100 steps are left out) and printed next to the targets. A cProfile of one batch per task follows (top 18 by cumulative time among
-the project's, cvxpylayers' and scipy's functions and torch's kernels).
+For each, the MPC backend "native" (the structured path: the QP reduced once,
+warm-started active sets, one joint solve per step through ``MPC.at``) and
+"native-layer" (the previous default: the CvxpyLayer with the NativeQP interior point,
+two layer calls per step) run the same agents side by side in this process, batch by
+batch interleaved, and the ratio is printed. A cartpole batch slows down once the
+variance agents' IDW data sets are full (M_max = 5000 after 27 episodes), so one batch
+is also timed with the data sets filled by random points, and the protocol's wall time
+is extrapolated from both (the final exploitation run is left out). The load average
+is printed at the start and the end.
 
-Run:  python benchmarks/training_step.py [--batches 3] [--threads N] [--no-profile]
-      (about 2-4 minutes on 2 cores; train.py runs with torch's default thread count)
+Run:  python benchmarks/training_step.py [--protocols main table2 ...] [--batches 2] [--threads N]
+      (a few minutes on 2 cores; without --threads torch's default count is used, as a
+      user embedding the layer would have it)
 """
 
 from __future__ import annotations
 
 import argparse
-import cProfile
-import io
 import math
-import pstats
+import os
 import statistics
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # train.py lives in the repository root
-import train  # noqa: E402
+from torch_mpcrl.envs import make
+from torch_mpcrl.mpc import MPC
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
 
-PROTOCOLS = {  # env: (train.py flags, target wall time of the full protocol in s)
-    "lqr": (["--env", "lqr", "--explore", "all", "--seeds", "5"], 20.0),
-    "cartpole": (["--env", "cartpole", "--explore", "all", "--seeds", "3"], 30 * 60.0),
+PAPER = ("variance", "param", "action")
+PROTOCOLS = {  # name: (env, explorers, seeds, target seconds or None)
+    "main": ("cartpole", ("variance",), 1, 3 * 60.0),
+    "table2": ("cartpole", PAPER, 3, 5 * 60.0),
+    "seeds20": ("cartpole", PAPER + ("variance-nograd",), 20, 20 * 60.0),
+    "table1": ("lqr", PAPER, 5, None),
+    "lqr1": ("lqr", ("param",), 1, None),
 }
 
 
-def timed(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
-def build(env: str):
-    flags, _ = PROTOCOLS[env]
-    torch.manual_seed(0)
-    args = train.parse_args(flags + ["--no-progress", "--logdir", tempfile.gettempdir()])
-    return train.build(args)
+def build(name: str, backend: str) -> LockstepQLearning:
+    env, explorers, seeds, _ = PROTOCOLS[name]
+    task = make(env)
+    if backend != "native":
+        A, B = task.prediction_model()
+        bounds = {} if env == "lqr" else dict(u_min=[-task.config.action_max], u_max=[task.config.action_max])
+        task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
+                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
+    cfg = task.config
+    agents = [AgentSpec(e, s, cfg.action_noise_std if e == "action" else cfg.parameter_noise_std)
+              for e in explorers for s in range(seeds)]
+    return LockstepQLearning(task, agents, alpha=task.alpha, batch_length=task.batch_length, p=task.p_step,
+                             max_samples=task.idw_max_points, update=cfg.q_update)
 
 
 def fill_datasets(trainer, gen: torch.Generator) -> None:
@@ -69,72 +74,62 @@ def fill_datasets(trainer, gen: torch.Generator) -> None:
         ds.add(eta, 100.0 * torch.rand(k, generator=gen, dtype=lo.dtype))
 
 
-def profile(trainer, top: int = 18) -> str:
-    prof = cProfile.Profile()
-    prof.enable()
-    trainer.run_batch()
-    prof.disable()
-    out = io.StringIO()
-    # the project's, cvxpylayers' and scipy's functions and torch's kernels; not nn.Module/autograd plumbing
-    pstats.Stats(prof, stream=out).sort_stats("cumulative").print_stats(
-        "torch_mpcrl|cvxpylayers|scipy|qlearning|built-in method (torch|apply)", top)
-    text = out.getvalue()
-    return text[text.index("   ncalls"):].rstrip()  # drop pstats' header lines
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
-def fmt_time(s: float) -> str:
+def fmt(s: float) -> str:
     return f"{s:.1f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batches", type=int, default=3, help="measured batches after the warm-up batch")
+    parser.add_argument("--protocols", nargs="+", default=list(PROTOCOLS), choices=list(PROTOCOLS))
+    parser.add_argument("--batches", type=int, default=2, help="measured batches per backend (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
-    parser.add_argument("--env", nargs="+", default=list(PROTOCOLS), choices=list(PROTOCOLS))
-    parser.add_argument("--no-profile", dest="profile", action="store_false")
+    parser.add_argument("--no-layer", dest="layer", action="store_false",
+                        help="skip the native-layer baseline (slow on the 80-agent protocol)")
     opts = parser.parse_args()
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    torch.set_default_dtype(torch.float64)  # as train.main does
-    print(f"LockstepQLearning.run_batch, torch threads = {torch.get_num_threads()}, "
-          f"{opts.batches} measured batches after one warm-up batch (median)")
-    rows, profiles = [], {}
-    for env in opts.env:
-        t0 = time.perf_counter()
-        task, trainer = build(env)
-        trainer.run_batch()
-        first = time.perf_counter() - t0  # build + first batch (which builds the cvxpy layers)
-        A, b = len(trainer.agents), trainer.b
-        steady = statistics.median(timed(trainer.run_batch) for _ in range(opts.batches))
-        total = task.total_batches
-        line = dict(env=env, agents=A, b=b, first=first, steady=steady, full=None)
-        n_grow = math.ceil(max((ds.max_samples for ds in trainer.datasets.values()), default=math.inf)
-                           / (b - trainer.p))  # batches until the IDW data sets are full
-        if n_grow < total:  # they fill up during the protocol: as many batches again with full ones
-            fill_datasets(trainer, torch.Generator().manual_seed(0))
-            line["full"] = statistics.median(timed(trainer.run_batch) for _ in range(opts.batches))
-            line["total"] = first + (n_grow - 1) * (steady + line["full"]) / 2 + (total - n_grow) * line["full"]
-        else:
-            line["total"] = first + (total - 1) * steady
-        line["n_batches"] = total
-        rows.append(line)
-        if opts.profile:
-            profiles[env] = profile(trainer)  # one more batch (data sets full for cartpole)
-
-    print(f"\n{'task':<9} {'agents':>6} {'steps/batch':>11} {'build+1st':>10} {'batch':>8} {'agent-steps/s':>13} "
-          f"{'batch, D full':>13} {'agent-steps/s':>13} {'protocol':>14} {'extrapolated':>12} {'target':>8}")
-    for r in rows:
-        sps = r["agents"] * r["b"] / r["steady"]
-        full = ("-", "-") if r["full"] is None else (f"{r['full']:.2f} s", f"{r['agents'] * r['b'] / r['full']:.0f}")
-        target = PROTOCOLS[r["env"]][1]
-        proto = f"{r['n_batches']} x {r['b']} steps"
-        ok = "ok" if r["total"] <= target else "MISSED"
-        print(f"{r['env']:<9} {r['agents']:>6} {r['b']:>11} {r['first']:>8.2f} s {r['steady']:>6.2f} s {sps:>13.0f} "
-              f"{full[0]:>13} {full[1]:>13} {proto:>14} {fmt_time(r['total']):>12} "
-              f"{'<= ' + fmt_time(target):>8} {ok}")
-    for env, text in profiles.items():
-        what = "data sets full" if env == "cartpole" else "after the measured batches"
-        print(f"\ncProfile of one {env} batch ({what}), top 18 by cumulative time:\n{text}")
+    print(f"run_batch per backend, torch threads = {torch.get_num_threads()}, load average at start "
+          f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them)")
+    backends = ["native", "native-layer"] if opts.layer else ["native"]
+    print(f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch':>8} {'agent-steps/s':>13} {'batch, D full':>13} "
+          f"{'extrapolated':>12} {'target':>9} {'layer/native':>12}")
+    for name in opts.protocols:
+        env, _, _, target = PROTOCOLS[name]
+        trainers = {b: build(name, b) for b in backends}
+        for tr in trainers.values():
+            tr.run_batch()  # warm-up: builds the programs / layers
+        times = {b: [] for b in backends}
+        for _ in range(opts.batches):  # interleaved batch by batch
+            for b, tr in trainers.items():
+                times[b].append(timed(tr.run_batch))
+        full = {}
+        any_tr = next(iter(trainers.values()))
+        total = any_tr.task.total_batches
+        n_grow = (math.ceil(max(ds.max_samples for ds in any_tr.datasets.values()) / (any_tr.b - any_tr.p))
+                  if any_tr.datasets else total)
+        if n_grow < total:
+            for b, tr in trainers.items():
+                fill_datasets(tr, torch.Generator().manual_seed(0))
+            for b, tr in trainers.items():
+                full[b] = timed(tr.run_batch)
+        steady = {b: statistics.median(t) for b, t in times.items()}
+        for b in backends:
+            A, steps = len(trainers[b].agents), trainers[b].b
+            if b in full:
+                wall = (n_grow * (steady[b] + full[b]) / 2 + (total - n_grow) * full[b])
+            else:
+                wall = total * steady[b]
+            ratio = f"{steady['native-layer'] / steady['native']:.1f}x" if b == "native-layer" else ""
+            tgt = "" if target is None else ("<= " + fmt(target) + (" ok" if wall <= target else " MISSED"))
+            print(f"{name:<8} {A:>6} {b:<12} {steady[b]:>6.2f} s {A * steps / steady[b]:>13.0f} "
+                  f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>9} {ratio:>12}")
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import torch
 
 from torch_mpcrl.explore import make_explorer
 from torch_mpcrl.idw import IDWVariance
-from torch_mpcrl.mpc import MPCSolveError
+from torch_mpcrl.mpc import MPCSolveError, _one_thread
 
 __all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "TrainingError", "td_error", "p_step_targets"]
 
@@ -235,7 +235,8 @@ class LockstepQLearning:
         snapshot = {k: getattr(self, k) for k in ("theta", "theta_tilde", "theta_bar", "state")}
         rng = [g.get_state() for g in self.generators]
         try:
-            return self._run_batch()
+            with _one_thread():  # small kernels: torch's thread pool only costs here (benchmarks/README.md)
+                return self._run_batch()
         except TrainingError:
             for k, v in snapshot.items():
                 setattr(self, k, v)
@@ -403,7 +404,7 @@ class LockstepQLearning:
         theta = self.theta_tilde
         states, actions = [s], []
         cost = torch.zeros(A, dtype=s.dtype, device=s.device)
-        with torch.no_grad():
+        with torch.no_grad(), _one_thread():
             for _ in range(steps):
                 a = self.mpc(s, theta=theta).action
                 cost += self.task.stage_cost(s, a)
