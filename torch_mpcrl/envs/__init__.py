@@ -1,7 +1,9 @@
 """The paper's two simulation tasks (section VI): true systems, stage costs, their MPCs.
 
 ``ENVS`` maps a task name to its class; ``make(name, **overrides)`` builds a
-task from its ``Config`` with some fields replaced.
+task from its ``Config`` with some fields replaced. Both tasks implement
+:class:`torch_mpcrl.Task` (what the trainer needs; ``defaults`` holds the
+paper's training settings).
 
 Each task exposes, batched in torch float64 with a leading batch dimension:
 ``initial_state``, ``step`` (the true system), ``stage_cost`` (the RL cost L),

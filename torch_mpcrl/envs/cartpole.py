@@ -92,6 +92,7 @@ import torch
 
 from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _theta_bounds,
                               quadratic_cost_type)
+from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["Config", "CartPole"]
 
@@ -261,6 +262,18 @@ class CartPole:
         self.theta0 = torch.tensor(np.concatenate([[0.0], L0[rows, cols], [cfg.theta_c0]]),
                                    dtype=torch.float64)
         self.theta_names = (["V0"] + [f"L_{i}_{j}" for i, j in zip(rows, cols)] + ["theta_c"])
+
+    state_names = ["z", "z_dot", "phi", "phi_dot"]
+    """Labels of the state entries (figures)."""
+
+    @property
+    def defaults(self) -> TaskDefaults:
+        """The training defaults of ``config`` (the paper's), as a :class:`~torch_mpcrl.TaskDefaults`."""
+        cfg = self.config
+        return TaskDefaults(total_batches=int(cfg.total_batches), exploitation_steps=int(cfg.exploitation_steps),
+                            alpha=float(cfg.alpha), p_step=int(cfg.p_step), idw_max_points=int(cfg.idw_max_points),
+                            action_noise_std=float(cfg.action_noise_std),
+                            parameter_noise_std=float(cfg.parameter_noise_std), q_update=cfg.q_update)
 
     # ------------------------------------------------------------------ true system
     def _continuous_linearisation(self) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,9 @@ Choices the paper leaves open, and what this module does
 --------------------------------------------------------
 * **Form of A.** The printed symmetric form kappa*[[cos, sin], [sin, cos]]
   (eigenvalues 1.237 and 0.525, open-loop unstable), not the rotation
-  [[c, s], [-s, c]]: only the printed form reproduces Table I (DESIGN.md).
+  [[c, s], [-s, c]]: only the printed form reproduces Table I (with it,
+  Gaussian action noise sigma = 0.1 costs about 130 over 5000 steps, paper
+  132.66; the rotation form does not reproduce it).
 * **a_ref** ("found accordingly"): the input that makes s_ref an equilibrium
   of the *true* system, a_ref = B^{-1} (I - A) s_ref = [-0.02152, -0.02630].
 * **Initial state.** s0 = 0 (``Config.initial_state``), one continuing run;
@@ -35,8 +37,8 @@ Choices the paper leaves open, and what this module does
   weights of (36), not re-solved when theta changes.
 * **Scale of the MPC cost.** ``Config.stage_cost_scale`` multiplies both the
   stage weight I_4 and P. 1.0 is (36) as printed (unit weights); 0.5 puts the
-  MPC cost on the scale of L (whose weights are 1/2). See DESIGN.md,
-  "Reproduction": with 1.0, Q_theta has twice the true curvature.
+  MPC cost on the scale of L (whose weights are 1/2): with 1.0, Q_theta has
+  twice the true curvature (and V0 drifts).
 * **Input bounds.** None in the paper: ``action_low``/``action_high`` are
   tensors of -inf/+inf (so ``torch.clamp`` is a no-op) and the MPC is built
   with ``u_min = u_max = None``.
@@ -60,6 +62,7 @@ import torch
 
 from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _theta_bounds,
                               quadratic_cost_type)
+from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["Config", "LQR", "symmetric_matrix"]
 
@@ -225,6 +228,18 @@ class LQR:
 
         self.theta0 = torch.tensor(np.concatenate([s_ref, u_ref0, [0.0]]), dtype=torch.float64)
         self.theta_names = ["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]
+
+    state_names = ["s0", "s1"]
+    """Labels of the state entries (figures)."""
+
+    @property
+    def defaults(self) -> TaskDefaults:
+        """The training defaults of ``config`` (the paper's), as a :class:`~torch_mpcrl.TaskDefaults`."""
+        cfg = self.config
+        return TaskDefaults(total_batches=int(cfg.total_batches), exploitation_steps=int(cfg.exploitation_steps),
+                            alpha=float(cfg.alpha), p_step=int(cfg.p_step), idw_max_points=int(cfg.idw_max_points),
+                            action_noise_std=float(cfg.action_noise_std),
+                            parameter_noise_std=float(cfg.parameter_noise_std), q_update=cfg.q_update)
 
     # ------------------------------------------------------------------ true system
     def true_model(self) -> tuple[np.ndarray, np.ndarray]:
