@@ -28,7 +28,7 @@ def test_short_run_of_each_explorer(env, explore):
     assert tr.global_step == 24 and tr.batch == 2
     assert torch.isfinite(tr.theta_tilde).all() and torch.isfinite(tr.exploration_cost).all()
     moved = (tr.theta_bar - tr.theta).norm(dim=1)
-    if explore in ("param", "variance", "variance-nograd"):
+    if explore in ("param", "variance", "variance-nograd", "variance-randdir"):
         assert bool((moved > 0).all())
     else:
         assert bool((moved == 0).all())

@@ -12,22 +12,27 @@ Every explorer has the same two methods, called by the trainer on the rows
 Each agent owns a ``torch.Generator``, so an agent's noise does not depend on
 which other agents run beside it.
 
-===================  ==========================================================  ===========
-name                 scheme                                                      paper
-===================  ==========================================================  ===========
-``none``             greedy, no exploration                                      -
-``action``           a = pi_theta(s) + zeta_a, clipped to the action bounds      (15)
-``param``            theta_bar = theta + zeta_p, greedy in Q_theta_bar           (16)-(17)
-``variance``         theta_bar = theta + beta (sat(grad r^2, +-2 sigma) + zeta/2)  (29)-(31)
-``variance-nograd``  theta_bar = theta + beta zeta_p / 2 (ablation: no gradient)  -
-===================  ==========================================================  ===========
+====================  ==========================================================  ===========
+name                  scheme                                                      paper
+====================  ==========================================================  ===========
+``none``              greedy, no exploration                                      -
+``action``            a = pi_theta(s) + zeta_a, clipped to the action bounds      (15)
+``param``             theta_bar = theta + zeta_p, greedy in Q_theta_bar           (16)-(17)
+``variance``          theta_bar = theta + beta (sat(grad r^2, +-2 sigma) + zeta/2)  (29)-(31)
+``variance-nograd``   theta_bar = theta + beta zeta_p / 2 (ablation: no gradient)  -
+``variance-randdir``  the gradient term replaced by a uniformly random direction    -
+                      of the same saturated length (ablation: direction control)
+====================  ==========================================================  ===========
+
+The saturation sat of (30) has three readings (``saturation=``, see
+:func:`saturate`): componentwise (literal), by the Euclidean norm, by the max-norm.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from typing import Literal, Protocol
 
 import torch
 
@@ -39,6 +44,8 @@ __all__ = [
     "ActionNoise",
     "ParameterNoise",
     "VarianceExploration",
+    "SATURATIONS",
+    "saturate",
     "EXPLORERS",
     "make_explorer",
 ]
@@ -142,6 +149,49 @@ class ParameterNoise(NoExploration):
         return theta + self._noise(theta, generators)
 
 
+SATURATIONS = ("componentwise", "norm", "max")
+"""Readings of the bound sat(., -2 sigma_p, 2 sigma_p) of (30), see :func:`saturate`."""
+
+
+def saturate(grad: torch.Tensor, bound: float, saturation: str = "componentwise",
+             scale: torch.Tensor | None = None) -> torch.Tensor:
+    """The saturation of (30), ``sat(grad, -bound, bound)``, row by row, in one of three readings.
+
+    Parameters
+    ----------
+    grad : torch.Tensor
+        (A, p), one gradient per row.
+    bound : float
+        The bound, 2 sigma_p in (30).
+    saturation : {"componentwise", "norm", "max"}
+        ``"componentwise"`` clamps every component to [-bound, bound] (the literal
+        reading of sat); ``"norm"`` scales the row to Euclidean length <= bound,
+        grad min(1, bound / |grad|); ``"max"`` scales the row so that its largest
+        component is <= bound, grad min(1, bound / max_i |grad_i|). The last two
+        keep the gradient's direction.
+    scale : torch.Tensor, optional
+        (p,) per-parameter scale of the noise (``noise_scale="normalised"``). The
+        bound then holds in the noise's coordinates: grad / scale is saturated and
+        multiplied back by scale, so componentwise reads |grad_i| <= bound scale_i
+        and norm/max bound |grad / scale| or max_i |grad_i / scale_i|.
+
+    Returns
+    -------
+    torch.Tensor
+        (A, p) saturated gradient.
+    """
+    if saturation not in SATURATIONS:
+        raise ValueError(f"saturation must be one of {SATURATIONS}; got {saturation!r}")
+    u = grad if scale is None else grad / scale.to(grad)
+    if saturation == "componentwise":
+        u = u.clamp(-bound, bound)
+    else:
+        size = u.norm(dim=-1, keepdim=True) if saturation == "norm" else u.abs().amax(dim=-1, keepdim=True)
+        factor = torch.where(size > bound, bound / size.clamp_min(torch.finfo(u.dtype).tiny), 1.0)
+        u = u * factor
+    return u if scale is None else u * scale.to(grad)
+
+
 class VarianceExploration(ParameterNoise):
     """Variance-based perturbation in parameter space, (29)-(31).
 
@@ -162,31 +212,50 @@ class VarianceExploration(ParameterNoise):
     datasets : sequence of IDWVariance
         One data set per agent that uses this explorer, in row order.
     scale : torch.Tensor, optional
-        Per-parameter noise scale (p,), as for :class:`ParameterNoise`.
+        Per-parameter noise scale (p,), as for :class:`ParameterNoise`; the bound
+        of (30) then holds in the scaled coordinates (see :func:`saturate`).
     beta_a, omega : float
         GLIE decay of the whole perturbation.
     use_gradient : bool
         False gives the ablation theta + beta zeta_p / 2 (no gradient term).
+    saturation : {"componentwise", "norm", "max"}
+        Reading of the bound of (30), see :func:`saturate`.
+    direction : {"gradient", "random"}
+        ``"random"`` is the direction-control ablation ``variance-randdir``: the
+        saturated gradient is computed as for ``variance`` and replaced by a
+        uniformly random unit direction (drawn from the agent's generator, before
+        the noise) times the saturated gradient's length; with a noise ``scale``
+        direction and length are taken in the scaled coordinates.
 
     Attributes
     ----------
     last_gradient : torch.Tensor or None
-        The saturated gradient (A, p) of the last ``perturb`` call.
+        The gradient term (A, p) of the last ``perturb`` call (saturated gradient,
+        or its random-direction replacement).
     """
 
     name = "variance"
 
     def __init__(self, sigma: float, value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
                  datasets: Sequence[IDWVariance], scale: torch.Tensor | None = None,
-                 beta_a: float = 1.0, omega: float = 0.0, use_gradient: bool = True) -> None:
+                 beta_a: float = 1.0, omega: float = 0.0, use_gradient: bool = True,
+                 saturation: str = "componentwise", direction: str = "gradient") -> None:
         super().__init__(sigma, scale)
         if omega < 0:
             raise ValueError(f"omega must be >= 0; got {omega}")
+        if saturation not in SATURATIONS:
+            raise ValueError(f"saturation must be one of {SATURATIONS}; got {saturation!r}")
+        if direction not in ("gradient", "random"):
+            raise ValueError(f"direction must be 'gradient' or 'random'; got {direction!r}")
         self.value = value
         self.datasets = list(datasets)
         self.beta_a, self.omega = float(beta_a), float(omega)
         self.use_gradient = bool(use_gradient)
-        self.name = "variance" if use_gradient else "variance-nograd"
+        self.saturation, self.direction = saturation, direction
+        if not use_gradient:
+            self.name = "variance-nograd"
+        else:
+            self.name = "variance" if direction == "gradient" else "variance-randdir"
         self.last_gradient: torch.Tensor | None = None
 
     def variance_gradient(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -209,13 +278,23 @@ class VarianceExploration(ParameterNoise):
             (grad,) = torch.autograd.grad(torch.stack(r2).sum(), theta)
         return grad
 
+    def gradient_term(self, theta: torch.Tensor, state: torch.Tensor,
+                      generators: Sequence[torch.Generator]) -> torch.Tensor:
+        """The first term of (29): sat(grad r^2) of (30), or its random-direction replacement."""
+        if not self.use_gradient:
+            return torch.zeros_like(theta)
+        scale = None if self.scale is None else self.scale.to(theta)
+        grad = saturate(self.variance_gradient(theta, state), 2.0 * self.sigma, self.saturation, scale)  # (30)
+        if self.direction == "gradient":
+            return grad
+        length = (grad if scale is None else grad / scale).norm(dim=1, keepdim=True)
+        z = _gaussian(theta.shape[1:], generators, theta)
+        unit = z / z.norm(dim=1, keepdim=True)  # uniform on the sphere
+        return length * (unit if scale is None else unit * scale)
+
     def perturb(self, theta, state, generators, step):  # noqa: D102
         beta = self.beta_a * math.exp(-self.omega * step)
-        bound = 2.0 * self.sigma
-        if self.use_gradient:
-            grad = self.variance_gradient(theta, state).clamp(-bound, bound)  # (30)
-        else:
-            grad = torch.zeros_like(theta)
+        grad = self.gradient_term(theta, state, generators)
         self.last_gradient = grad
         return theta + beta * (grad + 0.5 * self._noise(theta, generators))  # (29)
 
@@ -226,13 +305,22 @@ EXPLORERS: dict[str, type] = {
     "param": ParameterNoise,
     "variance": VarianceExploration,
     "variance-nograd": VarianceExploration,
+    "variance-randdir": VarianceExploration,
 }
-"""Explorer name -> class. ``variance-nograd`` is ``VarianceExploration(use_gradient=False)``."""
+"""Explorer name -> class. ``variance-nograd`` is ``VarianceExploration(use_gradient=False)``,
+``variance-randdir`` is ``VarianceExploration(direction="random")``."""
 
 
 def make_explorer(name: str, sigma: float, *, action_low=None, action_high=None, scale=None,
-                  value=None, datasets=(), beta_a: float = 1.0, omega: float = 0.0) -> Explorer:
-    """Build the explorer ``name`` of :data:`EXPLORERS` with its noise level ``sigma``."""
+                  value=None, datasets=(), beta_a: float = 1.0, omega: float = 0.0,
+                  saturation: Literal["componentwise", "norm", "max"] = "componentwise") -> Explorer:
+    """Build the explorer ``name`` of :data:`EXPLORERS` with its noise level ``sigma``.
+
+    ``saturation`` is the reading of the bound (30) for the variance explorers
+    (see :func:`saturate`); the other explorers ignore it.
+    """
+    if saturation not in SATURATIONS:
+        raise ValueError(f"saturation must be one of {SATURATIONS}; got {saturation!r}")
     if name not in EXPLORERS:
         raise ValueError(f"unknown explorer {name!r}; choose from {sorted(EXPLORERS)}")
     if name == "none":
@@ -242,4 +330,5 @@ def make_explorer(name: str, sigma: float, *, action_low=None, action_high=None,
     if name == "param":
         return ParameterNoise(sigma, scale)
     return VarianceExploration(sigma, value, datasets, scale, beta_a, omega,
-                               use_gradient=(name == "variance"))
+                               use_gradient=(name != "variance-nograd"), saturation=saturation,
+                               direction="random" if name == "variance-randdir" else "gradient")

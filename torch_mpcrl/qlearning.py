@@ -9,6 +9,9 @@ Each agent a has three parameter vectors (rows of (A, p) tensors):
                  theta_tilde += alpha delta_tilde grad_theta_tilde Q_theta_tilde(s_k, a_k),
                  delta_tilde = L(s_k, a_k) + gamma V_theta_tilde(s_k+1) - Q_theta_tilde(s_k, a_k),
                  and copied into theta at the next batch boundary (line 5).
+                 (14) is an SGD step of size alpha on the semi-gradient loss
+                 -(delta.detach() Q_theta_tilde).sum(); other torch optimisers
+                 and a batch Gauss-Newton step are options.
 
 Every step solves the MPC once for all agents' policy and bootstrap values
 (V at s_k+1 under theta_bar and theta_tilde, one batched call) and once for
@@ -21,20 +24,27 @@ Algorithm 1, which reads the data set only at batch starts.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import torch
 
-from torch_mpcrl.explore import make_explorer
+from torch_mpcrl.explore import SATURATIONS, make_explorer
 from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.mpc import MPCSolveError
 
-__all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "TrainingError", "td_error", "p_step_targets"]
+__all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "TrainingError", "td_error", "p_step_targets",
+           "gauss_newton_step", "UPDATES", "OPTIMIZERS"]
+
+UPDATES = ("step", "batch", "gauss-newton")
+"""Values of ``LockstepQLearning(update=...)``."""
+OPTIMIZERS = ("sgd", "momentum", "adam")
+"""Named optimisers of ``LockstepQLearning(optimizer=...)``."""
 
 
 class TrainingError(RuntimeError):
@@ -126,6 +136,42 @@ def p_step_targets(costs: torch.Tensor, values: torch.Tensor, gamma: float, p: i
     return windows @ disc + gamma**p * values[:, p:]
 
 
+def gauss_newton_step(grads: torch.Tensor, deltas: torch.Tensor, regularisation: float = 1e-6) -> torch.Tensor:
+    """The Gauss-Newton (least-squares) direction of a batch, (sum g g' + lambda I)^-1 sum delta g.
+
+    With ``update="gauss-newton"`` the trainer sets theta_tilde = theta + alpha d
+    at the batch boundary, d this direction: the regularised least-squares fit
+    of the TD errors by the Q gradients (what mpcrl calls second-order LSTD
+    Q-learning with an approximate Hessian). The paper prints only the
+    first-order (14).
+
+    Parameters
+    ----------
+    grads : torch.Tensor
+        (A, b, p) g_k = grad_theta Q_theta(s_k, a_k) of each step of the batch.
+    deltas : torch.Tensor
+        (A, b) TD errors delta_k.
+    regularisation : float
+        Relative Tikhonov term: lambda = regularisation * trace(sum g g') / p per
+        row (a fraction of the mean eigenvalue), so it does not depend on the
+        scale of Q. A row whose lambda is 0 gets the minimum-norm solution.
+
+    Returns
+    -------
+    torch.Tensor
+        (A, p) directions d.
+    """
+    if grads.dim() != 3 or deltas.shape != grads.shape[:2]:
+        raise ValueError(f"grads must be (A, b, p) and deltas (A, b); got {tuple(grads.shape)}, {tuple(deltas.shape)}")
+    p = grads.shape[-1]
+    h = grads.transpose(1, 2) @ grads  # (A, p, p)
+    rhs = (deltas[:, :, None] * grads).sum(1)  # (A, p)
+    lam = regularisation * h.diagonal(dim1=1, dim2=2).sum(1) / p
+    h = h + lam[:, None, None] * torch.eye(p, dtype=h.dtype, device=h.device)
+    driver = "gelsd" if h.device.type == "cpu" else None
+    return torch.linalg.lstsq(h, rhs[:, :, None], driver=driver).solution[:, :, 0]
+
+
 def _agent_seed(spec: AgentSpec) -> int:
     """A seed that depends only on the agent (its explorer and seed), not on its neighbours."""
     key = f"{spec.explore}/{spec.seed}" + (f"/{spec.sigma!r}" if spec.sweep else "")
@@ -151,10 +197,13 @@ class LockstepQLearning:
         Steps of the V-targets (26), 1 <= p < b.
     max_samples : int
         M_max of the IDW data sets (27).
-    update : {"step", "batch"}
+    update : {"step", "batch", "gauss-newton"}
         ``"step"``: theta_tilde follows (14) at every step (literal). ``"batch"``:
         theta_tilde stays at theta during the batch and the boundary applies the
-        batch mean of the increments alpha delta grad Q.
+        batch mean of the increments alpha delta grad Q. ``"gauss-newton"``:
+        theta_tilde stays at theta during the batch and the boundary sets
+        theta + alpha (sum g g' + lambda I)^-1 sum delta g over the batch's steps
+        (:func:`gauss_newton_step`; not printed in the paper).
     weighting : {"exp", "inverse"}
         IDW weighting (21) or (20).
     noise_scale : {"absolute", "normalised"}
@@ -166,28 +215,69 @@ class LockstepQLearning:
         Where grad_theta r^2 of (29) is evaluated: at the state of the batch
         start (literal: r^2(theta, s) at the current s), or averaged over the
         states visited in the previous batch (a smoother direction).
+    saturation : {"componentwise", "norm", "max"}
+        Reading of the bound sat(., -2 sigma, 2 sigma) of (30) for the variance
+        explorers (see :func:`torch_mpcrl.explore.saturate`); componentwise is literal.
+    optimizer : {"sgd", "momentum", "adam"} or callable
+        The optimiser that updates theta_tilde, an (A, p) leaf tensor it owns, on
+        the semi-gradient loss -(delta.detach() Q_theta_tilde).sum() (rows are
+        independent, so per-element optimisers keep agents independent).
+        ``"sgd"`` is SGD(lr=alpha), i.e. (14) exactly; ``"momentum"`` is
+        SGD(lr=alpha, momentum=0.9); ``"adam"`` is Adam(lr=alpha). A callable gets
+        ``[theta_tilde]`` and returns a ``torch.optim.Optimizer`` (its own lr).
+        With ``update="batch"`` it steps once per batch on the batch-mean gradient;
+        with ``"gauss-newton"`` once per batch on minus the Gauss-Newton direction
+        (so "sgd" gives theta + alpha d).
+    lr_scheduler : callable, optional
+        ``lr_scheduler(optimizer)`` -> a ``torch.optim.lr_scheduler`` object, stepped
+        once at the end of every batch.
+    project_bounds : bool
+        Clip theta_tilde to ``task.theta_bounds()`` after every optimiser step.
+    gn_regularisation : float
+        Relative regulariser of ``update="gauss-newton"``: lambda =
+        gn_regularisation * trace(sum g g') / p.
+
+    Attributes
+    ----------
+    last_td, last_grad_q : torch.Tensor
+        TD errors (A, b) and gradients grad_theta Q (A, b, p) of the last batch.
     """
 
     def __init__(self, task: Any, agents: Sequence[AgentSpec], alpha: float, batch_length: int,
-                 p: int, max_samples: int = 5000, update: Literal["step", "batch"] = "step",
+                 p: int, max_samples: int = 5000,
+                 update: Literal["step", "batch", "gauss-newton"] = "step",
                  weighting: Literal["exp", "inverse"] = "exp",
                  noise_scale: Literal["absolute", "normalised"] = "absolute",
                  beta_a: float = 1.0, omega: float = 0.0,
-                 variance_states: Literal["batch_start", "previous_batch"] = "batch_start") -> None:
+                 variance_states: Literal["batch_start", "previous_batch"] = "batch_start",
+                 saturation: Literal["componentwise", "norm", "max"] = "componentwise",
+                 optimizer: str | Callable[[list[torch.Tensor]], torch.optim.Optimizer] = "sgd",
+                 lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
+                 project_bounds: bool = False, gn_regularisation: float = 1e-6) -> None:
         if not agents:
             raise ValueError("agents must not be empty")
         if not 1 <= p < batch_length:
             raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
-        if update not in ("step", "batch"):
-            raise ValueError(f"update must be 'step' or 'batch'; got {update!r}")
+        if update not in UPDATES:
+            raise ValueError(f"update must be one of {UPDATES}; got {update!r}")
         if variance_states not in ("batch_start", "previous_batch"):
             raise ValueError(f"variance_states must be 'batch_start' or 'previous_batch'; got {variance_states!r}")
         if noise_scale not in ("absolute", "normalised"):
             raise ValueError(f"noise_scale must be 'absolute' or 'normalised'; got {noise_scale!r}")
+        if saturation not in SATURATIONS:
+            raise ValueError(f"saturation must be one of {SATURATIONS}; got {saturation!r}")
+        if not (callable(optimizer) or optimizer in OPTIMIZERS):
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS} or a callable; got {optimizer!r}")
+        if lr_scheduler is not None and not callable(lr_scheduler):
+            raise TypeError(f"lr_scheduler must be None or a callable optimizer -> scheduler; got {lr_scheduler!r}")
+        if not (math.isfinite(gn_regularisation) and gn_regularisation >= 0):
+            raise ValueError(f"gn_regularisation must be finite and >= 0; got {gn_regularisation}")
         self.task, self.mpc = task, task.mpc
         self.agents = list(agents)
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
         self.update, self.variance_states = update, variance_states
+        self.saturation, self.project_bounds = saturation, bool(project_bounds)
+        self.gn_regularisation = float(gn_regularisation)
         self.gamma = float(task.gamma)
         A = len(self.agents)
         theta0 = self.mpc.theta.detach()
@@ -210,10 +300,14 @@ class LockstepQLearning:
             explorer = make_explorer(name, sigma, action_low=task.action_low,
                                      action_high=task.action_high, scale=scale,
                                      value=lambda s, th: self.mpc.value(s, theta=th),
-                                     datasets=datasets, beta_a=beta_a, omega=omega)
+                                     datasets=datasets, beta_a=beta_a, omega=omega,
+                                     saturation=saturation)
             self.groups[(name, sigma)] = (explorer, torch.tensor(rows, dtype=torch.long, device=device))
         self.theta = theta0.expand(A, -1).clone()
-        self.theta_tilde = self.theta.clone()
+        self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns, updated in place
+        self._bounds = (low.to(theta0), high.to(theta0))
+        self.optimizer = self._make_optimizer(optimizer)
+        self.lr_scheduler = lr_scheduler(self.optimizer) if lr_scheduler is not None else None
         self.theta_bar = self.theta.clone()
         self.state = task.initial_state(A).to(theta0)
         self.global_step = 0
@@ -221,6 +315,54 @@ class LockstepQLearning:
         self.exploration_cost = torch.zeros(A, dtype=dtype, device=device)
         self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32)
         self.previous_states = self.state[:, None, :].clone()  # (A, K, n) for variance_states
+
+    @property
+    def theta_tilde(self) -> torch.Tensor:
+        """(A, p) learning parameters theta_tilde, the tensor the optimiser updates in place."""
+        return self._theta_tilde
+
+    @theta_tilde.setter
+    def theta_tilde(self, value: torch.Tensor) -> None:
+        with torch.no_grad():
+            self._theta_tilde.copy_(value)
+
+    def _make_optimizer(self, optimizer) -> torch.optim.Optimizer:
+        params = [self._theta_tilde]
+        if callable(optimizer):
+            opt = optimizer(params)
+            if not isinstance(opt, torch.optim.Optimizer):
+                raise TypeError(f"optimizer factory must return a torch.optim.Optimizer; got {type(opt)}")
+            owned = [q for group in opt.param_groups for q in group["params"]]
+            if len(owned) != 1 or owned[0] is not self._theta_tilde:
+                raise ValueError("optimizer factory must optimise exactly the list of parameters it is given")
+            return opt
+        if optimizer == "sgd":
+            return torch.optim.SGD(params, lr=self.alpha)
+        if optimizer == "momentum":
+            return torch.optim.SGD(params, lr=self.alpha, momentum=0.9)
+        return torch.optim.Adam(params, lr=self.alpha)
+
+    def _optimizer_step(self, loss_grad: torch.Tensor) -> None:
+        """One optimiser step on theta_tilde, given the gradient (A, p) of its loss."""
+        self._theta_tilde.grad = loss_grad.detach().clone()
+        self.optimizer.step()
+        self._theta_tilde.grad = None
+        if self.project_bounds:
+            with torch.no_grad():
+                self._theta_tilde.copy_(torch.maximum(torch.minimum(self._theta_tilde, self._bounds[1]),
+                                                      self._bounds[0]))
+
+    def _optim_state(self) -> dict[str, Any]:
+        """Deep copies of the optimiser's (and scheduler's) state."""
+        return copy.deepcopy({"optimizer": self.optimizer.state_dict(),
+                              "lr_scheduler": None if self.lr_scheduler is None
+                              else self.lr_scheduler.state_dict()})
+
+    def _load_optim_state(self, st: dict[str, Any]) -> None:
+        st = copy.deepcopy(st)
+        self.optimizer.load_state_dict(st["optimizer"])
+        if self.lr_scheduler is not None and st.get("lr_scheduler") is not None:
+            self.lr_scheduler.load_state_dict(st["lr_scheduler"])
 
     # ---------------------------------------------------------------- batch
     def run_batch(self) -> BatchLog:
@@ -232,13 +374,15 @@ class LockstepQLearning:
             If an MPC solve fails (after the MPC's retry) or theta_tilde stops
             being finite; the trainer is then back at the state of the batch start.
         """
-        snapshot = {k: getattr(self, k) for k in ("theta", "theta_tilde", "theta_bar", "state")}
+        snapshot = {k: getattr(self, k).clone() for k in ("theta", "theta_tilde", "theta_bar", "state")}
+        optim = self._optim_state()
         rng = [g.get_state() for g in self.generators]
         try:
             return self._run_batch()
         except TrainingError:
             for k, v in snapshot.items():
                 setattr(self, k, v)
+            self._load_optim_state(optim)
             for g, st in zip(self.generators, rng):
                 g.set_state(st)
             raise
@@ -263,7 +407,7 @@ class LockstepQLearning:
         costs = torch.empty(A, b, **like)
         values = torch.empty(A, b, **like)
         tds = torch.empty(A, b, **like)
-        increment_sum = torch.zeros_like(self.theta)
+        grads = torch.empty(A, b, self.theta.shape[1], **like)  # grad_theta Q at each step
         s = self.state
         for j in range(b):
             a = self._act(greedy)  # line 9 (with action noise (15) where chosen)
@@ -282,19 +426,27 @@ class LockstepQLearning:
             v_tilde_next = nxt.value[-A:]
             (grad_q,) = torch.autograd.grad(q.sum(), theta_q)  # rows are independent: per-row gradients
             delta = td_error(cost, v_tilde_next, q.detach(), self.gamma)
-            increment = self.alpha * delta[:, None] * grad_q  # (14)
-            if not torch.isfinite(increment).all():
-                self._fail(None, torch.nonzero(~torch.isfinite(increment).all(1)).flatten().tolist(), s, j)
+            # gradient of the semi-gradient loss -(delta.detach() Q).sum(), one row per agent;
+            # an SGD step of size alpha on it is (14)
+            loss_grad = -delta[:, None] * grad_q
+            if not torch.isfinite(loss_grad).all():
+                self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
             if self.update == "step":
-                self.theta_tilde = self.theta_tilde + increment
-            else:
-                increment_sum += increment
-            tds[:, j] = delta
+                self._optimizer_step(loss_grad)
+                self._check_finite(s, j)
+            tds[:, j], grads[:, j] = delta, grad_q
             if not last:
                 greedy, v_bar = nxt.action[:A], nxt.value[:A]
             s = s_next
-        if self.update == "batch":
-            self.theta_tilde = self.theta + increment_sum / b
+        if self.update == "batch":  # batch mean of the gradients of (14), one step
+            self._optimizer_step(-(tds[:, :, None] * grads).sum(1) / b)
+        elif self.update == "gauss-newton":
+            self._optimizer_step(-gauss_newton_step(grads, tds, self.gn_regularisation))
+        if self.update != "step":
+            self._check_finite(s, b - 1)
+        if self.lr_scheduler is not None:
+            self.lr_scheduler.step()
+        self.last_td, self.last_grad_q = tds, grads
         self.state = s
         self.global_step += b
         self.exploration_cost += costs.sum(1)
@@ -311,6 +463,11 @@ class LockstepQLearning:
             state_mean=states.mean(1), action_mean=actions.mean(1),
             seconds=time.perf_counter() - t0,
         )
+
+    def _check_finite(self, s: torch.Tensor, j: int) -> None:
+        bad = ~torch.isfinite(self._theta_tilde).all(1)
+        if bad.any():
+            self._fail(None, torch.nonzero(bad).flatten().tolist(), s, j)
 
     def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
         A = len(self.agents)
@@ -387,13 +544,14 @@ class LockstepQLearning:
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly: parameters, state, RNGs, data sets."""
         return {
-            "theta": self.theta, "theta_tilde": self.theta_tilde, "theta_bar": self.theta_bar,
+            "theta": self.theta, "theta_tilde": self.theta_tilde.detach().clone(), "theta_bar": self.theta_bar,
             "state": self.state, "global_step": self.global_step, "batch": self.batch,
             "exploration_cost": self.exploration_cost, "previous_states": self.previous_states,
             "generators": [g.get_state() for g in self.generators],
             "datasets": {i: ds.state_dict() for i, ds in self.datasets.items()},
             "history": self.history, "agents": [dataclasses.asdict(a) for a in self.agents],
             "solver_stats": dict(self.mpc.solver_stats),
+            "optim": self._optim_state(),
         }
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
@@ -409,6 +567,8 @@ class LockstepQLearning:
             ds.load_state_dict(sd["datasets"][i])
         self.history = list(sd["history"])
         self.mpc.solver_stats.update(sd["solver_stats"])
+        if "optim" in sd:
+            self._load_optim_state(sd["optim"])
 
     @property
     def explorers(self) -> dict[tuple[str, float], Any]:
