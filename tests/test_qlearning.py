@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -162,3 +164,136 @@ def test_variance_gradient_over_the_previous_batch_states():
     tr.run_batch()
     (ex, _), = tr.groups.values()
     assert ex.last_gradient is not None and bool((ex.last_gradient != 0).any())
+
+
+def _hand_td_run(task, alpha, b, batches, update):
+    """(14) written out for one greedy agent (no exploration): theta_tilde += alpha delta grad Q."""
+    mpc, theta = task.mpc, task.theta0[None].clone()
+    s = task.initial_state(1)
+    for _ in range(batches):
+        if not task.continuing:
+            s = task.initial_state(1)
+        tilde, total = theta.clone(), torch.zeros_like(theta)
+        for _ in range(b):
+            a = mpc(s, theta=theta).action.detach()
+            s1 = task.step(s, a)
+            th = tilde.clone().requires_grad_(True)
+            q = mpc.q_value(s, a, theta=th)
+            (g,) = torch.autograd.grad(q.sum(), th)
+            delta = task.stage_cost(s, a) + task.gamma * mpc.value(s1, theta=tilde).detach() - q.detach()
+            if update == "step":
+                tilde = tilde + alpha * delta[:, None] * g
+            else:
+                total = total + alpha * delta[:, None] * g
+            s = s1
+        theta = tilde if update == "step" else theta + total / b
+    return theta
+
+
+@pytest.mark.parametrize("update", ["step", "batch"])
+def test_sgd_optimiser_is_equation_14(update):
+    tr = LockstepQLearning(make("lqr"), [AgentSpec("none", 0, 0.0)], alpha=0.05, batch_length=6, p=2,
+                           update=update, optimizer="sgd")
+    for _ in range(3):
+        tr.run_batch()
+    expected = _hand_td_run(make("lqr"), 0.05, 6, 3, update)
+    assert not torch.allclose(expected, make("lqr").theta0[None])
+    torch.testing.assert_close(tr.theta_tilde, expected, rtol=0, atol=1e-14)
+
+
+def test_gauss_newton_step_is_a_regularised_least_squares_solve():
+    import numpy as np
+    from torch_mpcrl.qlearning import gauss_newton_step
+    gen = torch.Generator().manual_seed(0)
+    grads, deltas = torch.randn(2, 9, 4, generator=gen, dtype=DT), torch.randn(2, 9, generator=gen, dtype=DT)
+    d = gauss_newton_step(grads, deltas, 1e-3)
+    for a in range(2):
+        g = grads[a].numpy()
+        lam = 1e-3 * np.trace(g.T @ g) / 4
+        ref = np.linalg.lstsq(np.vstack([g, math.sqrt(lam) * np.eye(4)]), np.r_[deltas[a].numpy(), np.zeros(4)],
+                              rcond=None)[0]
+        np.testing.assert_allclose(d[a].numpy(), ref, rtol=1e-10, atol=1e-12)
+    # rank-deficient without regularisation: the minimum-norm solution
+    low_rank = grads[:, :2]
+    d0 = gauss_newton_step(low_rank, deltas[:, :2], 0.0)
+    np.testing.assert_allclose(d0[0].numpy(), np.linalg.lstsq(low_rank[0].numpy(), deltas[0, :2].numpy(),
+                                                              rcond=None)[0], rtol=1e-8, atol=1e-10)
+
+
+def test_trainer_gauss_newton_boundary_matches_lstsq():
+    import numpy as np
+    tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("action", 1, 0.1)], alpha=0.5,
+                       update="gauss-newton", gn_regularisation=1e-4)
+    th0 = tr.theta_tilde.clone()
+    tr.run_batch()
+    for a in range(2):
+        g, delta = tr.last_grad_q[a].numpy(), tr.last_td[a].numpy()
+        lam = 1e-4 * np.trace(g.T @ g) / g.shape[1]
+        d = np.linalg.lstsq(np.vstack([g, math.sqrt(lam) * np.eye(g.shape[1])]),
+                            np.r_[delta, np.zeros(g.shape[1])], rcond=None)[0]
+        np.testing.assert_allclose(tr.theta_tilde[a].numpy(), th0[a].numpy() + 0.5 * d, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "momentum"])
+def test_agents_stay_independent_under_per_element_optimisers(optimizer):
+    kw = {"alpha": 0.01, "optimizer": optimizer}
+    alone = short_trainer("lqr", [AgentSpec("param", 1, 0.1)], **kw)
+    crowd = short_trainer("lqr", [AgentSpec("action", 0, 0.1), AgentSpec("param", 1, 0.1),
+                                  AgentSpec("variance", 2, 0.1)], **kw)
+    sgd = short_trainer("lqr", [AgentSpec("param", 1, 0.1)], alpha=0.01)
+    for _ in range(3):
+        alone.run_batch(), crowd.run_batch(), sgd.run_batch()
+    torch.testing.assert_close(alone.theta_tilde[0], crowd.theta_tilde[1], rtol=1e-9, atol=1e-12)
+    assert not torch.allclose(alone.theta_tilde, sgd.theta_tilde)
+
+
+def test_optimiser_and_scheduler_state_resume_exactly():
+    def make_trainer():
+        return short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("variance", 1, 0.1)], alpha=0.01,
+                             optimizer="adam",
+                             lr_scheduler=lambda opt: torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.5))
+    tr = make_trainer()
+    tr.run_batch(), tr.run_batch()
+    sd = tr.state_dict()
+    assert tr.optimizer.param_groups[0]["lr"] == pytest.approx(0.01 / 4)  # stepped once per batch
+    tr.run_batch(), tr.run_batch()
+    resumed = make_trainer()
+    resumed.load_state_dict(sd)
+    resumed.run_batch(), resumed.run_batch()
+    assert torch.equal(resumed.theta_tilde, tr.theta_tilde)
+    assert resumed.optimizer.param_groups[0]["lr"] == tr.optimizer.param_groups[0]["lr"]
+    fresh = make_trainer()  # without the optimiser state the continuation differs
+    sd_no_optim = {k: v for k, v in sd.items() if k != "optim"}
+    fresh.load_state_dict(sd_no_optim)
+    fresh.run_batch(), fresh.run_batch()
+    assert not torch.equal(fresh.theta_tilde, tr.theta_tilde)
+
+
+def test_project_bounds_keeps_theta_tilde_in_the_task_bounds():
+    task = make("lqr")
+    low, high = task.theta_bounds()
+    free = short_trainer("lqr", [AgentSpec("param", 0, 0.1)], alpha=50.0, update="batch")
+    clipped = short_trainer("lqr", [AgentSpec("param", 0, 0.1)], alpha=50.0, update="batch", project_bounds=True)
+    free.run_batch(), clipped.run_batch()
+    assert bool(((free.theta_tilde < low) | (free.theta_tilde > high)).any())
+    assert bool(((clipped.theta_tilde >= low) & (clipped.theta_tilde <= high)).all())
+    torch.testing.assert_close(clipped.theta_tilde, torch.maximum(torch.minimum(free.theta_tilde, high), low))
+
+
+def test_optimiser_settings_are_validated():
+    one = [AgentSpec("none", 0, 0.0)]
+    with pytest.raises(ValueError, match="optimizer"):
+        short_trainer("lqr", one, optimizer="lbfgs")
+    with pytest.raises(ValueError, match="update"):
+        short_trainer("lqr", one, update="newton")
+    with pytest.raises(ValueError, match="saturation"):
+        short_trainer("lqr", one, saturation="sign")
+    with pytest.raises(ValueError, match="gn_regularisation"):
+        short_trainer("lqr", one, gn_regularisation=-1.0)
+    with pytest.raises(TypeError, match="lr_scheduler"):
+        short_trainer("lqr", one, lr_scheduler=3)
+    with pytest.raises(ValueError, match="exactly the list"):
+        short_trainer("lqr", one, optimizer=lambda ps: torch.optim.SGD([torch.zeros(2, requires_grad=True)], lr=1))
+    custom = short_trainer("lqr", one, optimizer=lambda ps: torch.optim.SGD(ps, lr=1e-3))
+    custom.run_batch()
+    assert torch.isfinite(custom.theta_tilde).all()

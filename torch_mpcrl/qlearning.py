@@ -542,14 +542,18 @@ class LockstepQLearning:
 
     # --------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly: parameters, state, RNGs, data sets."""
+        """Everything needed to continue exactly: parameters, state, RNGs, data sets, optimiser.
+
+        The tensors are copies: training on after this call does not change them.
+        """
         return {
             "theta": self.theta, "theta_tilde": self.theta_tilde.detach().clone(), "theta_bar": self.theta_bar,
             "state": self.state, "global_step": self.global_step, "batch": self.batch,
             "exploration_cost": self.exploration_cost, "previous_states": self.previous_states,
             "generators": [g.get_state() for g in self.generators],
-            "datasets": {i: ds.state_dict() for i, ds in self.datasets.items()},
-            "history": self.history, "agents": [dataclasses.asdict(a) for a in self.agents],
+            "datasets": {i: {k: v.clone() for k, v in ds.state_dict().items()}  # buffers change in place
+                         for i, ds in self.datasets.items()},
+            "history": list(self.history), "agents": [dataclasses.asdict(a) for a in self.agents],
             "solver_stats": dict(self.mpc.solver_stats),
             "optim": self._optim_state(),
         }
