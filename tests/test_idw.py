@@ -355,3 +355,22 @@ def test_call_errors():
         idw(torch.zeros(4, 2), torch.zeros(3))
     with pytest.raises(ValueError, match=r"eta.*Got: \(2, 2, 2\)"):
         idw.interpolate(torch.zeros(2, 2, 2))
+
+
+def test_non_finite_queries_are_refused_like_non_finite_data():
+    idw = IDWVariance(np.zeros(2), np.ones(2))
+    idw.add(np.random.default_rng(0).random((4, 2)), np.arange(4.0))
+    for bad in (np.nan, np.inf, -np.inf):
+        eta = torch.tensor([[0.5, 0.5], [bad, 0.5]], dtype=torch.float64)
+        for call in (lambda: idw(eta, torch.zeros(2)), lambda: idw.interpolate(eta), lambda: idw.selection(eta)):
+            with pytest.raises(ValueError, match="eta must be finite"):
+                call()
+        with pytest.raises(ValueError, match="v_hat must be finite"):
+            idw(eta[:1], torch.tensor([bad]))
+    assert torch.isfinite(idw(torch.full((1, 2), 0.5), torch.zeros(1))).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.int32, torch.bool, torch.complex128, "float64", np.float64])
+def test_a_dtype_it_cannot_use_is_refused_at_construction(dtype):
+    with pytest.raises(TypeError, match="real floating-point"):
+        IDWVariance(np.zeros(2), np.ones(2), dtype=dtype)

@@ -101,6 +101,7 @@ class IDWVariance(torch.nn.Module):
     max_samples : int, default 5000
         ``M_max`` of Sec. IV-C; once reached, new points go through rule (27).
     dtype : torch.dtype, default torch.float64
+        A real floating-point dtype (others raise ``TypeError``).
     device : torch.device or str, optional
 
     Notes
@@ -111,6 +112,8 @@ class IDWVariance(torch.nn.Module):
     of rule (27).  Evaluating with an empty data set raises ``RuntimeError``.
     If several stored points coincide with a query, (22) is ambiguous; the weight
     is then split equally among them.
+    Queries (``eta``, ``v_hat``) must be finite, like the data ``add`` accepts;
+    NaN or inf raise ``ValueError``.
     """
 
     def __init__(
@@ -123,6 +126,10 @@ class IDWVariance(torch.nn.Module):
         device: Optional[Union[torch.device, str]] = None,
     ) -> None:
         super().__init__()
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(
+                f"dtype must be a real floating-point torch.dtype. Expected: e.g. torch.float64. Got: {dtype!r}."
+            )
         lo = torch.as_tensor(eta_min, dtype=dtype, device=device).detach().clone()
         hi = torch.as_tensor(eta_max, dtype=dtype, device=device).detach().clone()
         if lo.ndim != 1 or lo.shape != hi.shape or lo.numel() == 0:
@@ -278,6 +285,8 @@ class IDWVariance(torch.nn.Module):
             raise ValueError(
                 f"eta has the wrong shape. Expected: (Q, {self.dim}) or ({self.dim},). Got: {tuple(e.shape)}."
             )
+        if not bool(torch.isfinite(e.detach()).all()):
+            raise ValueError("eta must be finite. Expected: finite values. Got: nan/inf.")
         return e, single
 
     def _relative_weights(self, eta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -367,6 +376,8 @@ class IDWVariance(torch.nn.Module):
         if vh.shape != e.shape[:1] and not (single and vh.ndim == 0):
             expected = "()" if single else f"({e.shape[0]},)"
             raise ValueError(f"v_hat has the wrong shape. Expected: {expected}. Got: {tuple(vh.shape)}.")
+        if not bool(torch.isfinite(vh.detach()).all()):
+            raise ValueError("v_hat must be finite. Expected: finite values. Got: nan/inf.")
         s0, s1, s2, t_k = self._sums(e)
         h = vh.reshape(-1) - self._t_mean  # V_hat in the centred units of t
         # (24) = sum_i u_i (t_i - h)^2 / sum_i u_i, k-th term written out, the rest expanded

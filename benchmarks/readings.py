@@ -1,0 +1,88 @@
+"""Table I / II under each reading of the bound (30), with both ablations (issue 14).
+
+    python benchmarks/readings.py --env lqr --seeds 20 --explore variance variance-randdir --saturation norm
+    python benchmarks/readings.py --env lqr --seeds 20 --explore param action variance-nograd
+
+Drives :class:`torch_mpcrl.qlearning.LockstepQLearning` directly (one process,
+all agents in lockstep) and writes ``config.json`` and ``results.json`` (the
+format of train.py's, with ``saturation`` in ``settings``) into a new folder
+under ``--out``. Agents are independent of the agents beside them, so the
+explorers whose perturbation does not involve the bound (30) (param, action,
+variance-nograd) need one run, not one per reading.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from torch_mpcrl.envs import make  # noqa: E402
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning  # noqa: E402
+from torch_mpcrl.results import format_table, write_json  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--env", default="lqr")
+    ap.add_argument("--explore", nargs="+", default=["variance", "param", "action", "variance-nograd",
+                                                      "variance-randdir"])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--saturation", default="componentwise", choices=["componentwise", "norm", "max"])
+    ap.add_argument("--stage-cost-scale", type=float, default=None)
+    ap.add_argument("--update", default=None, choices=["step", "batch", "gauss-newton"])
+    ap.add_argument("--alpha", type=float, default=None)
+    ap.add_argument("--batches", type=int, default=None, help="default: the task's full protocol")
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--out", default="docs/runs")
+    ap.add_argument("--threads", type=int, default=1)
+    opts = ap.parse_args(argv)
+    torch.set_num_threads(opts.threads)
+    task = make(opts.env, **({} if opts.stage_cost_scale is None else {"stage_cost_scale": opts.stage_cost_scale}))
+    cfg = task.config
+    agents = [AgentSpec(name, opts.seed + i, float(cfg.action_noise_std if name == "action" else
+                                                  cfg.parameter_noise_std))
+              for name in opts.explore for i in range(opts.seeds)]
+    trainer = LockstepQLearning(task, agents, alpha=opts.alpha or task.alpha, batch_length=task.batch_length,
+                                p=task.p_step, max_samples=task.idw_max_points,
+                                update=opts.update or cfg.q_update, saturation=opts.saturation)
+    total = opts.batches or task.total_batches
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    run_dir = Path(opts.out) / f"{opts.env}-readings-{opts.tag or opts.saturation}-{stamp}"
+    run_dir.mkdir(parents=True, exist_ok=False)
+    config = dict(vars(opts), command="python benchmarks/readings.py " + " ".join(argv or sys.argv[1:]),
+                  full_protocol=total == task.total_batches)
+    write_json(run_dir / "config.json", config)
+    t0 = time.perf_counter()
+    for k in range(total):
+        log = trainer.run_batch()
+        if (k + 1) % max(1, total // 10) == 0:
+            print(f"batch {k + 1}/{total}  mean cost {log.cost.mean().item():.4g}  "
+                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+    steps = task.exploitation_steps
+    exploit_cost, _, _ = trainer.exploit(steps)
+    records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma,
+                    exploration_cost=trainer.exploration_cost[i].item(),
+                    exploitation_cost=exploit_cost[i].item(), steps=trainer.global_step,
+                    exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
+               for i, a in enumerate(trainer.agents)]
+    settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
+                    saturation=trainer.saturation, max_samples=task.idw_max_points, gamma=trainer.gamma,
+                    exploitation_steps=steps, batches=total, stage_cost_scale=opts.stage_cost_scale,
+                    wall_s=time.perf_counter() - t0)
+    write_json(run_dir / "results.json", {"env": opts.env, "theta_names": trainer.mpc.theta_names,
+                                          "settings": settings, "agents": records})
+    print(format_table(records, opts.env))
+    print(f"run folder: {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
