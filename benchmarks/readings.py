@@ -2,6 +2,7 @@
 
     python benchmarks/readings.py --env lqr --seeds 20 --explore variance variance-randdir --saturation norm
     python benchmarks/readings.py --env lqr --seeds 20 --explore param action variance-nograd
+    python benchmarks/readings.py summarise docs/runs/lqr-readings-*   # markdown table of run folders
 
 Drives :class:`torch_mpcrl.qlearning.LockstepQLearning` directly (one process,
 all agents in lockstep) and writes ``config.json`` and ``results.json`` (the
@@ -28,7 +29,42 @@ from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning  # noqa: E402
 from torch_mpcrl.results import format_table, write_json  # noqa: E402
 
 
+def summary_rows(run_dirs: list[str]) -> str:
+    """Markdown rows over the agents of several run folders: exploration mean (std), median, min - max,
+    exploitation mean (std), and theta_c where the task has one."""
+    import statistics
+
+    lines = ["| run | explorer | seeds | exploration mean (std) | median | min - max | exploitation | theta_c |",
+             "|---|---|---|---|---|---|---|---|"]
+    for d in run_dirs:
+        if not (Path(d) / "results.json").exists():
+            continue  # a run still going
+        res = json.loads((Path(d) / "results.json").read_text())
+        names, tag = res["theta_names"], res["settings"]
+        by: dict[str, list[dict]] = {}
+        for r in res["agents"]:
+            by.setdefault(r["explore"], []).append(r)
+        for explore, rs in by.items():
+            e = [r["exploration_cost"] for r in rs]
+            x = [r["exploitation_cost"] for r in rs]
+            sd = statistics.stdev(e) if len(e) > 1 else 0.0
+            xsd = statistics.stdev(x) if len(x) > 1 else 0.0
+            tc = "-"
+            if "theta_c" in names:
+                c = [r["theta"][names.index("theta_c")] for r in rs]
+                tc = f"{min(c):.4f}-{max(c):.4f}"
+            lines.append(f"| {Path(d).name} ({tag['saturation']}, {tag['update']}) | {explore} | {len(rs)} | "
+                         f"{statistics.fmean(e):.2f} ({sd:.2f}) | {statistics.median(e):.2f} | "
+                         f"{min(e):.2f} - {max(e):.2f} | {statistics.fmean(x):.4f} ({xsd:.4f}) | {tc} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "summarise":  # python benchmarks/readings.py summarise RUN_DIR...
+        print(summary_rows(argv[1:]))
+        return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--env", default="lqr")
     ap.add_argument("--explore", nargs="+", default=["variance", "param", "action", "variance-nograd",
@@ -57,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
     run_dir = Path(opts.out) / f"{opts.env}-readings-{opts.tag or opts.saturation}-{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)
-    config = dict(vars(opts), command="python benchmarks/readings.py " + " ".join(argv or sys.argv[1:]),
+    config = dict(vars(opts), command="python benchmarks/readings.py " + " ".join(argv),
                   full_protocol=total == task.total_batches)
     write_json(run_dir / "config.json", config)
     t0 = time.perf_counter()
