@@ -26,8 +26,9 @@ def run_cli(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
 
 def test_registries_match_the_cli_choices():
     hints = typing.get_type_hints(train.TrainArgs)
-    assert set(typing.get_args(hints["env"])) == set(ENVS)
-    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all", "all+nograd"}
+    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all", "all+nograd", "all+ablations"}
+    for name in ENVS:
+        assert name in train.TrainArgs.__dataclass_fields__["env"].metadata["help"]
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +82,13 @@ def test_tensorboard_tags(lqr_run):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--env", "pong"], "invalid choice"),
+    (["--env", "pong"], "expected one of ['cartpole', 'lqr'] or package.module:factory"),
     (["--explore", "boltzmann"], "invalid choice"),
-    (["--sigma", "-1"], "--sigma must be numbers >= 0"),
-    (["--sigma", "0.1,abc"], "--sigma must be numbers >= 0"),
+    (["--sigma", "-1"], "--sigma must be finite numbers >= 0"),
+    (["--sigma", "0.1,abc"], "--sigma must be finite numbers >= 0"),
     (["--env", "lqr", "--p", "200"], "--p must satisfy"),
-    (["--max-samples", "0"], "--max-samples must be >= 1"),
-    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--max-samples", "0"], "--max-samples must be an integer >= 1"),
+    (["--seeds", "0"], "--seeds must be an integer >= 1"),
     (["--logdir", "{file}/runs"], "not a writable folder"),
 ])
 def test_bad_arguments_exit_with_code_2(argv, message, tmp_path):
@@ -107,3 +108,62 @@ def test_sigma_sweep_marks_the_best_sigma(tmp_path):
     assert len(rows) == 2 and sum("<- best sigma" in r for r in rows) == 1
     best = min(agents, key=lambda a: a["exploration_cost"])
     assert next(r for r in rows if "<- best sigma" in r).split()[1] == f"{best['sigma']:g}"
+
+
+def test_cli_results_equal_a_directly_driven_trainer(lqr_run):
+    """The refactor keeps the built-in results: train.py == LockstepQLearning driven by hand (to 1e-12)."""
+    from torch_mpcrl.envs import make
+    from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+
+    run_dir, _ = lqr_run
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["complete"] is True
+    task = make("lqr")
+    agents = [AgentSpec(e, s, 0.1) for e in ("variance", "param", "action") for s in (0, 1)]
+    trainer = LockstepQLearning(task, agents, alpha=0.1, batch_length=200, p=10, max_samples=5000, update="step")
+    for _ in range(2):
+        trainer.run_batch()
+    exploit, _, _ = trainer.exploit(20)
+    assert [r["name"] for r in results["agents"]] == [a.name for a in agents]
+    for i, r in enumerate(results["agents"]):
+        assert r["theta"] == pytest.approx(trainer.theta_tilde[i].tolist(), abs=1e-12, rel=0)
+        assert r["exploration_cost"] == pytest.approx(trainer.exploration_cost[i].item(), abs=1e-12, rel=0)
+        assert r["exploitation_cost"] == pytest.approx(exploit[i].item(), abs=1e-12, rel=0)
+
+
+def test_python_api_trains_a_users_task_and_resume_of_a_finished_run_changes_nothing(tmp_path):
+    import torch_mpcrl
+    from test_task import _UserTask
+
+    result = torch_mpcrl.train(_UserTask(), explore="all", seeds=2, logdir=tmp_path, progress=False)
+    assert isinstance(result, torch_mpcrl.TrainResult) and not result.already_finished
+    assert result.run_dir.parent == tmp_path and result.run_dir.name.startswith("integrator-all-")
+    saved = json.loads((result.run_dir / "results.json").read_text())
+    assert saved["agents"] == json.loads(json.dumps(result.records))
+    assert [r["steps"] for r in result.records] == [20] * 6  # defaults: 2 batches of 10 steps
+    assert all(r["exploitation_steps"] == 5 for r in result.records)
+    config = json.loads((result.run_dir / "config.json").read_text())
+    assert config["env"] == "integrator" and config["explore"] == "all"
+    before = {p: p.stat().st_mtime_ns for p in result.run_dir.rglob("*") if p.is_file()}
+    again = torch_mpcrl.train(_UserTask(), explore="all", seeds=2, logdir=tmp_path, progress=False,
+                              resume=result.run_dir)
+    assert again.already_finished and again.trainer is None and again.records == saved["agents"]
+    after = {p: p.stat().st_mtime_ns for p in result.run_dir.rglob("*") if p.is_file()}
+    assert after == before  # no rewritten results, no new TensorBoard event file
+    with pytest.raises(ValueError, match="another configuration"):
+        torch_mpcrl.train(_UserTask(), explore="param", seeds=2, logdir=tmp_path, progress=False,
+                          resume=result.run_dir)
+
+
+def test_python_api_refuses_bad_options_with_every_problem(tmp_path):
+    import torch_mpcrl
+    from test_task import _UserTask
+
+    with pytest.raises(ValueError) as info:
+        torch_mpcrl.train(_UserTask(), seeds=0, sigma=[0.1, 0.1], alpha=float("nan"), logdir=tmp_path)
+    msg = str(info.value)
+    assert "seeds must be an integer >= 1" in msg and "sigma lists 0.1 more than once" in msg
+    assert "alpha must be a finite number > 0" in msg
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(TypeError, match="is not a torch_mpcrl.Task"):
+        torch_mpcrl.train(object(), logdir=tmp_path)

@@ -12,6 +12,7 @@ from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.mpc import MPC, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
 from torch_mpcrl.qp import NativeQP, QPSolveError
 from torch_mpcrl.task import Task, TaskDefaults, check_task
+from torch_mpcrl.training import TrainResult, train
 from torch_mpcrl import envs  # noqa: E402  (torch_mpcrl.envs.make works after import torch_mpcrl)
 
 __all__ = [
@@ -26,6 +27,8 @@ __all__ = [
     "Task",
     "TaskDefaults",
     "check_task",
+    "train",
+    "TrainResult",
     "envs",
 ]
 __version__ = "0.1.0"
