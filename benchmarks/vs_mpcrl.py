@@ -1,7 +1,8 @@
 """torch_mpcrl against mpcrl 1.4.1 on the paper's LQR task, per agent-step of Q-learning (not a test).
 
 The peer: mpcrl (CasADi; ``LstdQLearningAgent`` with first-order ``GradientDescent``,
-update every step, no experience replay), with a ``csnlp.wrappers.Mpc`` built from the
+update every step, no experience replay; the MPC solved by ipopt, csnlp's default, and by
+OSQP through CasADi's conic interface), with a ``csnlp.wrappers.Mpc`` built from the
 same data as ``torch_mpcrl.envs.make("lqr").mpc``: prediction model (A0, B0), horizon N,
 gamma, the stage weight and terminal weight P of ``task.cost``, theta = [x_ref, u_ref, V0]
 starting at theta0, no input bounds.
@@ -56,6 +57,18 @@ except AttributeError:
 STEPS = 200  # mpcrl steps per round (one episode)
 ROUNDS = 3
 N_DRAWS = 20
+# CasADi solvers for mpcrl's MPC: ipopt (csnlp's default NLP solver, the usual mpcrl setup) and
+# OSQP through CasADi's conic interface (the fastest of qrqp, qpOASES, DAQP, OSQP and ipopt in a
+# 100-step trial on this machine; the LQR MPC is a QP). fatrop is not used: as an NLP solver its
+# structure detection rejects the variable order of csnlp's Mpc (all states, then all inputs:
+# "gap-closing constraints must be like this: x_{k+1}-F(xk,uk)"), and through the conic
+# interface it returned V and Q off by O(1) in the check below.
+SOLVERS = {
+    "ipopt": ("nlp", {"expand": True, "print_time": False, "bound_consistency": True, "calc_lam_x": True,
+                      "calc_lam_p": False, "ipopt": {"max_iter": 500, "sb": "yes", "print_level": 0}}),
+    "osqp": ("conic", {"print_time": False, "osqp": {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12,
+                                                     "polish": True}}),
+}
 
 
 # ------------------------------------------------------------------------------ the mpcrl side
@@ -101,13 +114,8 @@ def mpcrl_agent(task, solver: str):
     e = x[:, N] - x_ref
     J += gamma**N * cs.bilin(P, e, e)
     mpc.minimize(J)
-    if solver == "fatrop":
-        opts = {"expand": True, "print_time": False, "structure_detection": "auto", "debug": False,
-                "fatrop": {"print_level": 0}}
-    else:
-        opts = {"expand": True, "print_time": False, "bound_consistency": True, "calc_lam_x": True,
-                "calc_lam_p": False, "ipopt": {"max_iter": 500, "sb": "yes", "print_level": 0}}
-    mpc.init_solver(opts, solver=solver)
+    kind, opts = SOLVERS[solver]
+    mpc.init_solver(dict(opts), solver=solver, type=kind)
     th0 = task.theta0.numpy()
     pars = LearnableParametersDict[cs.SX]((LearnableParameter("x_ref", 2, th0[:2]),
                                            LearnableParameter("u_ref", 2, th0[2:4]),
@@ -160,49 +168,50 @@ def main() -> None:
     load0 = os.getloadavg()
     torch.set_num_threads(1)
     task = make("lqr")
-    solver = "fatrop"
-    try:
-        agent = mpcrl_agent(task, solver)
-        diff = check_same_problem(task, agent)
-    except Exception as err:  # noqa: BLE001 - fall back to ipopt and say so
-        print(f"mpcrl with fatrop failed ({type(err).__name__}: {err}); using ipopt")
-        solver = "ipopt"
-        agent = mpcrl_agent(task, solver)
-        diff = check_same_problem(task, agent)
+    agents, diffs = {}, {}
+    for solver in SOLVERS:
+        agents[solver] = mpcrl_agent(task, solver)
+        diffs[solver] = check_same_problem(task, agents[solver])
     print(f"LQR task (N = {task.horizon}, gamma = {task.gamma}), mpcrl {version('mpcrl')} "
-          f"(csnlp {version('csnlp')}, casadi {cs.__version__}, NLP solver {solver}) vs torch_mpcrl "
+          f"(csnlp {version('csnlp')}, casadi {cs.__version__}) vs torch_mpcrl "
           f"(torch {torch.__version__}); load average at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} "
           f"({os.cpu_count()} cpus)")
-    print(f"same problem, max abs difference over {N_DRAWS} random (s, a, theta): "
-          + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()))
+    for solver, diff in diffs.items():
+        print(f"same problem (mpcrl with {solver}), max abs difference over {N_DRAWS} random (s, a, theta): "
+              + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()))
 
     env = gym.wrappers.TimeLimit(LqrEnv(task, STEPS), STEPS)
     trainers = {n: LockstepQLearning(task, [AgentSpec("param", seed, 0.1) for seed in range(n)],
                                      alpha=task.alpha, batch_length=task.batch_length, p=task.p_step,
                                      update="step") for n in (1, 15)}
     b = task.batch_length
-    # warm-up: the layers' first build and one episode
-    agent.train(env, episodes=1, seed=0, raises=True)
+    # warm-up: the layers' first build and one episode each
+    for agent in agents.values():
+        agent.train(env, episodes=1, seed=0, raises=True)
     for tr in trainers.values():
         tr.run_batch()
-    rows = [("mpcrl, 1 agent", 1, None), ("torch_mpcrl, 1 agent", 1, 1), ("torch_mpcrl, 15 agents", 15, 1),
-            ("torch_mpcrl, 1 agent", 1, DEFAULT_THREADS), ("torch_mpcrl, 15 agents", 15, DEFAULT_THREADS)]
+    rows = [(f"mpcrl + {s}, 1 agent", s, 1, None) for s in SOLVERS] + [
+        ("torch_mpcrl, 1 agent", None, 1, 1), ("torch_mpcrl, 15 agents", None, 15, 1),
+        ("torch_mpcrl, 1 agent", None, 1, DEFAULT_THREADS), ("torch_mpcrl, 15 agents", None, 15, DEFAULT_THREADS)]
     times: dict[int, list[float]] = {i: [] for i in range(len(rows))}
     for r in range(ROUNDS):
-        for i, (_, n, threads) in enumerate(rows):
-            if threads is None:
-                times[i].append(timed(lambda: agent.train(env, episodes=1, seed=r + 1, raises=True)) / STEPS)
+        for i, (_, solver, n, threads) in enumerate(rows):
+            if solver is not None:
+                times[i].append(timed(lambda: agents[solver].train(env, episodes=1, seed=r + 1, raises=True))
+                                / STEPS)
             else:
                 torch.set_num_threads(threads)
                 times[i].append(timed(trainers[n].run_batch) / (n * b))
                 torch.set_num_threads(1)
     ms = {i: 1e3 * statistics.median(v) for i, v in times.items()}
-    print(f"\nms per agent-step (median of {ROUNDS} rounds; mpcrl: {STEPS}-step episodes, torch_mpcrl: "
-          f"batches of {b} steps); ratio = mpcrl / row")
-    print(f"{'':<24} {'threads':>7} {'ms/agent-step':>13} {'agent-steps/s':>13} {'ratio':>7}")
-    for i, (label, _, threads) in enumerate(rows):
+    peers = list(SOLVERS)
+    print(f"\nms per agent-step (median of {ROUNDS} rounds, interleaved; mpcrl: {STEPS}-step episodes, "
+          f"torch_mpcrl: batches of {b} steps); ratio = mpcrl's ms / the row's ms")
+    print(f"{'':<24} {'threads':>7} {'ms/agent-step':>13} {'agent-steps/s':>13} "
+          + " ".join(f"{'vs ' + s:>10}" for s in peers))
+    for i, (label, _, _, threads) in enumerate(rows):
         print(f"{label:<24} {'-' if threads is None else threads:>7} {ms[i]:>13.3f} {1e3 / ms[i]:>13.0f} "
-              f"{ms[0] / ms[i]:>6.2f}x")
+              + " ".join(f"{ms[j] / ms[i]:>9.2f}x" for j in range(len(peers))))
     load1 = os.getloadavg()
     print(f"load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; torch default threads = "
           f"{DEFAULT_THREADS}")
