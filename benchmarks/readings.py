@@ -25,8 +25,32 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torch_mpcrl.envs import make  # noqa: E402
+from torch_mpcrl.explore import make_explorer  # noqa: E402
 from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning  # noqa: E402
 from torch_mpcrl.results import format_table, write_json  # noqa: E402
+
+
+BOUNDED = ("variance", "variance-randdir")
+"""Explorers whose perturbation involves the bound (30)."""
+
+
+def _split_by_reading(trainer: LockstepQLearning, reading_of: list[str]) -> None:
+    """Give the rows of each bound-dependent explorer their own explorer object per reading of (30).
+
+    The trainer keeps one explorer per (name, sigma); an agent does not depend on
+    the agents beside it, so several readings can share one lockstep (one MPC call
+    per step for all of them) with the same result as separate runs.
+    """
+    for key, (ex, rows) in list(trainer.groups.items()):
+        if ex.name not in BOUNDED:
+            continue
+        del trainer.groups[key]
+        for r in dict.fromkeys(reading_of[i] for i in rows.tolist()):
+            sub = [i for i in rows.tolist() if reading_of[i] == r]
+            new = make_explorer(ex.name, ex.sigma, scale=ex.scale, value=ex.value,
+                                datasets=[trainer.datasets[i] for i in sub], beta_a=ex.beta_a, omega=ex.omega,
+                                saturation=r)
+            trainer.groups[(*key, r)] = (new, torch.tensor(sub, dtype=torch.long, device=rows.device))
 
 
 def summary_rows(run_dirs: list[str]) -> str:
@@ -43,7 +67,8 @@ def summary_rows(run_dirs: list[str]) -> str:
         names, tag = res["theta_names"], res["settings"]
         by: dict[str, list[dict]] = {}
         for r in res["agents"]:
-            by.setdefault(r["explore"], []).append(r)
+            sat = r.get("saturation", tag["saturation"]) if r["explore"] in BOUNDED else "-"
+            by.setdefault(f"{r['explore']} ({sat})" if sat != "-" else r["explore"], []).append(r)
         for explore, rs in by.items():
             e = [r["exploration_cost"] for r in rs]
             x = [r["exploitation_cost"] for r in rs]
@@ -53,7 +78,7 @@ def summary_rows(run_dirs: list[str]) -> str:
             if "theta_c" in names:
                 c = [r["theta"][names.index("theta_c")] for r in rs]
                 tc = f"{min(c):.4f}-{max(c):.4f}"
-            lines.append(f"| {Path(d).name} ({tag['saturation']}, {tag['update']}) | {explore} | {len(rs)} | "
+            lines.append(f"| {Path(d).name} ({tag['update']}, alpha {tag['alpha']:g}) | {explore} | {len(rs)} | "
                          f"{statistics.fmean(e):.2f} ({sd:.2f}) | {statistics.median(e):.2f} | "
                          f"{min(e):.2f} - {max(e):.2f} | {statistics.fmean(x):.4f} ({xsd:.4f}) | {tc} |")
     return "\n".join(lines)
@@ -71,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                                                       "variance-randdir"])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--saturation", default="componentwise", choices=["componentwise", "norm", "max"])
+    ap.add_argument("--saturation", nargs="+", default=["componentwise"], choices=["componentwise", "norm", "max"],
+                    help="several: the bound-dependent explorers run once per reading, in the same lockstep")
     ap.add_argument("--stage-cost-scale", type=float, default=None)
     ap.add_argument("--update", default=None, choices=["step", "batch", "gauss-newton"])
     ap.add_argument("--alpha", type=float, default=None)
@@ -83,15 +109,20 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(opts.threads)
     task = make(opts.env, **({} if opts.stage_cost_scale is None else {"stage_cost_scale": opts.stage_cost_scale}))
     cfg = task.config
-    agents = [AgentSpec(name, opts.seed + i, float(cfg.action_noise_std if name == "action" else
-                                                  cfg.parameter_noise_std))
-              for name in opts.explore for i in range(opts.seeds)]
+    readings = list(dict.fromkeys(opts.saturation))
+    agents, reading_of = [], []
+    for name in opts.explore:
+        for r in (readings if name in BOUNDED else [None]):
+            agents += [AgentSpec(name, opts.seed + i, float(cfg.action_noise_std if name == "action" else
+                                                           cfg.parameter_noise_std)) for i in range(opts.seeds)]
+            reading_of += [r or readings[0]] * opts.seeds
     trainer = LockstepQLearning(task, agents, alpha=opts.alpha or task.alpha, batch_length=task.batch_length,
                                 p=task.p_step, max_samples=task.idw_max_points,
-                                update=opts.update or cfg.q_update, saturation=opts.saturation)
+                                update=opts.update or cfg.q_update, saturation=readings[0])
+    _split_by_reading(trainer, reading_of)
     total = opts.batches or task.total_batches
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(opts.out) / f"{opts.env}-readings-{opts.tag or opts.saturation}-{stamp}"
+    run_dir = Path(opts.out) / f"{opts.env}-readings-{opts.tag or '+'.join(readings)}-{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)
     config = dict(vars(opts), command="python benchmarks/readings.py " + " ".join(argv),
                   full_protocol=total == task.total_batches)
@@ -104,18 +135,20 @@ def main(argv: list[str] | None = None) -> int:
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
     steps = task.exploitation_steps
     exploit_cost, _, _ = trainer.exploit(steps)
-    records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma,
+    records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma, saturation=reading_of[i],
                     exploration_cost=trainer.exploration_cost[i].item(),
                     exploitation_cost=exploit_cost[i].item(), steps=trainer.global_step,
                     exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
                for i, a in enumerate(trainer.agents)]
     settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
-                    saturation=trainer.saturation, max_samples=task.idw_max_points, gamma=trainer.gamma,
+                    saturation=readings, max_samples=task.idw_max_points, gamma=trainer.gamma,
                     exploitation_steps=steps, batches=total, stage_cost_scale=opts.stage_cost_scale,
                     wall_s=time.perf_counter() - t0)
     write_json(run_dir / "results.json", {"env": opts.env, "theta_names": trainer.mpc.theta_names,
                                           "settings": settings, "agents": records})
-    print(format_table(records, opts.env))
+    for r in readings:
+        print(f"saturation {r}:\n" + format_table([x for x in records if x["saturation"] == r
+                                                   or x["explore"] not in BOUNDED], opts.env))
     print(f"run folder: {run_dir}")
     return 0
 

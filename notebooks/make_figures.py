@@ -1,6 +1,11 @@
 """Write the README's figures (docs/*.png) from finished run folders.
 
     python notebooks/make_figures.py --lqr RUN_DIR [RUN_DIR ...] --cartpole RUN_DIR [RUN_DIR ...]
+    python notebooks/make_figures.py --readings NAME RUN_DIR [RUN_DIR ...] [--readings NAME ...]
+
+``--readings`` (runs of benchmarks/readings.py) draws one panel per NAME with the
+per-seed exploration costs of every explorer under every reading of (30) found in
+its run folders, all panels in docs/readings_seeds.png.
 
 Per-seed exploration and exploitation costs (strip plots, one panel per run),
 the IDW variance statistics over batches (Fig. 2), the parameter-update norms
@@ -50,13 +55,48 @@ def strip(ax, run_dir: Path, key: str, env: str, title: str) -> None:
     ax.set_title(title, fontsize=9)
 
 
+def readings_figure(panels: list[list[str]], out: Path) -> Path:
+    """Per-seed exploration costs, one column per (explorer, reading of (30)), one panel per run group."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
+    rng = np.random.default_rng(0)
+    for ax, (name, *runs) in zip(axes[0], panels):
+        groups: dict[str, list[float]] = {}
+        for run in runs:
+            res = json.loads((Path(run) / "results.json").read_text())
+            sat = res["settings"].get("saturation", "componentwise")
+            for a in res["agents"]:
+                key = a["explore"] if a["explore"] in ("param", "action", "variance-nograd") else f"{a['explore']}\n{sat}"
+                groups.setdefault(key, []).append(a["exploration_cost"])
+        order = ["param", "action", "variance-nograd"] + [f"{e}\n{r}" for r in ("componentwise", "norm", "max")
+                                                          for e in ("variance", "variance-randdir")]
+        keys = [k for k in order if k in groups]
+        for i, k in enumerate(keys):
+            v = np.array(groups[k])
+            ax.scatter(i + rng.uniform(-0.15, 0.15, v.size), v, s=9, alpha=0.6)
+            ax.plot([i - 0.3, i + 0.3], [np.median(v)] * 2, color="k", lw=1.5)
+            ax.plot([i - 0.3, i + 0.3], [v.mean()] * 2, color="r", lw=1, ls="--")
+        ax.set_xticks(range(len(keys)), [k.replace("variance", "var") for k in keys], rotation=60, fontsize=7)
+        ax.set_yscale("log")
+        ax.set_title(f"{name}: exploration cost per seed", fontsize=9)
+    fig.suptitle("dots: seeds; black: median; red dashed: mean", fontsize=9)
+    fig.tight_layout()
+    path = out / "readings_seeds.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--lqr", nargs="*", default=[], type=Path)
     parser.add_argument("--cartpole", nargs="*", default=[], type=Path)
     parser.add_argument("--out", default=Path("docs"), type=Path)
+    parser.add_argument("--readings", nargs="+", action="append", default=[], metavar="NAME RUN_DIR",
+                        help="a panel of per-seed costs under each reading of (30)")
     opts = parser.parse_args()
     opts.out.mkdir(exist_ok=True)
+    if opts.readings:
+        print(f"wrote {readings_figure(opts.readings, opts.out)}")
     for env, runs in (("lqr", opts.lqr), ("cartpole", opts.cartpole)):
         if not runs:
             continue
