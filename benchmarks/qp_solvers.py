@@ -38,11 +38,12 @@ the largest difference of w against Clarabel and of the objective.
 Then a warm-start sequence: the Q problems of one closed-loop run (consecutive states of
 the true RK4 plant from a falling start, actions = policy + N(0, 0.3^2), theta fixed),
 solved one per call as one agent would, cold and warm-started from the previous solve
-(DAQP: ``dual_start`` = previous multipliers, and a Model that keeps its active set;
+(DAQP: ``dual_start`` = previous multipliers, or ``sense`` flags of the previous active set,
+and a Model that keeps its active set;
 proxsuite: ``WARM_START_WITH_PREVIOUS_RESULT``; DAQP Model with only f and the bounds
 updated, valid because H depends on theta only).
 
-Run:  python benchmarks/qp_solvers.py [--threads 1]     (about 1 minute on 2 cores)
+Run:  python benchmarks/qp_solvers.py [--threads 1]     (0.5-2 minutes on 2 cores)
 """
 
 from __future__ import annotations
@@ -180,14 +181,18 @@ class TorchIPM(Solver):
 class DaqpSolve(Solver):
     name = "daqp.solve"
 
-    def __init__(self, qp, warm=False):
+    def __init__(self, qp, warm: str | None = None):
         super().__init__(qp)
         self.warm, self.lam = warm, None
         if warm:
-            self.name = "daqp.solve, dual_start"
+            self.name = f"daqp.solve, {warm}"
 
     def row(self, H, g, lo, up):
-        kw = {"dual_start": self.lam} if self.warm and self.lam is not None else {}
+        kw = {}
+        if self.warm == "dual_start" and self.lam is not None:
+            kw = {"dual_start": self.lam}
+        elif self.warm == "sense" and self.lam is not None:  # DAQP's flags: 1 active, +2 at the lower bound
+            kw = {"sense": np.where(self.lam > 0, 1, np.where(self.lam < 0, 3, 0)).astype(np.int32)}
         x, _, flag, info = daqp.solve(H, g, self.qp.C, up, lo, **kw)
         if flag < 1:
             raise RuntimeError(f"DAQP exit flag {flag}")
@@ -456,7 +461,8 @@ def main() -> None:
           "time is solve() only, without the refactorisation in update())")
 
     # warm-start sequences: one agent's consecutive Q problems, one problem per call
-    makers = [lambda: TorchIPM(qp), lambda: DaqpSolve(qp), lambda: DaqpSolve(qp, warm=True),
+    makers = [lambda: TorchIPM(qp), lambda: DaqpSolve(qp), lambda: DaqpSolve(qp, warm="dual_start"),
+              lambda: DaqpSolve(qp, warm="sense"),
               lambda: DaqpModel(qp), lambda: DaqpModel(qp, warm=True), lambda: DaqpModel(qp, fixed_H=True),
               lambda: Proxsuite(qp), lambda: Proxsuite(qp, warm=True), lambda: Piqp(qp), lambda: Clarabel(qp)]
     names = [mk().name for mk in makers]
