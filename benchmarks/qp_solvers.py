@@ -33,15 +33,18 @@ theta = theta0 + N(0, 0.02^2), theta_c ~ U(0, 0.5)). Times per problem at B = 1 
 row per call) and B = 27 (27 rows per call, row by row inside for the compiled
 solvers), medians over rounds in which the solvers are interleaved; "inner" is the
 solve time the library reports itself (the rest is the Python around it); iterations;
-the largest difference of w against Clarabel and of the objective.
+the largest difference of w and of the objective against the reference (Clarabel's
+solution polished: the KKT system on its active set solved exactly). Then B = 64 and
+256 (the 64 rows 4 times) for the torch IPM, DAQP and proxsuite.
 
-Then a warm-start sequence: the Q problems of one closed-loop run (consecutive states of
-the true RK4 plant from a falling start, actions = policy + N(0, 0.3^2), theta fixed),
-solved one per call as one agent would, cold and warm-started from the previous solve
-(DAQP: ``dual_start`` = previous multipliers, or ``sense`` flags of the previous active set,
-and a Model that keeps its active set;
-proxsuite: ``WARM_START_WITH_PREVIOUS_RESULT``; DAQP Model with only f and the bounds
-updated, valid because H depends on theta only).
+Then warm-start sequences, solved one problem per call as one agent would, cold and
+warm-started from the previous solve (DAQP: ``dual_start`` = previous multipliers, or
+``sense`` flags of the previous active set, and a Model that keeps its active set;
+proxsuite: ``WARM_START_WITH_PREVIOUS_RESULT``; a DAQP Model with only f and the bounds
+updated, valid because H depends on theta only and theta is fixed here): the Q problems
+of two closed-loop runs of the true RK4 plant (from the task's s0 and from a falling
+state; actions = policy + N(0, 0.3^2)), where bounds are rarely active, and an action
+sweep a = 4 .. 7 at a falling state, where every problem has 1-4 active bounds.
 
 Run:  python benchmarks/qp_solvers.py [--threads 1]     (0.5-2 minutes on 2 cores)
 """
@@ -68,7 +71,7 @@ from torch_mpcrl.qp import _solve_reduced
 U_MAX = 7.0
 N_ROWS = 64
 BATCH = 27
-ROUNDS_B1, ROUNDS_B27 = 5, 15
+ROUNDS_B1, ROUNDS_B27, ROUNDS_BIG = 5, 15, 7
 TRAJ_STEPS = 100
 ROUNDS_TRAJ = 3
 TOL_IPM, ITER_IPM = 1e-10, 60
@@ -459,6 +462,23 @@ def main() -> None:
               f"{ipm27 / m27:>5.1f}x {f'{itm}/{itx}':>12} {dw:>12.1e} {dobj:>8.1e}")
     print("(torch IPM: iterations of the batch, 0 when every row is solved in closed form; daqp.Model's inner "
           "time is solve() only, without the refactorisation in update())")
+
+    # larger batches: where does the batched torch IPM catch up with a row loop over DAQP?
+    big = {64: (H, g, h), 256: (H.repeat(4, 1, 1), g.repeat(4, 1), h.repeat(4, 1))}  # 256: the 64 rows 4 times
+    few = [solvers[0], solvers[1], solvers[2], solvers[3]]
+    tb = {(B, sv.name): [] for B in big for sv in few}
+    for r in range(ROUNDS_BIG):
+        for B, (Hb, gb, hb) in big.items():
+            for sv in few[r % len(few):] + few[:r % len(few)]:
+                tb[B, sv.name].append(timed(lambda: sv.solve(Hb, gb, hb))[0] / B)
+    print(f"\nlarger batches, ms per problem (median of {ROUNDS_BIG} calls; B = 256 is the 64 rows 4 times)")
+    print(f"{'solver':<24} " + " ".join(f"{f'B={B} ms':>10} {'IPM/this':>8}" for B in big))
+    for sv in few:
+        cells = []
+        for B in big:
+            m, base = statistics.median(tb[B, sv.name]), statistics.median(tb[B, few[0].name])
+            cells.append(f"{1e3 * m:>10.3f} {base / m:>7.1f}x")
+        print(f"{sv.name:<24} " + " ".join(cells))
 
     # warm-start sequences: one agent's consecutive Q problems, one problem per call
     makers = [lambda: TorchIPM(qp), lambda: DaqpSolve(qp), lambda: DaqpSolve(qp, warm="dual_start"),
