@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torch_mpcrl.envs import make  # noqa: E402
 from torch_mpcrl.explore import make_explorer  # noqa: E402
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning  # noqa: E402
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError  # noqa: E402
 from torch_mpcrl.results import format_table, write_json  # noqa: E402
 
 
@@ -128,8 +128,14 @@ def main(argv: list[str] | None = None) -> int:
                   full_protocol=total == task.total_batches)
     write_json(run_dir / "config.json", config)
     t0 = time.perf_counter()
+    error = None
     for k in range(total):
-        log = trainer.run_batch()
+        try:
+            log = trainer.run_batch()
+        except TrainingError as err:  # keep what was learned so far, say where it stopped
+            error = str(err)
+            print(f"stopped at batch {k}: {err}", flush=True)
+            break
         if (k + 1) % max(1, total // 10) == 0:
             print(f"batch {k + 1}/{total}  mean cost {log.cost.mean().item():.4g}  "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -143,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
                     saturation=readings, max_samples=task.idw_max_points, gamma=trainer.gamma,
                     exploitation_steps=steps, batches=total, stage_cost_scale=opts.stage_cost_scale,
-                    wall_s=time.perf_counter() - t0)
+                    wall_s=time.perf_counter() - t0, batches_done=trainer.batch, error=error)
     write_json(run_dir / "results.json", {"env": opts.env, "theta_names": trainer.mpc.theta_names,
                                           "settings": settings, "agents": records})
     for r in readings:

@@ -64,8 +64,10 @@ def readings_figure(panels: list[list[str]], out: Path) -> Path:
         for run in runs:
             res = json.loads((Path(run) / "results.json").read_text())
             sat = res["settings"].get("saturation", "componentwise")
+            sat = sat if isinstance(sat, str) else sat[0]
             for a in res["agents"]:
-                key = a["explore"] if a["explore"] in ("param", "action", "variance-nograd") else f"{a['explore']}\n{sat}"
+                key = (a["explore"] if a["explore"] in ("param", "action", "variance-nograd")
+                       else f"{a['explore']}\n{a.get('saturation', sat)}")
                 groups.setdefault(key, []).append(a["exploration_cost"])
         order = ["param", "action", "variance-nograd"] + [f"{e}\n{r}" for r in ("componentwise", "norm", "max")
                                                           for e in ("variance", "variance-randdir")]
