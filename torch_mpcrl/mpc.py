@@ -460,22 +460,19 @@ class MPC(torch.nn.Module):
             rows = torch.nonzero(~torch.isfinite(xi).all(1)).flatten().tolist()
             raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
 
-        # objective (5a) at the detached optimum: exact value, envelope gradients
-        xd_, ud_ = x.detach(), u.detach()
-        zz = torch.cat([xd_[:, :N], ud_], dim=2) - z_ref[:, None, :]
-        stage = torch.einsum("bki,bij,bkj->bk", zz, W, zz) @ self._discount[:N]
-        e_N = xd_[:, N] - x_ref
-        value = V0 + stage + self._discount[N] * torch.einsum("bi,bij,bj->b", e_N, P, e_N)
-        if self.storage is not None:
-            value = value - self.storage(theta, state)
-        if state.requires_grad or (action is not None and action.requires_grad):
-            with torch.no_grad():
+        # objective (5a) at the optimum and its exact gradients (envelope theorem), in one thread
+        with torch.no_grad():
+            stats = _envelope_statistics(prog, xi, Wd, zd, Pd, xd)
+            value_d = (stats * _cost_vector(Wd, zd, Pd, xd, V0.detach())).sum(1)
+            dV_ds = dV_da = None
+            if state.requires_grad or (action is not None and action.requires_grad):
                 r = prog.objective_slope(Wd, zd, Pd, xd, xi) + lam @ (prog.G_xi) + nu @ prog.E_u0
                 dV_ds = r @ prog.Y_x0  # -nu_{x_0}: minus the multiplier of x_0 = s
-            value = value + ((state - state.detach()) * dV_ds).sum(1)
-            if action is not None:
-                value = value - ((action - action.detach()) * nu).sum(1)  # dQ/da = -mu of u_0 = a
-        _check_finite(value)
+                dV_da = -nu  # dQ/da = -mu of u_0 = a
+        _check_finite(value_d)
+        value = _EnvelopeValue.apply(value_d, stats, dV_ds, dV_da, theta, state, action, self.cost)
+        if self.storage is not None:
+            value = value - self.storage(theta, state)
         return MPCSolution(value, u[:, 0], x, u)
 
     def _fallback(self, prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol):
@@ -777,7 +774,6 @@ class FixedThetaMPC:
         bottom = torch.cat([prog.G.new_zeros(m, k), -torch.eye(m, dtype=C.dtype, device=C.device)], 1)
         self.T = torch.cat([top, bottom.expand(R, m, k + m)], 1)  # (R, n + m, k + m)
         self.ZHiC = prog.Z @ self.HiC  # (R, n_xi, k + m)
-        self.sqrt_disc = disc[:N].sqrt()[:, None]
         self._factor: tuple | None = None  # (active pattern, order, valid, Minv, M_S, ZHiC_S)
         self._set_offsets()
 
@@ -956,14 +952,7 @@ class FixedThetaMPC:
             xi, act_G = self._repair(s, a, fixed, ok, xi, act_G, free, tol)
         mpc._warm[R] = act_G
         # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
-        zz = xi[:, prog.z_index] - self.z_ref[:, None, :]  # (R, N, n+m)
-        zd = zz * self.sqrt_disc
-        s1 = torch.einsum("k,bki->bi", prog.disc[:N], zz)
-        eN = xi[:, prog.ix_N] - self.x_ref
-        gN = prog.disc[N] * eN
-        stats = torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * torch.einsum("bij,bj->bi", self.W, s1),
-                           (gN[:, :, None] * eN[:, None, :]).reshape(R, -1),
-                           -2.0 * torch.einsum("bij,bj->bi", self.P, gN), torch.ones_like(self.V0)[:, None]], 1)
+        stats = _envelope_statistics(prog, xi, self.W, self.z_ref, self.P, self.x_ref)
         value = (stats * self.cw).sum(1)
         if not bool(torch.isfinite(value).all()):  # NaN anywhere in xi reaches the value
             rows = torch.nonzero(~torch.isfinite(value)).flatten().tolist()
@@ -1068,7 +1057,7 @@ class _Program:
         self.Y_x0 = t(Y[:, :n])  # (n_xi, n)
         self.G_xi = t(G_xi)
         self.E_u0 = t(np.eye(n_xi)[iu(0)])  # (m, n_xi)
-        self.ix_N, self.nx, self.nu = ix(N), nx, nu_
+        self.ix_N, self.nx, self.nu = torch.as_tensor(ix(N), device=device), nx, nu_
         self.z_index = torch.as_tensor(np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)]),
                                        device=device)
         Uf, Sf, Vft = np.linalg.svd(Z[iu(0)])
@@ -1102,7 +1091,7 @@ class _Program:
         eN = xi[:, self.ix_N] - x_ref
         r = xi.new_zeros(B, xi.shape[1])
         r = r.index_add(1, self.z_index.reshape(-1), We.reshape(B, -1))
-        return r.index_add(1, torch.as_tensor(self.ix_N, device=xi.device),
+        return r.index_add(1, self.ix_N,
                            2.0 * self.disc[self.N] * torch.einsum("bij,bj->bi", P, eN))
 
 
@@ -1162,6 +1151,67 @@ def _check_finite(value: torch.Tensor) -> None:
         rows = torch.nonzero(bad).flatten().tolist()
         raise MPCSolveError(rows, ["non_finite"] * len(rows),
                             f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
+
+
+def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tensor:
+    """d (5a) / d (W, z_ref, P, x_ref, V0) at the solution xi, flattened per row (R, O).
+
+    The objective is linear in these cost data at a fixed solution, so the value is
+    ``statistics . cost data`` and, by the envelope theorem, d value / d theta is
+    ``statistics . d (cost data) / d theta``.
+    """
+    R, N = xi.shape[0], prog.N
+    zz = xi[:, prog.z_index] - z_ref[:, None, :]  # (R, N, n+m)
+    zd = zz * prog.disc[:N, None].sqrt()
+    s1 = torch.einsum("k,bki->bi", prog.disc[:N], zz)
+    eN = xi[:, prog.ix_N] - x_ref
+    gN = prog.disc[N] * eN
+    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * torch.einsum("bij,bj->bi", W, s1),
+                      (gN[:, :, None] * eN[:, None, :]).reshape(R, -1),
+                      -2.0 * torch.einsum("bij,bj->bi", P, gN), xi.new_ones(R, 1)], 1)
+
+
+def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:
+    """[W, 0, P, 0, V0] flattened per row: (5a) = statistics . this vector."""
+    R = W.shape[0]
+    return torch.cat([W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1), torch.zeros_like(x_ref),
+                      V0[:, None]], 1)
+
+
+class _EnvelopeValue(torch.autograd.Function):
+    """V or Q with its exact first derivatives (envelope theorem), differentiated in one thread.
+
+    d/dtheta = statistics . d cost(theta) / dtheta (a vector-Jacobian product through the
+    user's cost function, recomputed in the backward pass), d/ds = -(multiplier of
+    x_0 = s), d/da = -(multiplier of u_0 = a). Running the backward inside the solver's
+    one-thread section keeps the layer's speed independent of the caller's thread count.
+    """
+
+    @staticmethod
+    def forward(ctx, value, stats, dV_ds, dV_da, theta, state, action, cost):  # noqa: D102
+        ctx.save_for_backward(stats, theta, dV_ds if dV_ds is not None else stats.new_zeros(0),
+                              dV_da if dV_da is not None else stats.new_zeros(0))
+        ctx.cost = cost
+        return value.clone()
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # noqa: D102
+        stats, theta, dV_ds, dV_da = ctx.saved_tensors
+        g_theta = g_state = g_action = None
+        with _one_thread():
+            if ctx.needs_input_grad[4]:
+                with torch.enable_grad():
+                    th = theta.detach().requires_grad_(True)
+                    qc = QuadraticCost(*ctx.cost(th))
+                    flat = torch.cat([t.reshape(th.shape[0], -1) for t in qc], 1)
+                    if flat.requires_grad:
+                        (g_theta,) = torch.autograd.grad(flat, th, grad[:, None] * stats, allow_unused=True)
+            if ctx.needs_input_grad[5] and dV_ds.numel():
+                g_state = grad[:, None] * dV_ds
+            if ctx.needs_input_grad[6] and dV_da.numel():
+                g_action = grad[:, None] * dV_da
+        return None, None, None, None, g_theta, g_state, g_action, None
 
 
 def _discounts(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:
