@@ -90,6 +90,11 @@ class TrainArgs:
     resume: str | None = _arg(None, "continue the run in this run folder from its latest checkpoint")
     progress: bool = _arg(True, "show a progress bar (--no-progress to hide it)")
     threads: int = _arg(1, "torch CPU threads, at most the CPUs this process may use; the MPC's small batched kernels run fastest on 1 (benchmarks/README.md)")
+    ray: str | None = dataclasses.field(default=None, metadata={
+        "help": "spread the agents over Ray (pip install -e '.[ray]'): --ray alone starts a local Ray, --ray auto "
+                "joins the cluster running here, --ray HOST:PORT another; one Ray Tune trial per group of "
+                "--agents-per-worker agents", "nargs": "?", "const": "", "metavar": "ADDRESS"})
+    agents_per_worker: int = _arg(1, "with --ray: agents trained in lockstep in one trial (one CPU)")
 
     def __post_init__(self) -> None:
         if self.task_options is None:
@@ -97,7 +102,14 @@ class TrainArgs:
 
 
 #: fields not part of a run's configuration (what --resume may still set, or what was merged in)
-_NOT_SAVED = ("resume", "progress", "threads", "config")
+_NOT_SAVED = ("resume", "progress", "threads", "config", "ray", "agents_per_worker")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, ``train.py: error: ...``, exit code 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"train.py: error: {message}\n")
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -109,10 +121,11 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def _parser() -> argparse.ArgumentParser:
     hints = typing.get_type_hints(TrainArgs)
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=_HelpFormatter)
+    parser = _Parser(prog="train.py", description=__doc__.split("\n\n")[0], formatter_class=_HelpFormatter)
     for f in dataclasses.fields(TrainArgs):
         flag, tp = "--" + f.name.replace("_", "-"), hints[f.name]
-        kwargs: dict = {"default": f.default, "help": f.metadata["help"]}
+        kwargs: dict = {"default": f.default, "help": f.metadata["help"],
+                        **{k: f.metadata[k] for k in ("nargs", "const", "metavar") if k in f.metadata}}
         if f.name == "task_options":
             parser.add_argument("--task-option", dest="task_options", action="append", metavar="KEY=VALUE",
                                 type=_key_value, default=None, help=f.metadata["help"])
@@ -276,7 +289,9 @@ def validate(args: TrainArgs) -> list[str]:
                                              "variance_states", "beta_a", "omega", "saturation", "optimizer",
                                              "project_bounds", "gn_regularisation", "exploitation_steps",
                                              "save_every")}
-    return check_options(task, options, flag=_flag)
+    from torch_mpcrl.cluster import check_cluster_options
+
+    return check_options(task, options, flag=_flag) + check_cluster_options(args.ray, args.agents_per_worker, _flag)
 
 
 def _writable_folder(path: Path) -> str | None:
@@ -398,9 +413,8 @@ def resume_args(args: TrainArgs, given: list[str]) -> tuple[TrainArgs, dict]:
     values = {k: _check_value(k, v, where) for k, v in saved.items()}
     if "env" not in values:
         raise ValueError(f"{where} has no 'env'")
-    if "sigma" in values and saved.get("sigma") is not None and not isinstance(saved["sigma"], str):
-        raise ValueError(f"{where}: sigma = {saved['sigma']!r} is not valid (expected a string or null)")
-    restored = TrainArgs(**values, resume=args.resume, progress=args.progress, threads=args.threads)
+    restored = TrainArgs(**values, resume=args.resume, progress=args.progress, threads=args.threads, ray=args.ray,
+                         agents_per_worker=args.agents_per_worker)
     problems = validate(restored)
     if problems:
         raise ValueError(f"{where}: {problems[0]}")
@@ -413,6 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     0: done (or a finished run resumed: nothing changed); 2: bad arguments or run folder;
     3: a batch failed (checkpoint written); 130: interrupted (what finished is kept).
     """
+    previous_dtype = torch.get_default_dtype()
+    _TASKS.clear()
     try:
         return _main(argv)
     except Interrupted as err:
@@ -423,6 +439,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ntrain.py: interrupted during start-up; nothing was written", file=sys.stderr)
         return 130
+    except OSError as err:  # e.g. a folder that became unwritable during the run
+        print(f"\ntrain.py: error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        torch.set_default_dtype(previous_dtype)
 
 
 def _main(argv: list[str] | None) -> int:
@@ -445,8 +466,9 @@ def _main(argv: list[str] | None) -> int:
         warnings.showwarning = lambda message, *_a, **_k: print(f"\ntrain.py: warning: {message}", file=sys.stderr)
         try:
             result = train(task, **_train_kwargs(args), logdir=args.logdir, resume=args.resume,
-                           progress=args.progress, run_config=saved if saved is not None else run_config(args))
-        except RunFolderError as err:
+                           progress=args.progress, run_config=saved if saved is not None else run_config(args),
+                           ray=args.ray, agents_per_worker=args.agents_per_worker)
+        except (RunFolderError, TypeError, ValueError) as err:  # what the checks up front could not see
             print(f"train.py: error: {err}", file=sys.stderr)
             return 2
         except TrainingError as err:

@@ -106,6 +106,7 @@ def test_sigint_writes_a_checkpoint_and_stops(tmp_path):
 def test_truncated_checkpoint_gives_a_clear_error_and_keeps_the_previous(reference_run, tmp_path):
     run_dir = tmp_path / "run"
     subprocess.run(["cp", "-r", str(reference_run), str(run_dir)], check=True)
+    (run_dir / "results.json").unlink()  # a run still to be continued (a finished one needs no checkpoint)
     ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
     assert len(ckpts) == 2
     data = ckpts[-1].read_bytes()
@@ -126,6 +127,7 @@ def test_bad_resume_folders_exit_with_code_2(case, reference_run, tmp_path):
         message = "not a run folder"
     else:
         subprocess.run(["cp", "-r", str(reference_run), str(run_dir)], check=True)
+        (run_dir / "results.json").unlink()  # a run still to be continued
         argv = ["--resume", str(run_dir)]
         message = "another configuration"
         if case == "other_configuration":

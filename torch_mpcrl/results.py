@@ -49,10 +49,11 @@ def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
-    """The measured table, like Tables I/II, with the paper's row beside each explorer."""
+    """The measured table, like Tables I/II, with the paper's row beside each explorer (for the paper's tasks)."""
     paper = PAPER_TABLES.get(env, {})
     head = (f"{'explorer':<16}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
-            f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}  {'paper: exploration / exploitation':>34}")
+            f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}"
+            + (f"  {'paper: exploration / exploitation':>34}" if paper else ""))
     lines = [head, "-" * len(head)]
     rows = summarise(records)
     best = {}  # in a sigma sweep: the sigma of least mean exploration cost, per explorer
@@ -68,7 +69,7 @@ def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
             f"{row['exploration_mean']:>14.3f} ({row['exploration_std']:>9.3f})"
             f"{row['exploration_median']:>11.3f}  "
             f"{row['exploitation_mean']:>12.4f} ({row['exploitation_std']:>8.4f})"
-            f"{row['exploitation_median']:>9.4f}  {ref:>34}"
+            f"{row['exploitation_median']:>9.4f}" + (f"  {ref:>34}" if paper else "")
             + ("  <- best sigma" if row["explore"] in swept and best[row["explore"]] is row else ""))
     return "\n".join(lines)
 

@@ -36,7 +36,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from torch_mpcrl.explore import EXPLORERS
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError
+from torch_mpcrl.qlearning import AgentSpec, BatchLog, LockstepQLearning, TrainingError
 from torch_mpcrl.results import format_table, read_json, trajectory_figure, write_json
 from torch_mpcrl.task import check_task
 
@@ -215,6 +215,12 @@ def check_options(task: Any, options: Mapping[str, Any], flag=lambda name: name)
     if out:
         return out
     b = int(task.batch_length)
+    fixed = getattr(task, "num_envs", None)  # a task over a fixed number of envs, one per agent
+    if fixed is not None:
+        agents = len(_explorer_names(explore)) * len(sigmas or [None]) * seeds
+        if agents != fixed:
+            out.append(f"the task has {fixed} env(s), one per agent, but this run has {agents} agents (explorers x "
+                       f"sigmas x {flag('seeds')}); give from_gymnasium an env factory to match any run")
     p = o.get("p") or task.defaults.p_step
     if not 1 <= p < b:
         out.append(f"{flag('p')} must satisfy 1 <= p < batch length {b}; got {p}")
@@ -318,7 +324,10 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
           saturation: str = "componentwise", optimizer: str = "sgd", project_bounds: bool = False,
           gn_regularisation: float = 1e-6, trainer_options: Mapping[str, Any] | None = None, exploitation_steps: int | None = None,
           logdir: str | os.PathLike = "runs", save_every: int = 25, resume: str | os.PathLike | None = None,
-          progress: bool = True, run_config: Mapping[str, Any] | None = None) -> TrainResult:
+          progress: bool = True, run_config: Mapping[str, Any] | None = None,
+          on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
+          agents: Sequence[AgentSpec] | None = None, ray: str | None = None,
+          agents_per_worker: int = 1) -> TrainResult:
     """Train MPC-based Q-learning agents on a task with the paper's explorers (Algorithm 1).
 
     Parameters
@@ -369,6 +378,21 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
         What ``config.json`` records (default: ``{"env": task.name}`` and the
         options above); the CLI stores its arguments so that ``--resume`` can
         rebuild the task. Must be JSON-serialisable.
+    on_batch : callable, optional
+        ``on_batch(trainer, log, run_dir)`` after every batch, once its scalars
+        and (on a checkpoint batch) its checkpoint are written: for reporting
+        elsewhere (e.g. Ray Tune). ``log`` is the batch's
+        :class:`~torch_mpcrl.qlearning.BatchLog`.
+    agents : sequence of AgentSpec, optional
+        Train exactly these agents (e.g. one lockstep group of a Ray run)
+        instead of every explorer x sigma x seed; ``explore``, ``seeds``,
+        ``seed`` and ``sigma`` still name the run and its checks.
+    ray : str, optional
+        Spread the agents over Ray (:func:`torch_mpcrl.cluster.train_on_ray`):
+        ``""`` a local Ray, ``"auto"`` the running cluster, else its address.
+        Resuming a Ray run folder uses Ray whatever this is (the local Ray if None).
+    agents_per_worker : int
+        With ``ray``: agents per lockstep group, each one Ray Tune trial on one CPU.
 
     Returns
     -------
@@ -422,16 +446,24 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
     torch.manual_seed(seed)
     torch.set_default_dtype(torch.float64)
     try:
-        return _run(task, options, run_config, trainer_options, Path(logdir), resume, progress)
+        if ray is not None or (resume is not None and (Path(resume) / "cluster.json").is_file()):
+            from torch_mpcrl.cluster import train_on_ray  # imports Ray; only when asked for
+
+            return train_on_ray(task, options, run_config, trainer_options=trainer_options, address=ray,
+                                agents_per_worker=agents_per_worker, logdir=logdir, resume=resume,
+                                progress=progress, on_batch=on_batch, agents=agents)
+        return _run(task, options, run_config, trainer_options, Path(logdir), resume, progress, on_batch, agents)
     finally:
         torch.set_default_dtype(previous_dtype)
 
 
-def _run(task, options, run_config, trainer_options, logdir: Path, resume, progress: bool) -> TrainResult:
+def _run(task, options, run_config, trainer_options, logdir: Path, resume, progress: bool,
+         on_batch, agents=None) -> TrainResult:
     from torch.utils.tensorboard import SummaryWriter
 
     # --- the agents and the trainer
-    agents = agent_specs(task, options["explore"], options["seeds"], options["seed"], options["sigma"])
+    agents = list(agents) if agents is not None else agent_specs(task, options["explore"], options["seeds"],
+                                                                 options["seed"], options["sigma"])
     trainer = build_trainer(task, agents, trainer_options=trainer_options, **{
         k: options[k] for k in ("alpha", "p", "max_samples", "update", "weighting", "noise_scale", "beta_a",
                                 "omega", "variance_states", "saturation", "optimizer", "project_bounds",
@@ -443,14 +475,17 @@ def _run(task, options, run_config, trainer_options, logdir: Path, resume, progr
     # --- the run folder: a new one, or the one to resume
     if resume is not None:
         run_dir = Path(resume)
-        ckpt = _open_run(run_dir, run_config)
+        saved = _check_config(run_dir, run_config)
         done = _finished(run_dir)
         if done is not None:  # nothing to do: leave results and TensorBoard events as they are
             return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
                                done.get("settings", {}), None, already_finished=True)
+        ckpt = _load_checkpoint(run_dir, saved)
         if ckpt is not None:
             try:
                 trainer.load_state_dict(ckpt["trainer"])
+                if ckpt.get("task") is not None and callable(getattr(task, "load_state_dict", None)):
+                    task.load_state_dict(ckpt["task"])  # e.g. a gymnasium task's reset count
             except (ValueError, KeyError, RuntimeError, IndexError) as err:
                 raise RunFolderError(f"resume {run_dir}: checkpoint does not match its run ({err})") from err
     else:
@@ -510,6 +545,8 @@ def _run(task, options, run_config, trainer_options, logdir: Path, resume, progr
 
                         warnings.warn(f"checkpoint at step {trainer.global_step} not written ({err}); training "
                                       "goes on and tries again at the next interval", RuntimeWarning, stacklevel=2)
+                if on_batch is not None:
+                    on_batch(trainer, log, run_dir)
                 if stop.requested:
                     raise Interrupted(f"interrupted: checkpoint written at step {trainer.global_step}",
                                       run_dir, trainer.global_step, "training")
@@ -610,7 +647,8 @@ def _save_checkpoint(run_dir: Path, trainer: LockstepQLearning, run_config: Mapp
     tmp = path.with_suffix(".pt.tmp")
     try:
         with open(tmp, "wb") as f:
-            torch.save({"args": dict(run_config), "trainer": trainer.state_dict(),
+            task_state = trainer.task.state_dict() if callable(getattr(trainer.task, "state_dict", None)) else None
+            torch.save({"args": dict(run_config), "trainer": trainer.state_dict(), "task": task_state,
                         "python_random": random.getstate(), "numpy_random": np.random.get_state(),
                         "torch_random": torch.get_rng_state()}, f)
             f.flush()
@@ -650,12 +688,17 @@ def read_run_config(run_dir: str | os.PathLike) -> dict:
     return saved
 
 
-def _open_run(run_dir: Path, run_config: Mapping) -> dict | None:
-    """Check a run folder against ``run_config`` and return its newest checkpoint (None before the first)."""
+def _check_config(run_dir: Path, run_config: Mapping) -> dict:
+    """The run folder's config.json, checked against ``run_config``."""
     saved = read_run_config(run_dir)
     if saved != dict(run_config):
         raise RunFolderError(f"--resume {run_dir}: its config.json belongs to another configuration than the "
                              "one given (resume with the run's own options)")
+    return saved
+
+
+def _load_checkpoint(run_dir: Path, saved: dict) -> dict | None:
+    """The newest checkpoint of a run folder that is to be continued (None before the first)."""
     if not os.access(run_dir, os.W_OK | os.X_OK):
         raise RunFolderError(f"--resume {run_dir}: the folder is not writable (permission denied)")
     ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
