@@ -136,3 +136,12 @@ def test_envs_make_works_after_import_torch_mpcrl():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["lqr", "25"]
+
+
+def test_docstring_examples():
+    import doctest
+
+    import torch_mpcrl.task
+
+    result = doctest.testmod(torch_mpcrl.task, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

@@ -160,7 +160,8 @@ def check_task(task: object, probe: bool = True) -> None:
     task : object
         The task to check.
     probe : bool
-        Also call ``initial_state(2)``, ``step``, ``stage_cost``,
+        Also call ``initial_state(B)`` (B = ``task.num_envs`` if the task has
+        it, else 2), ``step``, ``stage_cost``,
         ``theta_bounds`` and ``state_bounds`` once and check their shapes
         against ``task.mpc`` (n states, m actions, p parameters).
 
@@ -208,7 +209,10 @@ def check_task(task: object, probe: bool = True) -> None:
     if task.defaults.p_step >= task.batch_length:
         bad.append(f"defaults.p_step ({task.defaults.p_step}) must be < batch_length ({task.batch_length})")
     if probe and not bad:
+        saved = task.state_dict() if callable(getattr(task, "state_dict", None)) else None
         bad += _probe(task, n, m, p, mpc.theta.dtype)
+        if saved is not None and callable(getattr(task, "load_state_dict", None)):
+            task.load_state_dict(saved)  # the probe leaves no trace (e.g. a gymnasium task's reset count)
     if bad:
         raise ValueError(f"{type(task).__name__} is not a valid torch_mpcrl.Task: {'; '.join(bad)}")
 
@@ -228,11 +232,12 @@ def _probe(task, n: int, m: int, p: int, dtype: torch.dtype) -> list[str]:
             return False
         return True
 
-    s = task.initial_state(2)
-    if expect("initial_state(2)", s, (2, n)):
-        a = torch.zeros(2, m, dtype=s.dtype, device=s.device)
-        expect("step(state, action)", task.step(s, a), (2, n))
-        expect("stage_cost(state, action)", task.stage_cost(s, a), (2,))
+    B = int(getattr(task, "num_envs", None) or 2)  # a task over B gymnasium envs gives B states
+    s = task.initial_state(B)
+    if expect(f"initial_state({B})", s, (B, n)):
+        a = torch.zeros(B, m, dtype=s.dtype, device=s.device)
+        expect("step(state, action)", task.step(s, a), (B, n))
+        expect("stage_cost(state, action)", task.stage_cost(s, a), (B,))
     for label, fn, size in (("theta_bounds()", task.theta_bounds, p), ("state_bounds()", task.state_bounds, n)):
         out = fn()
         if not (isinstance(out, tuple) and len(out) == 2):

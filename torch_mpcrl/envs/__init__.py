@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["ENVS", "make", "LQR", "CartPole", "quadratic_cost_type"]
+__all__ = ["ENVS", "make", "LQR", "CartPole", "quadratic_cost_type", "from_gymnasium", "GymnasiumTask"]
 
 
 class _FallbackQuadraticCost(NamedTuple):
@@ -94,6 +94,8 @@ def _theta_bounds(theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 from torch_mpcrl.envs.cartpole import CartPole  # noqa: E402  (helpers above must exist first)
 from torch_mpcrl.envs.lqr import LQR  # noqa: E402
+
+from torch_mpcrl.envs.gym import GymnasiumTask, from_gymnasium  # noqa: E402  (registers the gymnasium ids)
 
 ENVS: dict[str, type] = {"lqr": LQR, "cartpole": CartPole}
 """Task name -> task class; each class has ``config_class``, its ``Config`` dataclass."""
