@@ -105,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="docs/runs")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--write-every", type=int, default=0,
+                    help="also write results.json (marked by settings.batches_done) every N batches")
     opts = ap.parse_args(argv)
     torch.set_num_threads(opts.threads)
     task = make(opts.env, **({} if opts.stage_cost_scale is None else {"stage_cost_scale": opts.stage_cost_scale}))
@@ -129,6 +131,23 @@ def main(argv: list[str] | None = None) -> int:
     write_json(run_dir / "config.json", config)
     t0 = time.perf_counter()
     error = None
+
+    def write_results() -> list[dict]:
+        steps = task.exploitation_steps
+        exploit_cost, _, _ = trainer.exploit(steps)
+        records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma, saturation=reading_of[i],
+                        exploration_cost=trainer.exploration_cost[i].item(),
+                        exploitation_cost=exploit_cost[i].item(), steps=trainer.global_step,
+                        exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
+                   for i, a in enumerate(trainer.agents)]
+        settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
+                        saturation=readings, max_samples=task.idw_max_points, gamma=trainer.gamma,
+                        exploitation_steps=steps, batches=total, stage_cost_scale=opts.stage_cost_scale,
+                        wall_s=time.perf_counter() - t0, batches_done=trainer.batch, error=error)
+        write_json(run_dir / "results.json", {"env": opts.env, "theta_names": trainer.mpc.theta_names,
+                                              "settings": settings, "agents": records})
+        return records
+
     for k in range(total):
         try:
             log = trainer.run_batch()
@@ -139,19 +158,9 @@ def main(argv: list[str] | None = None) -> int:
         if (k + 1) % max(1, total // 10) == 0:
             print(f"batch {k + 1}/{total}  mean cost {log.cost.mean().item():.4g}  "
                   f"{time.perf_counter() - t0:.0f} s", flush=True)
-    steps = task.exploitation_steps
-    exploit_cost, _, _ = trainer.exploit(steps)
-    records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma, saturation=reading_of[i],
-                    exploration_cost=trainer.exploration_cost[i].item(),
-                    exploitation_cost=exploit_cost[i].item(), steps=trainer.global_step,
-                    exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
-               for i, a in enumerate(trainer.agents)]
-    settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
-                    saturation=readings, max_samples=task.idw_max_points, gamma=trainer.gamma,
-                    exploitation_steps=steps, batches=total, stage_cost_scale=opts.stage_cost_scale,
-                    wall_s=time.perf_counter() - t0, batches_done=trainer.batch, error=error)
-    write_json(run_dir / "results.json", {"env": opts.env, "theta_names": trainer.mpc.theta_names,
-                                          "settings": settings, "agents": records})
+        if opts.write_every and (k + 1) % opts.write_every == 0 and k + 1 < total:
+            write_results()  # a partial results.json: settings.batches_done says how far it got
+    records = write_results()
     for r in readings:
         print(f"saturation {r}:\n" + format_table([x for x in records if x["saturation"] == r
                                                    or x["explore"] not in BOUNDED], opts.env))
