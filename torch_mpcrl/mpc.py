@@ -842,7 +842,8 @@ class FixedThetaMPC:
         Minv, info = torch.linalg.inv_ex(Msub)
         M_S = torch.gather(self.M, 2, order[:, None, :].expand(-1, self.M.shape[1], -1))
         ZHiC_S = torch.gather(self.ZHiC, 2, order[:, None, :].expand(-1, self.ZHiC.shape[1], -1))
-        return act, order, valid, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
+        dual = (order < self.prog.k) & (valid > 0)  # inequality multipliers, which must be >= 0
+        return act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
 
     def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
               fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True):
@@ -934,11 +935,11 @@ class FixedThetaMPC:
         if f is None or not torch.equal(f[0], act):
             f = self._factor = self._factorise(act) if bool(act.any()) else (act, None)
         if f[1] is not None:
-            _, order, valid, Minv, M_S, ZHiC_S, singular = f
+            _, order, dual, Minv, M_S, ZHiC_S, singular = f
             mu = torch.bmm(Minv, torch.gather(res, 1, order).unsqueeze(-1))  # (R, K, 1)
             xi = xi - torch.bmm(ZHiC_S, mu).squeeze(-1)
             res = res - torch.bmm(M_S, mu).squeeze(-1)
-            neg = ((mu.squeeze(-1) < -tol) & (order < k) & (valid > 0)).any(1) | singular
+            neg = ((mu.squeeze(-1) < -tol) & dual).any(1) | singular
         else:
             neg = torch.zeros(R, dtype=torch.bool, device=s.device)
         if k:
@@ -1047,6 +1048,9 @@ class _Program:
         self.Zz, self.ZN = t(Zz), t(ZN)
         self.S_W, self.S_P = t(S_W), t(S_P)
         self.disc = t(disc)
+        self.disc_N, self.disc_last = t(disc[:N]), float(disc[N])
+        self.sqrt_disc = t(np.sqrt(disc[:N])[:, None])
+        self.ones = t(np.ones(1))
         self.G = t(G_xi @ Z)  # (k, d)
         self.h0 = t(np.asarray(rhs, dtype=float) - G_xi @ xi_c)  # h = h0 - Gs s
         self.Gs = t(G_xi @ Y_s)  # (k, n)
@@ -1161,14 +1165,13 @@ def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tens
     ``statistics . d (cost data) / d theta``.
     """
     R, N = xi.shape[0], prog.N
-    zz = xi[:, prog.z_index] - z_ref[:, None, :]  # (R, N, n+m)
-    zd = zz * prog.disc[:N, None].sqrt()
-    s1 = torch.einsum("k,bki->bi", prog.disc[:N], zz)
-    eN = xi[:, prog.ix_N] - x_ref
-    gN = prog.disc[N] * eN
-    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * torch.einsum("bij,bj->bi", W, s1),
-                      (gN[:, :, None] * eN[:, None, :]).reshape(R, -1),
-                      -2.0 * torch.einsum("bij,bj->bi", P, gN), xi.new_ones(R, 1)], 1)
+    zz = xi[:, prog.z_index] - z_ref.unsqueeze(1)  # (R, N, n+m)
+    zd = zz * prog.sqrt_disc  # sqrt(gamma^k) z_k
+    s1 = prog.disc_N @ zz  # sum_k gamma^k z_k, (R, n+m)
+    eN = (xi[:, prog.ix_N] - x_ref).unsqueeze(2)  # (R, n, 1)
+    gN = prog.disc_last * eN
+    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * (W @ s1.unsqueeze(2)).squeeze(2),
+                      (gN @ eN.mT).reshape(R, -1), -2.0 * (P @ gN).squeeze(2), prog.ones[:1].expand(R, 1)], 1)
 
 
 def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:
