@@ -167,3 +167,42 @@ def test_python_api_refuses_bad_options_with_every_problem(tmp_path):
     assert not list(tmp_path.iterdir())
     with pytest.raises(TypeError, match="is not a torch_mpcrl.Task"):
         torch_mpcrl.train(object(), logdir=tmp_path)
+
+
+def test_the_example_env_passes_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    from examples.mass_spring import MassSpringDamper, make_task
+
+    check_env(MassSpringDamper())
+    import torch_mpcrl
+
+    torch_mpcrl.check_task(make_task(episode_length=10))
+
+
+def test_the_example_trains_from_python_and_through_train_py(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ex = subprocess.run([sys.executable, str(ROOT / "examples" / "mass_spring.py"), "--batches", "2",
+                         "--episode-length", "10", "--seeds", "1", "--logdir", str(tmp_path / "py")],
+                        cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert ex.returncode == 0, ex.stderr
+    (run_dir,) = (tmp_path / "py").iterdir()
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["complete"] and [a["name"] for a in results["agents"]] == [
+        "variance_seed0", "param_seed0", "action_seed0"]
+    assert results["theta_names"] == ["x_ref", "u_ref", "V0"]
+
+    logdir = tmp_path / "cli"
+    proc = run_cli("--env", "examples.mass_spring:make_task", "--task-option", "episode_length=10",
+                   "--explore", "variance", "--batches", "2", "--logdir", str(logdir), "--no-progress")
+    (run_dir,) = logdir.iterdir()
+    assert run_dir.name.startswith("mass_spring-variance-")
+    assert f"run folder: {run_dir}" in proc.stdout
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["env"] == "examples.mass_spring:make_task" and config["task_options"] == {"episode_length": 10}
+    acc = EventAccumulator(str(run_dir / "variance_seed0"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("cost/batch")] == [10, 20]
+    again = run_cli("--resume", str(run_dir), "--no-progress")
+    assert "has already finished; nothing was changed" in again.stderr

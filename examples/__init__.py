@@ -1,0 +1,1 @@
+"""Worked examples of torch_mpcrl on systems that are not in the paper."""
