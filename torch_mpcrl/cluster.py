@@ -1,0 +1,478 @@
+"""A run's agents spread over Ray: lockstep groups as Ray Tune trials, one run folder.
+
+``train(task, ..., ray="")`` (``train.py ... --ray [ADDRESS]``) splits the agents
+of a run (every explorer x sigma x seed, in the order of a local run) into
+lockstep groups of ``agents_per_worker`` and runs each group as one Ray Tune
+trial on one CPU. A trial is :func:`torch_mpcrl.train` on its group's agents:
+the same training loop, TensorBoard scalars, checkpoints and results as a local
+run. Every draw of an agent comes from its own generator, seeded from its
+explorer, seed and sigma, and agents in lockstep do not interact, so an agent's
+result does not depend on its group: a Ray run gives the local run's theta and
+costs (up to the last bits of the batched solves, about 1e-15, which depend on
+the batch's size).
+
+The run folder is a local run's, plus the groups:
+
+=====================  ===================================================================
+``<agent>/``            one TensorBoard run per agent (in ``groups/`` while its group trains)
+``config.json``         the run's configuration, as for a local run
+``cluster.json``        ``agents_per_worker`` and each group's agents (what a resume keeps)
+``groups/gNNN/``        each group's own run folder: its config.json and checkpoints
+``ray/tune-K/``         Ray Tune's experiment folder of the K-th start (K > 1 after a resume)
+``results.json``        every agent's record, the same schema as a local run
+``trajectories.npz``    states and actions of every agent, as for a local run
+``*.png``               the trajectory figures over all agents
+=====================  ===================================================================
+
+Fault tolerance: a trial whose worker dies (a killed process, a lost node) is
+restarted by Tune (``FailureConfig(max_failures=3)``) and its ``train`` call
+resumes the group from the group's newest checkpoint, the project's own
+checkpoint format; a lock file keeps one process per group folder. A stopped
+run (Ctrl-C, a killed driver) continues with ``resume=RUN_DIR``: the groups
+that finished stay as they are, the others resume from their checkpoints. A
+failure inside the training (an MPC solve, a non-finite update) is not retried:
+it would repeat; it stops the run with the group's message.
+
+On several machines the run folder must be on a file system every node mounts
+(the same holds for Tune's ``storage_path``), and the task's code must be
+importable on every node.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import fcntl
+import json
+import os
+from collections.abc import Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torch_mpcrl.qlearning import AgentSpec
+from torch_mpcrl.results import read_json, trajectory_figure, write_json
+
+__all__ = ["train_on_ray", "check_cluster_options", "split_groups", "is_cluster_run", "CLUSTER_FILE",
+           "GroupFailed"]
+
+CLUSTER_FILE = "cluster.json"
+_MAX_FAILURES = 3
+
+
+class GroupFailed(RuntimeError):
+    """A group of a Ray run could not be trained (the message names it and says why); its checkpoints stay."""
+
+
+def is_cluster_run(run_dir: str | os.PathLike | None) -> bool:
+    """Whether ``run_dir`` is the folder of a Ray run (it holds ``cluster.json``)."""
+    return run_dir is not None and (Path(run_dir) / CLUSTER_FILE).is_file()
+
+
+def check_cluster_options(ray: str | None, agents_per_worker: Any, flag=lambda name: name) -> list[str]:
+    """Problems with the cluster options, one message each (empty when all is well); ``flag`` spells a name."""
+    out = []
+    if isinstance(agents_per_worker, bool) or not isinstance(agents_per_worker, int) or agents_per_worker < 1:
+        out.append(f"{flag('agents_per_worker')} must be an integer >= 1; got {agents_per_worker!r}")
+    if ray is not None:
+        if not isinstance(ray, str):
+            out.append(f"{flag('ray')} must be a string: '' (a local Ray), 'auto' or a cluster address; got {ray!r}")
+        else:
+            try:
+                import ray as _ray  # noqa: F401
+                from ray import tune as _unused  # noqa: F401
+            except ImportError:
+                out.append(f"{flag('ray')} needs Ray Tune: pip install -e \".[ray]\" (or pip install \"ray[tune]\")")
+    return out
+
+
+def split_groups(agents: Sequence[AgentSpec], agents_per_worker: int) -> list[list[AgentSpec]]:
+    """Consecutive lockstep groups of ``agents_per_worker`` agents (the last may be smaller), in run order."""
+    if agents_per_worker < 1:
+        raise ValueError(f"agents_per_worker must be >= 1; got {agents_per_worker}")
+    return [list(agents[i:i + agents_per_worker]) for i in range(0, len(agents), agents_per_worker)]
+
+
+# ----------------------------------------------------------------------------- the driver
+def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str, Any], *,
+                 trainer_options: Mapping[str, Any] | None = None, address: str | None = "",
+                 agents_per_worker: int = 1, logdir: str | os.PathLike = "runs",
+                 resume: str | os.PathLike | None = None, progress: bool = True, on_batch=None,
+                 agents: Sequence[AgentSpec] | None = None, max_failures: int = _MAX_FAILURES):
+    """Train the agents of a run as lockstep groups on Ray; what :func:`torch_mpcrl.train` calls for ``ray=``.
+
+    Parameters
+    ----------
+    task : Task
+        The task; each trial gets its own copy (pickled).
+    options : mapping
+        The checked training options of :func:`~torch_mpcrl.train` (``explore``, ``seeds``, ...).
+    run_config : mapping
+        What ``config.json`` records (JSON values), as for a local run.
+    trainer_options : mapping, optional
+        Passed to every group's trainer (callables must pickle, e.g. with cloudpickle).
+    address : str or None
+        ``""`` or None: a new local Ray on this machine's CPUs; ``"auto"``: the cluster
+        running here (``ray start --head``); else a cluster's address. An already
+        initialised Ray (``ray.init`` in this process) is used as it is.
+    agents_per_worker : int
+        Agents per lockstep group (one trial, one CPU). A resume keeps the run's groups.
+    logdir, resume, progress
+        As for :func:`~torch_mpcrl.train`; the progress line counts agents done,
+        agent-steps per second over the cluster and the time left.
+    max_failures : int
+        Restarts of a trial whose worker died (Tune's ``FailureConfig``).
+
+    Returns
+    -------
+    TrainResult
+        With ``trainer=None`` (the trainers lived in the workers).
+
+    Raises
+    ------
+    ValueError
+        For ``on_batch`` or ``agents`` (not available on Ray), a task over a fixed
+        number of envs, a bad ``agents_per_worker``, or Ray Tune missing.
+    RunFolderError
+        When ``resume`` names a folder that is not this run's.
+    GroupFailed
+        When a group's training failed (not retried) or its worker died more
+        than ``max_failures`` times; the groups' checkpoints stay and
+        ``resume`` continues once the cause is fixed.
+    Interrupted
+        When the run was stopped (Ctrl-C) before every group finished.
+    """
+    from torch_mpcrl.training import (Interrupted, RunFolderError, TrainResult, _new_run_dir, agent_specs,
+                                      read_run_config)
+
+    if on_batch is not None:
+        raise ValueError("on_batch is not available with ray (the batches run in the workers); read the "
+                         "run's TensorBoard scalars instead")
+    if agents is not None:
+        raise ValueError("agents cannot be given with ray: a Ray run trains every agent of its options")
+    if getattr(task, "num_envs", None) is not None:
+        raise ValueError("a task over a fixed number of envs (one per agent) cannot be split into Ray groups; "
+                         "give from_gymnasium an env factory")
+    problems = check_cluster_options(address, agents_per_worker)
+    if problems:
+        raise ValueError("; ".join(problems))
+    run_config = dict(run_config)
+    all_agents = agent_specs(task, options["explore"], options["seeds"], options["seed"], options["sigma"])
+    names = [a.name for a in all_agents]
+
+    # --- the run folder: a new one with its groups, or the one to resume
+    if resume is not None:
+        run_dir = Path(resume)
+        if read_run_config(run_dir) != run_config:
+            raise RunFolderError(f"--resume {run_dir}: its config.json belongs to another configuration than the "
+                                 "one given (resume with the run's own options)")
+        if not is_cluster_run(run_dir):
+            raise RunFolderError(f"--resume {run_dir}: a local run (no {CLUSTER_FILE}); resume it without ray")
+        layout = read_json(run_dir / CLUSTER_FILE)
+        groups = {g["name"]: [AgentSpec(**a) for a in g["agents"]] for g in layout["groups"]}
+        if [a.name for g in groups.values() for a in g] != names:
+            raise RunFolderError(f"--resume {run_dir}: {CLUSTER_FILE} lists other agents than the run's options")
+        if agents_per_worker not in (1, layout["agents_per_worker"]):
+            raise ValueError(f"--resume {run_dir} keeps its groups of {layout['agents_per_worker']} agents; "
+                             f"do not pass agents_per_worker={agents_per_worker}")
+        done = _complete_results(run_dir)
+        if done is not None:
+            return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
+                               done.get("settings", {}), None, already_finished=True)
+    else:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_dir = _new_run_dir(Path(logdir), f"{task.name}-{options['explore']}-{stamp}")
+        groups = {f"g{k:03d}": g for k, g in enumerate(split_groups(all_agents, agents_per_worker))}
+        for name, group in groups.items():
+            gdir = run_dir / "groups" / name
+            gdir.mkdir(parents=True)
+            write_json(gdir / "config.json", _group_config(run_config, name, group))
+        write_json(run_dir / "config.json", run_config)
+        write_json(run_dir / CLUSTER_FILE, {
+            "agents_per_worker": agents_per_worker,
+            "groups": [{"name": n, "agents": [dataclasses.asdict(a) for a in g]} for n, g in groups.items()]})
+    run_dir = run_dir.resolve()
+
+    # --- the groups still to train, as Tune trials
+    todo = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
+    if todo:
+        outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address, progress,
+                       max_failures, total_batches=options["batches"] or task.defaults.total_batches,
+                       batch_length=int(task.batch_length))
+        failed = {n: why for n, why in outcome.items() if why}
+        if failed:
+            lines = "; ".join(f"group {n} ({', '.join(a.name for a in groups[n])}): {why}" for n, why in failed.items())
+            raise GroupFailed(f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: once the cause is "
+                              f"fixed, continue with resume (python train.py --resume {run_dir})")
+        left = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
+        if left:
+            raise Interrupted(f"interrupted: groups {left} stopped at their newest checkpoints", run_dir,
+                              _newest_step(run_dir, left), "training")
+
+    # --- one run folder: the agents' TensorBoard runs, results.json, trajectories, figures
+    return _merge(task, run_dir, groups)
+
+
+def _group_config(run_config: Mapping[str, Any], name: str, group: Sequence[AgentSpec]) -> dict:
+    """The config.json of one group's run folder: the run's configuration and which agents it trains."""
+    return json.loads(json.dumps({**run_config, "ray_group": name, "ray_agents": [a.name for a in group]}))
+
+
+def _complete_results(run_dir: Path) -> dict | None:
+    """The results of a finished run folder (exploitation included), else None."""
+    path = run_dir / "results.json"
+    try:
+        results = read_json(path)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(results, dict) or not results.get("complete", False):
+        return None
+    agents = results.get("agents") or []
+    if not agents or any(a.get("exploitation_cost") is None for a in agents):
+        return None
+    return results
+
+
+def _newest_step(run_dir: Path, groups: Sequence[str]) -> int:
+    steps = [int(p.stem.split("_")[1]) for n in groups for p in (run_dir / "groups" / n).glob("checkpoint_*.pt")]
+    return min(steps) if steps else 0
+
+
+def _tune():
+    """Ray Tune's names this module uses: ``tune`` and ``report`` (``ray.train.report`` before Ray 2.41)."""
+    from ray import tune
+
+    report = getattr(tune, "report", None)
+    if report is None or not hasattr(tune, "RunConfig"):
+        from ray import train as _train
+
+        report = _train.report
+        for name in ("RunConfig", "FailureConfig"):
+            if not hasattr(tune, name):
+                setattr(tune, name, getattr(_train, name))
+    return tune, report
+
+
+def _init_ray(address: str | None) -> bool:
+    """Connect to (or start) Ray unless this process already did; True when this call started it."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    kwargs: dict[str, Any] = {"include_dashboard": False, "configure_logging": True, "logging_level": "warning"}
+    if address in (None, ""):
+        ray.init(address="local", **kwargs)
+    else:
+        ray.init(address=address, **kwargs)
+    return True
+
+
+def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo, address, progress: bool,
+         max_failures: int, total_batches: int, batch_length: int) -> dict[str, str | None]:
+    """Run the groups ``todo`` as Tune trials; ``{group: None if it finished, else why not}``."""
+    import ray
+    from ray.tune.logger import JsonLoggerCallback
+
+    tune, _ = _tune()
+
+    # Tune's results as JSON only (no TensorBoard files of its own in the run folder), and no status table
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    started = _init_ray(address)
+    try:
+        storage = run_dir / "ray"
+        storage.mkdir(exist_ok=True)
+        k = 1 + len([p for p in storage.iterdir() if p.name.startswith("tune-")])
+        plan = {"run_dir": str(run_dir), "options": dict(options), "run_config": dict(run_config),
+                "agents": {n: [dataclasses.asdict(a) for a in groups[n]] for n in todo}}
+        trainable = tune.with_resources(
+            tune.with_parameters(_trial, task=task, plan=plan, trainer_options=dict(trainer_options or {})),
+            {"cpu": 1})
+        total_agents = sum(len(g) for g in groups.values())
+        per_group = {n: total_batches * batch_length * len(groups[n]) for n in groups}
+        done_before = {n: per_group[n] for n in groups if n not in todo}
+        callback = _Progress(per_group, {n: len(groups[n]) for n in groups}, done_before, total_agents,
+                             f"{run_config.get('env', task.name)}/{options['explore']} on Ray", progress)
+        tuner = tune.Tuner(
+            trainable, param_space={"group": tune.grid_search(list(todo))},
+            tune_config=tune.TuneConfig(num_samples=1, reuse_actors=False),
+            run_config=tune.RunConfig(name=f"tune-{k}", storage_path=str(storage), verbose=0,
+                                      failure_config=tune.FailureConfig(max_failures=max_failures),
+                                      callbacks=[callback, JsonLoggerCallback()]))
+        try:
+            grid = tuner.fit()
+        finally:
+            callback.close()
+        outcome: dict[str, str | None] = {}
+        for result in grid:
+            name = result.config["group"]
+            metrics = result.metrics or {}
+            if metrics.get("error"):
+                outcome[name] = metrics["error"]
+            elif result.error is not None:
+                outcome[name] = f"its worker failed more than {max_failures} times ({type(result.error).__name__}: " \
+                                f"{str(result.error).strip().splitlines()[-1] if str(result.error).strip() else ''})"
+            else:
+                outcome[name] = None
+        return outcome
+    finally:
+        if started:
+            ray.shutdown()
+
+
+class _ProgressBase:
+    """The one progress line: agent-steps over every group, agents done, ETA (tqdm on stderr)."""
+
+    def __init__(self, per_group, sizes, done_before, total_agents, desc, show):
+        self.per_group, self.sizes, self.total_agents = per_group, sizes, total_agents
+        self.steps = dict(done_before)
+        self.finished = set(done_before)
+        self.bar = None
+        if show:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=sum(per_group.values()), initial=sum(self.steps.values()), unit="agent-step",
+                            desc=desc, dynamic_ncols=True, smoothing=0.1)
+            self._postfix()
+
+    def _postfix(self):
+        done = sum(self.sizes[n] for n in self.finished)
+        self.bar.set_postfix_str(f"agents done {done}/{self.total_agents}", refresh=True)
+
+    def result(self, result: Mapping[str, Any]) -> None:
+        name = result.get("group")
+        if name not in self.per_group:
+            return
+        self.steps[name] = int(result.get("agent_steps", 0))
+        if result.get("finished"):
+            self.finished.add(name)
+        if self.bar is not None:
+            new = sum(self.steps.values())
+            if new >= self.bar.n:
+                self.bar.update(new - self.bar.n)
+            else:  # a restarted trial went back to its checkpoint
+                self.bar.n = new
+            self._postfix()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _progress_class():
+    tune, _ = _tune()
+
+    class Progress(_ProgressBase, tune.Callback):
+        def on_trial_result(self, iteration, trials, trial, result, **info):
+            self.result(result)
+
+    return Progress
+
+
+def _Progress(*args):
+    return _progress_class()(*args)
+
+
+# ----------------------------------------------------------------------------- one trial
+@contextmanager
+def _exclusive(folder: Path):
+    """Hold an exclusive lock on ``folder/.lock`` (waits while another process, e.g. a dying worker, holds it)."""
+    with open(folder / ".lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None) -> None:
+    """One Tune trial: ``torch_mpcrl.train`` on one group's agents, in (and resumed from) the group's folder."""
+    import torch
+
+    from torch_mpcrl.qlearning import TrainingError
+    from torch_mpcrl.training import RunFolderError, train
+
+    name = config["group"]
+    agents = [AgentSpec(**a) for a in plan["agents"][name]]
+    gdir = Path(plan["run_dir"]) / "groups" / name
+    opts = plan["options"]
+    torch.set_num_threads(1)  # one CPU per trial; the local run's default too
+    _, report_to_tune = _tune()
+
+    def report(trainer, log, run_dir):
+        report_to_tune({"group": name, "agent_steps": trainer.global_step * len(agents), "finished": False,
+                     "batch_cost_mean": float(log.cost.mean())})
+
+    kwargs = {k: opts[k] for k in ("explore", "seeds", "seed", "sigma", "batches", "alpha", "p", "max_samples",
+                                   "update", "noise_scale", "weighting", "variance_states", "beta_a", "omega",
+                                   "saturation", "optimizer", "project_bounds", "gn_regularisation",
+                                   "exploitation_steps", "save_every")}
+    with _exclusive(gdir):
+        try:
+            result = train(task, **kwargs, trainer_options=trainer_options, agents=agents, logdir=gdir.parent,
+                           resume=gdir, progress=False, run_config=_group_config(plan["run_config"], name, agents),
+                           on_batch=report)
+        except (TrainingError, RunFolderError, ValueError, TypeError) as err:  # would repeat: not retried
+            report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}"})
+            return
+    steps = max((r["steps"] for r in result.records), default=0)
+    report_to_tune({"group": name, "agent_steps": steps * len(agents), "finished": True, "error": ""})
+
+
+# ----------------------------------------------------------------------------- one run folder
+def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
+    """The groups' folders into the run's: TensorBoard runs moved up, results.json, trajectories.npz, figures."""
+    from torch_mpcrl.training import TrainResult
+
+    results = {n: _complete_results(run_dir / "groups" / n) for n in groups}
+    records, settings = [], None
+    for name, res in results.items():
+        expected = [a.name for a in groups[name]]
+        got = [r["name"] for r in res["agents"]]
+        if got != expected:
+            raise GroupFailed(f"Ray run {run_dir}: group {name} holds the results of {got}, not of {expected}")
+        records += res["agents"]
+        if settings is None:
+            settings = dict(res["settings"])
+        elif settings.get("max_samples") is None:  # a group without variance agents has no IDW data set
+            settings["max_samples"] = res["settings"].get("max_samples")
+    first = next(iter(results.values()))
+    for name, group in groups.items():  # the agents' TensorBoard runs, where a local run has them
+        for agent in group:
+            src, dst = run_dir / "groups" / name / agent.name, run_dir / agent.name
+            if src.is_dir() and not dst.exists():
+                os.replace(src, dst)
+    arrays: dict[str, list] = {}
+    for name in groups:
+        with np.load(run_dir / "groups" / name / "trajectories.npz") as npz:
+            for key in npz.files:
+                arrays.setdefault(key, []).append(npz[key])
+    traj = {k: np.concatenate(v, axis=0) for k, v in arrays.items()}
+    np.savez_compressed(run_dir / "trajectories.npz", **traj)
+    _figures(run_dir, task, records, traj)
+    out = {"env": first["env"], "theta_names": first["theta_names"], "settings": settings, "agents": records,
+           "complete": True}
+    write_json(run_dir / "results.json", out)
+    return TrainResult(records, run_dir, out["env"], list(out["theta_names"]), settings, None)
+
+
+def _figures(run_dir: Path, task, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> None:
+    """Figs. 3/5 over all agents: exploration and exploitation trajectories, mean +- 2 std over seeds."""
+    explo_s, explo_a = traj["exploration_states"], traj["exploration_actions"]
+    n, m = explo_s.shape[2], explo_a.shape[2]
+    s_names = list(getattr(task, "state_names", None) or [f"s{i}" for i in range(n)])
+    a_names = [f"a{i}" for i in range(m)]
+    stride = max(1, explo_s.shape[1] // 20000)
+    keys = list(dict.fromkeys((r["explore"], r["sigma"]) for r in records))
+    sweep = len({s for _, s in keys}) > len({e for e, _ in keys})
+    groups_explo, groups_exploit = {}, {}
+    for name, sigma in keys:
+        rows = [i for i, r in enumerate(records) if (r["explore"], r["sigma"]) == (name, sigma)]
+        label = f"{name} sigma={sigma:g}" if sweep else name
+        groups_explo[label] = (explo_s[rows, ::stride], explo_a[rows, ::stride])
+        groups_exploit[label] = (traj["exploitation_states"][rows], traj["exploitation_actions"][rows])
+    for tag, grouped in (("exploration", groups_explo), ("exploitation", groups_exploit)):
+        fig = trajectory_figure(grouped, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names)
+        fig.savefig(run_dir / f"{tag}.png", dpi=90)
