@@ -15,12 +15,19 @@ vector theta to (W, z_ref, P, x_ref, V0) with a ``cost`` function; theta enters
 only the objective, so the constraint data of the QP stay constant.
 
 Values and their gradients (the paper's "sensitivity analysis", [3]) use the
-envelope theorem (DESIGN.md, "Exact value gradients"): at a primal-dual optimum,
-dV/dtheta is the partial derivative of the Lagrangian with the solution held
-fixed, dV/ds is the dual of x_0 = s and dQ/da the dual of u_0 = a. The module
-therefore evaluates the objective in torch at the detached optimum, which gives
-exact first derivatives through autograd without differentiating the solver.
-The action u_0 is differentiated through the layer's backward pass.
+envelope theorem: at a primal-dual optimum, dV/dtheta is the partial derivative
+of the Lagrangian with the solution held fixed, dV/ds is the dual of x_0 = s and
+dQ/da the dual of u_0 = a. At a fixed solution (5a) is linear in the cost data,
+so dV/dtheta = (statistics of the solution) . d cost(theta) / dtheta, exact
+without differentiating the solver. The action u_0 is differentiated through the
+exact solve on the solution's active set.
+
+How (5) is solved (backend "native", the default): :class:`_Program` reduces it
+once to its free directions; every call solves the reduced QPs of the batch by a
+warm-started primal-dual active-set method (exact KKT check) with a compiled (DAQP)
+or interior-point cold solve for rows whose warm start fails; :class:`FixedThetaMPC`
+(``MPC.at``) keeps everything that depends on theta for many solves. Backends
+"native-layer" and "diffcp" solve the same problem through a ``CvxpyLayer``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A native batched QP backend for cvxpylayers (DESIGN.md, "Speed of the default backend").
+"""A native batched QP backend for cvxpylayers, and the reduced-QP solvers of the MPC.
 
 cvxpylayers canonicalises a DPP problem once into the cone program
 
@@ -10,7 +10,7 @@ and, per call, only evaluates the numbers P, q, [A|b] from the parameters.
 For the MPCs of this project the constraint matrix A is constant (theta reaches
 P and q, the state and action reach b), so :class:`NativeQP` eliminates the
 equalities once, in :meth:`NativeQP.setup`, with an orthonormal null-space basis
-Z of A_eq (an SVD: DESIGN.md, "Condition numbers"; classical condensing in input
+Z of A_eq (an SVD: classical condensing in input
 coordinates is useless for the unstable cart pendulum), x = x_p(b_eq) + Z w.
 What is left is a small dense QP in w,
 
