@@ -13,7 +13,7 @@ import torch
 
 from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
 from torch_mpcrl.envs import make
-from torch_mpcrl.mpc import MPC, SoftConstraints
+from torch_mpcrl.mpc import MPC, QuadraticCost, SoftConstraints
 from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
 
 DT = torch.float64
@@ -184,3 +184,57 @@ def test_structured_path_on_cuda(cartpole):
         mpc.cpu()
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-10, atol=1e-9)
     torch.testing.assert_close(v.cpu(), cpu, rtol=1e-10, atol=1e-9)
+
+
+def _generic_cost(n, m):
+    def cost(theta):  # theta = [V0 / weight scale, x_ref (n)]
+        b = theta.shape[0]
+        W = torch.eye(n + m, dtype=theta.dtype).expand(b, -1, -1) * (1 + theta[:, :1, None] ** 2)
+        z_ref = torch.cat([theta[:, 1:1 + n], torch.zeros(b, m, dtype=theta.dtype)], 1)
+        P = 2 * torch.eye(n, dtype=theta.dtype).expand(b, -1, -1)
+        return QuadraticCost(W, z_ref, P, z_ref[:, :n], theta[:, 0])
+    return cost
+
+
+def _clarabel(A, B, N, gamma, qc, s, a, u_min, u_max):
+    import cvxpy as cp
+    W, z_ref, P, x_ref, V0 = (t[0].numpy() for t in qc)
+    n, m = B.shape
+    x, u = cp.Variable((N + 1, n)), cp.Variable((N, m))
+    obj, cons = float(V0), [x[0] == s]
+    for k in range(N):
+        obj += gamma**k * cp.quad_form(cp.hstack([x[k], u[k]]) - z_ref, W)
+        cons.append(x[k + 1] == A @ x[k] + B @ u[k])
+    obj += gamma**N * cp.quad_form(x[N] - x_ref, P)
+    cons += [u[:, j] >= u_min[j] for j in range(m) if np.isfinite(u_min[j])]
+    cons += [u[:, j] <= u_max[j] for j in range(m) if np.isfinite(u_max[j])]
+    if a is not None:
+        cons.append(u[0] == a)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    prob.solve(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+    return prob.value
+
+
+@pytest.mark.parametrize("n,m,N,u_min,u_max", [
+    (3, 2, 1, [-0.1, -np.inf], [0.1, np.inf]),   # horizon 1, one input bounded
+    (2, 2, 4, [-0.05, -0.05], [0.05, 0.05]),     # tight bounds: many active
+    (2, 1, 5, [-np.inf], [np.inf]),              # no inequality at all
+])
+def test_other_shapes_and_an_action_on_its_bound_match_cvxpy(n, m, N, u_min, u_max):
+    rng = np.random.default_rng(n + 10 * m + 100 * N)
+    A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    B = rng.normal(size=(n, m))
+    mpc = MPC(A, B, horizon=N, cost=_generic_cost(n, m), theta0=np.zeros(1 + n), gamma=0.9,
+              u_min=u_min, u_max=u_max)
+    states = torch.tensor(rng.normal(size=(5, n)), dtype=DT)
+    thetas = torch.tensor(0.3 * rng.normal(size=(5, 1 + n)), dtype=DT)
+    actions = torch.tensor(np.clip(rng.normal(size=(5, m)), u_min, u_max), dtype=DT)
+    actions[0] = torch.tensor(np.where(np.isfinite(u_max), u_max, 0.3), dtype=DT)  # u_0 = a on the bound
+    fixed = torch.tensor([True, True, False, True, False])
+    value = mpc(states, actions, theta=thetas, fixed=fixed).value
+    at_value, _, _ = mpc.at(thetas).solve(states, actions, fixed)
+    for i in range(5):
+        ref = _clarabel(A, B, N, 0.9, mpc.cost(thetas[i:i + 1]), states[i].numpy(),
+                        actions[i].numpy() if fixed[i] else None, u_min, u_max)
+        assert value[i].item() == pytest.approx(ref, rel=1e-8, abs=1e-9)
+    torch.testing.assert_close(at_value, value.detach(), rtol=1e-12, atol=1e-12)
