@@ -100,7 +100,6 @@ def test_check_task_rejects_an_mpc_that_is_not_ours():
 @pytest.mark.parametrize("patch, message", [
     (lambda t: setattr(t, "gamma", 1.5), "gamma must lie in (0, 1]"),
     (lambda t: setattr(t, "batch_length", 1), "batch_length must be >= 2"),
-    (lambda t: setattr(t, "batch_length", 3), "defaults.p_step (3) must be < batch_length (3)"),
     (lambda t: setattr(t, "action_low", torch.zeros(2)), "action_low must have shape (1,)"),
     (lambda t: setattr(t, "theta_bounds", lambda: (torch.zeros(3), torch.ones(3))),
      "theta_bounds()[0] must return shape (2,), got (3,)"),
@@ -145,3 +144,12 @@ def test_docstring_examples():
 
     result = doctest.testmod(torch_mpcrl.task, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_p_must_fit_the_batch_when_training():
+    from torch_mpcrl.training import check_options
+
+    task = _UserTask()
+    task.batch_length = 3  # defaults.p_step = 3 no longer fits; an explicit p does
+    assert check_options(task, {}) == ["p must satisfy 1 <= p < batch length 3; got 3"]
+    assert check_options(task, {"p": 2}) == []

@@ -206,3 +206,58 @@ def test_the_example_trains_from_python_and_through_train_py(tmp_path):
     assert [e.step for e in acc.Scalars("cost/batch")] == [10, 20]
     again = run_cli("--resume", str(run_dir), "--no-progress")
     assert "has already finished; nothing was changed" in again.stderr
+
+
+def test_cartpole_cli_results_equal_a_directly_driven_trainer(tmp_path):
+    from torch_mpcrl.envs import make
+    from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+
+    run_cli("--env", "cartpole", "--explore", "param", "--seeds", "2", "--batches", "2", "--p", "5",
+            "--task-option", "episode_length=15", "--exploitation-steps", "10", "--logdir", str(tmp_path),
+            "--no-progress")
+    (run_dir,) = tmp_path.iterdir()
+    records = json.loads((run_dir / "results.json").read_text())["agents"]
+    task = make("cartpole", episode_length=15)
+    agents = [AgentSpec("param", s, 0.1) for s in (0, 1)]
+    trainer = LockstepQLearning(task, agents, alpha=0.05, batch_length=15, p=5, max_samples=5000, update="batch")
+    for _ in range(2):
+        trainer.run_batch()
+    exploit, _, _ = trainer.exploit(10)
+    for i, r in enumerate(records):
+        assert r["theta"] == pytest.approx(trainer.theta_tilde[i].tolist(), abs=1e-12, rel=0)
+        assert r["exploration_cost"] == pytest.approx(trainer.exploration_cost[i].item(), abs=1e-12, rel=0)
+        assert r["exploitation_cost"] == pytest.approx(exploit[i].item(), abs=1e-12, rel=0)
+
+
+def test_a_users_task_interrupted_through_the_cli_resumes_exactly(tmp_path, monkeypatch, capsys):
+    import signal
+
+    from torch_mpcrl.qlearning import LockstepQLearning
+
+    argv = ["--env", "examples.mass_spring:make_task", "--task-option", "episode_length=10", "--explore", "all",
+            "--batches", "3", "--save-every", "1", "--no-progress"]
+    assert train.main([*argv, "--logdir", str(tmp_path / "full")]) == 0
+    real = LockstepQLearning.run_batch
+
+    def ctrl_c_after_the_first_batch(self):
+        log = real(self)
+        if self.batch == 1:
+            signal.raise_signal(signal.SIGINT)  # as a Ctrl-C would: the batch finishes, a checkpoint is written
+        return log
+
+    monkeypatch.setattr(LockstepQLearning, "run_batch", ctrl_c_after_the_first_batch)
+    assert train.main([*argv, "--logdir", str(tmp_path / "cut")]) == 130
+    err = capsys.readouterr().err
+    (run_dir,) = (tmp_path / "cut").iterdir()
+    assert "checkpoint written at step 10" in err and f"--resume {run_dir}" in err
+    assert not (run_dir / "results.json").exists()
+    monkeypatch.setattr(LockstepQLearning, "run_batch", real)
+    assert train.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    (full_dir,) = (tmp_path / "full").iterdir()
+    full = json.loads((full_dir / "results.json").read_text())["agents"]
+    resumed = json.loads((run_dir / "results.json").read_text())["agents"]
+    for a, b in zip(full, resumed):
+        assert a["name"] == b["name"]
+        assert a["theta"] == pytest.approx(b["theta"], abs=1e-12, rel=0)
+        assert a["exploration_cost"] == pytest.approx(b["exploration_cost"], abs=1e-12, rel=0)
+        assert a["exploitation_cost"] == pytest.approx(b["exploitation_cost"], abs=1e-12, rel=0)

@@ -206,8 +206,6 @@ def check_task(task: object, probe: bool = True) -> None:
             bad.append(f"{name} must have shape ({m},) (the MPC's inputs), got {tuple(getattr(task, name).shape)}")
     if not bad and (task.action_low > task.action_high).any():
         bad.append("action_low must be <= action_high")
-    if task.defaults.p_step >= task.batch_length:
-        bad.append(f"defaults.p_step ({task.defaults.p_step}) must be < batch_length ({task.batch_length})")
     if probe and not bad:
         saved = task.state_dict() if callable(getattr(task, "state_dict", None)) else None
         bad += _probe(task, n, m, p, mpc.theta.dtype)
