@@ -16,8 +16,10 @@ two layer calls per step) run the same agents side by side in this process, batc
 batch interleaved, and the ratio is printed. A cartpole batch slows down once the
 variance agents' IDW data sets are full (M_max = 5000 after 27 episodes), so one batch
 is also timed with the data sets filled by random points, and the protocol's wall time
-is extrapolated from both (the final exploitation run is left out). The load average
-is printed at the start and the end.
+is extrapolated from both (the final exploitation run is left out). Times are the
+process's CPU time (what one idle core takes: on a shared machine the wall time is
+longer by the share other processes take, printed as wall/CPU); the load average is
+printed at the start and the end.
 
 Run:  python benchmarks/training_step.py [--protocols main table2 ...] [--batches 2] [--threads N]
       (a few minutes on 2 cores; without --threads torch's default count is used, as a
@@ -75,9 +77,14 @@ def fill_datasets(trainer, gen: torch.Generator) -> None:
 
 
 def timed(fn) -> float:
-    t0 = time.perf_counter()
+    """CPU seconds of this process for fn() (its wall seconds are kept in WALL)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - t0
+    WALL.append(time.perf_counter() - t0)
+    return time.process_time() - c0
+
+
+WALL: list[float] = []
 
 
 def fmt(s: float) -> str:
@@ -97,17 +104,19 @@ def main() -> None:
     print(f"run_batch per backend, torch threads = {torch.get_num_threads()}, load average at start "
           f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them)")
     backends = ["native", "native-layer"] if opts.layer else ["native"]
-    print(f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch':>8} {'agent-steps/s':>13} {'batch, D full':>13} "
-          f"{'extrapolated':>12} {'target':>9} {'layer/native':>12}")
+    print(f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch CPU':>9} {'agent-steps/s':>13} {'batch, D full':>13} "
+          f"{'extrapolated':>12} {'target':>15} {'layer/native':>12} {'wall/CPU':>8}")
     for name in opts.protocols:
         env, _, _, target = PROTOCOLS[name]
         trainers = {b: build(name, b) for b in backends}
         for tr in trainers.values():
             tr.run_batch()  # warm-up: builds the programs / layers
         times = {b: [] for b in backends}
+        walls = {b: [] for b in backends}
         for _ in range(opts.batches):  # interleaved batch by batch
             for b, tr in trainers.items():
                 times[b].append(timed(tr.run_batch))
+                walls[b].append(WALL[-1])
         full = {}
         any_tr = next(iter(trainers.values()))
         total = any_tr.task.total_batches
@@ -127,8 +136,9 @@ def main() -> None:
                 wall = total * steady[b]
             ratio = f"{steady['native-layer'] / steady['native']:.1f}x" if b == "native-layer" else ""
             tgt = "" if target is None else ("<= " + fmt(target) + (" ok" if wall <= target else " MISSED"))
-            print(f"{name:<8} {A:>6} {b:<12} {steady[b]:>6.2f} s {A * steps / steady[b]:>13.0f} "
-                  f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>9} {ratio:>12}")
+            load = statistics.median(walls[b]) / steady[b]
+            print(f"{name:<8} {A:>6} {b:<12} {steady[b]:>7.2f} s {A * steps / steady[b]:>13.0f} "
+                  f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>15} {ratio:>12} {load:>8.1f}")
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
 
 
