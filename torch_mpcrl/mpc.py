@@ -586,7 +586,7 @@ class MPC(torch.nn.Module):
             self.solver_stats["failures"] += 1
             raise MPCSolveError(list(range(B)), ["error"] * B, f"MPC solve failed: {err}") from err
 
-    def _cost(self, theta: torch.Tensor, B: int) -> QuadraticCost:
+    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True) -> QuadraticCost:
         n, m = self.n_state, self.n_action
         qc = QuadraticCost(*self.cost(theta))
         expected = {"stage_weight": (B, n + m, n + m), "stage_ref": (B, n + m),
@@ -598,14 +598,18 @@ class MPC(torch.nn.Module):
         if not bool(torch.isfinite(torch.cat([t.detach().reshape(B, -1) for t in qc], 1)).all()):
             bad = [name for name in expected if not torch.isfinite(getattr(qc, name)).all()]
             raise ValueError(f"cost(theta).{bad[0]} is not finite")
-        W = qc.stage_weight
+        if check_weights:
+            self._check_weights(qc.stage_weight)
+        return qc
+
+    def _check_weights(self, W: torch.Tensor) -> None:
+        """The stage weight of (5a) must be symmetric positive definite in every row."""
         if not torch.allclose(W, W.mT, rtol=1e-10, atol=1e-12):
             raise ValueError("cost(theta).stage_weight must be symmetric")
         _, info = torch.linalg.cholesky_ex(W.detach())
         if bool((info != 0).any()):
             rows = torch.nonzero(info != 0).flatten().tolist()
             raise ValueError(f"stage weight M(theta) is not positive definite in batch rows {rows}")
-        return qc
 
     def _soft_penalty(self, dtype, device) -> torch.Tensor:
         s = self._soft
@@ -745,14 +749,15 @@ class FixedThetaMPC:
         mpc, prog, R = self.mpc, self.prog, self.rows
         self.theta = theta.detach().requires_grad_(True)
         with torch.enable_grad():
-            self.qc = mpc._cost(self.theta, R)  # kept with its graph for dV/dtheta
+            self.qc = mpc._cost(self.theta, R, check_weights=False)  # kept with its graph for dV/dtheta
         W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
         self.z_ref, self.x_ref, self.V0 = z_ref, x_ref, V0
         self._J = None
         self._vjp = False
         if getattr(self, "W", None) is not None and torch.equal(W, self.W) and torch.equal(P, self.P):
-            self._set_offsets()  # the weights did not move: H and its factorisations stay
+            self._set_offsets()  # the weights did not move (and were checked): H and its factorisations stay
             return
+        mpc._check_weights(W)
         self.W, self.P = W, P
         self._ref_maps = None
         self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]],
