@@ -44,6 +44,7 @@ from typing import Any, Literal  # noqa: E402
 import torch  # noqa: E402
 
 from torch_mpcrl.envs import ENVS, make  # noqa: E402
+from torch_mpcrl.cluster import GroupFailed  # noqa: E402
 from torch_mpcrl.qlearning import TrainingError  # noqa: E402
 from torch_mpcrl.task import check_task  # noqa: E402
 from torch_mpcrl.training import (PAPER_EXPLORERS, Interrupted, RunFolderError, agent_specs,  # noqa: E402,F401
@@ -471,6 +472,9 @@ def _main(argv: list[str] | None) -> int:
         except (RunFolderError, TypeError, ValueError) as err:  # what the checks up front could not see
             print(f"train.py: error: {err}", file=sys.stderr)
             return 2
+        except GroupFailed as err:  # a group of a --ray run: its message says which and how to continue
+            print(f"\ntrain.py: error: {err}", file=sys.stderr)
+            return 3
         except TrainingError as err:
             step = getattr(err, "run_dir", None) and sorted(err.run_dir.glob("checkpoint_*.pt"))[-1].stem
             where = f"checkpoint {step}.pt written at the start of the failed batch"

@@ -198,9 +198,13 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     # --- the groups still to train, as Tune trials
     todo = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
     if todo:
-        outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address, progress,
-                       max_failures, total_batches=options["batches"] or task.defaults.total_batches,
-                       batch_length=int(task.batch_length))
+        try:
+            outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address, progress,
+                           max_failures, total_batches=options["batches"] or task.defaults.total_batches,
+                           batch_length=int(task.batch_length))
+        except KeyboardInterrupt:  # e.g. a second Ctrl-C while Tune stops its trials
+            raise Interrupted("interrupted: each group keeps its newest checkpoint", run_dir,
+                              _newest_step(run_dir, todo), "training") from None
         failed = {n: why for n, why in outcome.items() if why}
         if failed:
             lines = "; ".join(f"group {n} ({', '.join(a.name for a in groups[n])}): {why}" for n, why in failed.items())
