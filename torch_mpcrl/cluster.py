@@ -208,8 +208,8 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
         failed = {n: why for n, why in outcome.items() if why}
         if failed:
             lines = "; ".join(f"group {n} ({', '.join(a.name for a in groups[n])}): {why}" for n, why in failed.items())
-            raise GroupFailed(f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: once the cause is "
-                              f"fixed, continue with resume (python train.py --resume {run_dir})")
+            raise GroupFailed(f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: where the cause can "
+                              f"be fixed, continue with resume (python train.py --resume {run_dir})")
         left = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
         if left:
             raise Interrupted(f"interrupted: groups {left} stopped at their newest checkpoints", run_dir,
@@ -314,7 +314,8 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
             name = result.config["group"]
             metrics = result.metrics or {}
             if metrics.get("error"):
-                outcome[name] = metrics["error"]
+                outcome[name] = metrics["error"] + (" (a resume would repeat it: start a new run with other "
+                                                    "settings, e.g. a smaller alpha)" if metrics.get("repeats") else "")
             elif result.error is not None:
                 outcome[name] = f"its worker failed more than {max_failures} times ({type(result.error).__name__}: " \
                                 f"{str(result.error).strip().splitlines()[-1] if str(result.error).strip() else ''})"
@@ -419,7 +420,9 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
                            resume=gdir, progress=False, run_config=_group_config(plan["run_config"], name, agents),
                            on_batch=report)
         except (TrainingError, RunFolderError, ValueError, TypeError) as err:  # would repeat: not retried
-            report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}"})
+            repeats = isinstance(err, TrainingError) and err.__cause__ is None  # a non-finite update comes back
+            report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}",
+                            "repeats": repeats})
             return
     steps = max((r["steps"] for r in result.records), default=0)
     report_to_tune({"group": name, "agent_steps": steps * len(agents), "finished": True, "error": ""})
