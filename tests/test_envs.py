@@ -129,7 +129,7 @@ def _lqr_mpc_problem(task):
 
 
 def test_lqr_exploitation_cost_matches_design_reference():
-    """theta0 from s0 = 0, 20 steps: 0.0208 (DESIGN.md; Table I 0.020-0.021)."""
+    """theta0 from s0 = 0, 20 steps: 0.0208 (Table I 0.020-0.021)."""
     task = LQR()
     prob, s_par, u = _lqr_mpc_problem(task)
     s = task.initial_state(1)

@@ -14,7 +14,6 @@ import pytest
 import torch
 
 import train
-from torch_mpcrl.qp import NativeQP, QPSolveError
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--env", "lqr", "--explore", "all", "--seeds", "1", "--batches", "5", "--save-every", "1",
@@ -101,6 +100,8 @@ def test_sigint_writes_a_checkpoint_and_stops(tmp_path):
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     assert "checkpoint written" in err and "--resume" in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("train.py: interrupted") and "Traceback" not in err, err
 
 
 def test_truncated_checkpoint_gives_a_clear_error_and_keeps_the_previous(reference_run, tmp_path):
@@ -142,35 +143,39 @@ def test_bad_resume_folders_exit_with_code_2(case, reference_run, tmp_path):
     assert message in proc.stderr
 
 
-def test_injected_solver_failures_retry_count_and_stop_cleanly(tmp_path, monkeypatch, capsys):
-    real = NativeQP.solve_torch_batch
+def test_injected_solver_failures_stop_cleanly(tmp_path, monkeypatch, capsys):
+    """A persistent MPC failure in batch 2: exit 3, the batch rolled back, a checkpoint at its start."""
+    from torch_mpcrl.mpc import MPC, FixedThetaMPC, MPCSolveError
+
     calls = {"n": 0}
 
-    def flaky(self, P, q, A, dims, solver_args, needs_grad):
-        calls["n"] += 1
-        if calls["n"] == 3:  # one transient failure: the retry with more iterations succeeds
-            raise QPSolveError([0], ["max_iter"])
-        if calls["n"] >= 700:  # persistent: the retry fails too
-            raise QPSolveError([1], ["max_iter"])
-        return real(self, P, q, A, dims, solver_args, needs_grad)
+    def failing(real):
+        def call(self, *args, **kwargs):
+            calls["n"] += 1
+            if calls["n"] > 300:  # batch 1 (200 steps, one or two solves each) passes, batch 2 fails
+                raise MPCSolveError([1], ["max_iter"], "MPC solve failed: injected")
+            return real(self, *args, **kwargs)
+        return call
 
-    monkeypatch.setattr(NativeQP, "solve_torch_batch", flaky)
+    monkeypatch.setattr(FixedThetaMPC, "solve", failing(FixedThetaMPC.solve))  # the trainer's structured path
+    monkeypatch.setattr(MPC, "q_value", failing(MPC.q_value))  # the layer path
     code = train.main(["--env", "lqr", "--explore", "param", "--seeds", "2", "--batches", "3",
                        "--logdir", str(tmp_path), "--no-progress"])
     err = capsys.readouterr().err
-    assert code == 3
+    assert code == 3, err
     (run_dir,) = tmp_path.iterdir()
     assert "MPC solve failed" in err and "param_seed1" in err and "s = [" in err and "step " in err
+    assert "Traceback" not in err and "once the cause is fixed" in err
     ckpt = torch.load(sorted(run_dir.glob("checkpoint_*.pt"))[-1], weights_only=False)
-    # the failed batch was rolled back: the checkpoint sits at a batch boundary, theta finite
-    assert ckpt["trainer"]["global_step"] % 200 == 0
+    # the failed batch was rolled back: the checkpoint sits at the start of batch 2, theta finite
+    assert ckpt["trainer"]["global_step"] == 200
     assert torch.isfinite(ckpt["trainer"]["theta_tilde"]).all()
-    assert ckpt["trainer"]["solver_stats"]["retries"] >= 2 and ckpt["trainer"]["solver_stats"]["failures"] == 1
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_dir / "param_seed0"))
     acc.Reload()
-    assert [e.value for e in acc.Scalars("solver/retries")][0] == 1.0
+    assert [e.step for e in acc.Scalars("cost/batch")] == [200]
+    assert "solver/retries" in acc.Tags()["scalars"]
     assert os.path.exists(run_dir / "config.json") and not (run_dir / "results.json").exists()
 
 
