@@ -81,7 +81,7 @@ def test_infeasible_row_is_reported():
     layer = CvxpyLayer(prob, [h], [x], solver=NativeQP(max_iter=40))
     with pytest.raises(QPSolveError, match="batch rows 1") as err:
         layer(torch.tensor([[2.0], [0.0]], dtype=DT))
-    assert err.value.rows == [1]
+    assert err.value.rows == [1] and err.value.status == ["infeasible"]
 
 
 def test_rejects_problems_it_cannot_solve():
