@@ -154,13 +154,17 @@ class NativeQP(SolverInterface):
     direction, a bounded problem whose optimal set is unbounded, an infeasible
     or unbounded problem) go to a proximal-point method: interior-point solves
     of min f(w) + rho/2 ||w - w_k||^2, which are strongly convex and converge to
-    an optimum of f whenever one exists. A row is reported ``"unbounded"`` only
-    with a verified ray (H d = 0, G d <= 0, g'd < 0) and ``"infeasible"`` only
-    with a verified Farkas vector (y >= 0, G'y = 0, h'y < 0; found as a ray of
-    the dual of min ||w||^2 s.t. G w <= h), both to a relative accuracy of 1e-8.
+    an optimum of f whenever one exists; each iterate is polished exactly on its
+    active set, and a row counts as solved only if the KKT conditions of the
+    original problem hold to ``tol``. A row is reported ``"unbounded"`` only
+    with a feasible point and a verified ray (H d = 0, G d <= 0, g'd < 0; found
+    by a small QP on the null space of H) and ``"infeasible"`` only with a
+    verified Farkas vector (y >= 0, G'y = 0, h'y < 0; found by a small QP on the
+    null space of G'), both checked to a relative accuracy of 1e-8. This extra
+    work runs only for the rows that the interior-point method did not solve.
     Solutions that are not unique (an LP with a face of optima, a free variable
     without cost) are one optimum, not necessarily the one Clarabel returns; the
-    gradients are then those of a least-squares solution of the KKT system.
+    gradients are then those of the minimum-norm solution of the KKT system.
 
     One instance may be shared by several layers: the structure computed in
     :meth:`setup` is kept per layer.
@@ -689,8 +693,9 @@ def _rescue(H, g, G, h, tol, max_iter):
 
     Without inequalities: :func:`_unconstrained`. Otherwise :func:`_proximal`
     (solved, or unbounded with a verified ray); rows it leaves open are tested
-    for infeasibility (:func:`_infeasible`), and the feasible ones once more for
-    a ray (:func:`_descent_ray`). Rows with non-finite data get ``_NON_FINITE``;
+    for infeasibility (:func:`_infeasible`), and the others once more for a ray
+    (:func:`_descent_ray`), unbounded once a feasible point is known (from the
+    proximal iterations, or else from min |w|^2 s.t. G w <= h). Rows with non-finite data get ``_NON_FINITE``;
     everything not settled stays ``_MAX_ITER``.
 
     Returns w, z, s and code (B,).
@@ -713,10 +718,14 @@ def _rescue(H, g, G, h, tol, max_iter):
         if open_.numel():
             infeasible = _infeasible(G, h[open_], tol, max_iter)
             code_r[open_[infeasible]] = _INFEASIBLE
-            again = open_[~infeasible & feasible[open_]]
+            again = open_[~infeasible]
             if again.numel():
                 _, found = _descent_ray(H[again], g[again], G, tol, max_iter)
-                code_r[again[found]] = _UNBOUNDED
+                need = again[found & ~feasible[again]]
+                if need.numel():  # a ray, but no feasible point yet: min |w|^2 s.t. G w <= h
+                    eye = torch.eye(d, dtype=g.dtype, device=g.device).expand(need.numel(), d, d)
+                    feasible[need] = _robust_ipm(eye, torch.zeros_like(g[need]), G, h[need], tol, max_iter)[3]
+                code_r[again[found & feasible[again]]] = _UNBOUNDED
     return (w.index_copy(0, rows, w_r), z.index_copy(0, rows, z_r), s.index_copy(0, rows, s_r),
             code.index_copy(0, rows, code_r))
 
