@@ -195,17 +195,28 @@ def test_resuming_a_finished_run_says_so_and_changes_nothing(finished_run):
     assert _snapshot(finished_run) == before  # no rewritten results, no new TensorBoard event file
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def _make_read_only(path: Path):
+    """Make a folder unwritable for this user: chmod for a user, the immutable flag for root; the undo."""
+    if os.geteuid() != 0:
+        path.chmod(0o555)
+        return lambda: path.chmod(0o755)
+    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(path)]).returncode != 0:
+        pytest.skip("root writes into read-only folders and chattr +i is not available here")
+    return lambda: subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
 def test_resume_of_a_read_only_folder_gives_one_line(finished_run, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(finished_run, run_dir)
     (run_dir / "results.json").unlink()  # unfinished: resuming has to write
-    run_dir.chmod(0o555)
+    before = _snapshot(run_dir)
+    undo = _make_read_only(run_dir)
     try:
         line = one_line_error(run_cli("--resume", str(run_dir)))
     finally:
-        run_dir.chmod(0o755)
-    assert "not writable" in line
+        undo()
+    assert "the folder is not writable" in line
+    assert _snapshot(run_dir) == before
 
 
 def test_resume_of_a_folder_it_cannot_write_gives_one_line(finished_run, tmp_path, monkeypatch, capsys):
