@@ -91,11 +91,15 @@ def test_tensorboard_tags(lqr_run):
     (["--seeds", "0"], "--seeds must be an integer >= 1"),
     (["--logdir", "{file}/runs"], "not a writable folder"),
 ])
-def test_bad_arguments_exit_with_code_2(argv, message, tmp_path):
+def test_bad_arguments_exit_with_code_2(argv, message, tmp_path, capsys):
+    """In-process (tests/test_cli_validation.py runs such cases through a subprocess too)."""
     (tmp_path / "file").write_text("not a folder")
-    proc = run_cli(*[a.format(file=tmp_path / "file") for a in argv], check=False)
-    assert proc.returncode == 2
-    assert message in proc.stderr
+    with pytest.raises(SystemExit) as info:
+        train.main([*[a.format(file=tmp_path / "file") for a in argv], "--logdir", str(tmp_path / "runs")]
+                   if "--logdir" not in argv else [a.format(file=tmp_path / "file") for a in argv])
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
 
 
 def test_sigma_sweep_marks_the_best_sigma(tmp_path):
