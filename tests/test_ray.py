@@ -190,3 +190,15 @@ def test_resume_continues_a_stopped_ray_run(address, reference, tmp_path, capsys
     for name in ("variance_seed0", "param_seed0", "action_seed0"):
         assert tensorboard_steps(run_dir, name) == [20, 40, 60, 80, 100, 120]
     assert (run_dir / "ray" / "tune-2").is_dir()  # the second start of the run
+
+
+def test_a_failing_group_stops_the_run_without_retries(address, tmp_path, capsys):
+    argv = [*ARGS, "--alpha", "1e12", "--agents-per-worker", "3", "--logdir", str(tmp_path), "--ray", address]
+    assert train.main(argv) == 3
+    err = capsys.readouterr().err
+    assert "group g000 (variance_seed0, param_seed0, action_seed0): TrainingError" in err
+    assert "non-finite theta update" in err and "a resume would repeat it" in err
+    (run_dir,) = tmp_path.iterdir()
+    assert not (run_dir / "results.json").exists()
+    assert list((run_dir / "groups" / "g000").glob("checkpoint_*.pt"))  # the state at the failed batch's start
+    assert not list((run_dir / "ray").glob("tune-1/*/error.txt"))  # an error of the training is not retried
