@@ -282,10 +282,12 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
     tune, _ = _tune()
 
     # Tune's results as JSON only (no TensorBoard files of its own in the run folder), and no status table
-    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
-    started = _init_ray(address)
+    env = {"TUNE_DISABLE_AUTO_CALLBACK_LOGGERS": "1", "RAY_AIR_NEW_OUTPUT": "0"}
+    previous = {k: os.environ.get(k) for k in env}
+    os.environ.update({k: os.environ.get(k, v) for k, v in env.items()})
+    started = False
     try:
+        started = _init_ray(address)
         storage = run_dir / "ray"
         storage.mkdir(exist_ok=True)
         k = 1 + len([p for p in storage.iterdir() if p.name.startswith("tune-")])
@@ -325,6 +327,11 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
     finally:
         if started:
             ray.shutdown()
+        for k, v in previous.items():  # the caller's environment as it was
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 class _ProgressBase:
