@@ -344,9 +344,15 @@ class LockstepQLearning:
 
     def _optimizer_step(self, loss_grad: torch.Tensor) -> None:
         """One optimiser step on theta_tilde, given the gradient (A, p) of its loss."""
-        self._theta_tilde.grad = loss_grad.detach().clone()
-        self.optimizer.step()
-        self._theta_tilde.grad = None
+        group = self.optimizer.param_groups[0]
+        if (type(self.optimizer) is torch.optim.SGD and len(self.optimizer.param_groups) == 1
+                and not (group["momentum"] or group["weight_decay"] or group["maximize"])):
+            with torch.no_grad():  # what SGD.step does here (param += -lr grad), without its per-call overhead
+                self._theta_tilde.add_(loss_grad, alpha=-group["lr"])
+        else:
+            self._theta_tilde.grad = loss_grad.detach().clone()
+            self.optimizer.step()
+            self._theta_tilde.grad = None
         if self.project_bounds:
             with torch.no_grad():
                 self._theta_tilde.copy_(torch.maximum(torch.minimum(self._theta_tilde, self._bounds[1]),
