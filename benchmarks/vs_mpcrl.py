@@ -21,9 +21,10 @@ starting at theta0, no input bounds.
      whole ``train`` call / STEPS (includes the env step and mpcrl's callbacks).
    * torch_mpcrl, 1 and 15 agents: ``LockstepQLearning(task, [AgentSpec("param", seed, 0.1)
      ...], alpha=task.alpha, batch_length=task.batch_length, p=task.p_step, update="step")``;
-     timed: ``run_batch()`` / (agents x batch_length). Per step it solves one batched V call
-     (pi under theta_bar and V under theta_tilde at s+, 2 rows per agent) and one Q call with
-     dQ/dtheta, then the update (14) for every agent; plus one V call at the batch start.
+     timed: ``run_batch()`` / (agents x batch_length). Per step it solves pi and V under
+     theta_bar and V under theta_tilde at s+ and Q under theta_tilde with dQ/dtheta as one
+     joint batched solve (3 rows per agent, ``MPC.at``), then the update (14) for every agent;
+     plus one V call at the batch start.
      torch.set_num_threads(1), and also with torch's default thread count.
 
 Run:  python benchmarks/vs_mpcrl.py      (about 2 minutes on 2 cores; needs the `bench` extra)
