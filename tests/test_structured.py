@@ -113,7 +113,7 @@ def test_wrong_warm_start_and_the_cold_fallbacks_give_the_optimum(cartpole, fall
     refs = [reference(cartpole, states[i].numpy(), thetas[i], u_min=[-7.0], u_max=[7.0])[0] for i in range(6)]
     k = mpc._program(DT, torch.device("cpu")).k
     for warm in (torch.ones(6, k, dtype=torch.bool), torch.zeros(6, k, dtype=torch.bool)):
-        mpc._warm[6] = warm
+        mpc._warm[(6, torch.device("cpu"))] = warm
         value, _, _ = mpc.at(thetas).solve(states)
         np.testing.assert_allclose(value.numpy(), refs, rtol=1e-7)
     assert mpc.solver_stats["failures"] == 0

@@ -255,7 +255,7 @@ class MPC(torch.nn.Module):
         #: the structured path of backend "native"
         self._structured = backend == "native"
         self._programs: dict = {}
-        self._warm: dict[int, torch.Tensor] = {}  # batch size -> active set of the last solve
+        self._warm: dict[tuple, torch.Tensor] = {}  # (batch size, device) -> active set of the last solve
         self.theta_names = names
         self.cost = cost
         self.storage = storage
@@ -437,7 +437,7 @@ class MPC(torch.nn.Module):
                 exclude = fixed[:, None] & prog.u0_rows[None, :]
             else:
                 f, exclude = None, None
-            guess = self._warm.get(B)
+            guess = self._warm.get((B, h.device))
             if guess is None or guess.shape != h.shape:
                 guess = torch.zeros_like(h, dtype=torch.bool)
             w, lam, nu, active, ok = _solve_active_set(
@@ -445,7 +445,7 @@ class MPC(torch.nn.Module):
                 iterations=int(opts.get("active_set_iterations", 8)))
             if not bool(ok.all()):
                 w, lam, nu, active = self._fallback(prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol)
-            self._warm[B] = active
+            self._warm[(B, h.device)] = active
             xi = xi_p + w @ prog.Z.T
         if differentiable_action and torch.is_grad_enabled() and (
                 state.requires_grad or W.requires_grad or z_ref.requires_grad or P.requires_grad
@@ -935,7 +935,7 @@ class FixedThetaMPC:
         s_aug = torch.cat([s, a], 1).unsqueeze(1)
         xi = torch.baddbmm(self.x0, s.unsqueeze(1), self.X).squeeze(1)  # free trajectory
         res = torch.baddbmm(self.t0, s_aug, self.T).squeeze(1)  # C w_free - rhs
-        warm = mpc._warm.get(R)
+        warm = mpc._warm.get((R, s.device))
         if warm is None or warm.shape != (R, k):
             warm = torch.zeros(R, k, dtype=torch.bool, device=s.device)
         if self._masks is None or self._masks[0] is not fixed:
@@ -963,7 +963,7 @@ class FixedThetaMPC:
         act_G = act[:, :k]
         if not bool(ok.all()):
             xi, act_G = self._repair(s, a, fixed, ok, xi, act_G, free, tol)
-        mpc._warm[R] = act_G
+        mpc._warm[(R, s.device)] = act_G
         # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
         stats = _envelope_statistics(prog, xi, self.W, self.z_ref, self.P, self.x_ref)
         value = (stats * self.cw).sum(1)
