@@ -18,16 +18,15 @@ from __future__ import annotations
 
 import sys
 
-if __name__ == "__main__":  # Ctrl-C while the imports below load (seconds): one line, not a traceback
-    def _interrupted_hook(kind, value, tb):
-        if issubclass(kind, KeyboardInterrupt):
-            print("train.py: interrupted during start-up; nothing was written", file=sys.stderr, flush=True)
-            import os
+if __name__ == "__main__":  # Ctrl-C while the imports below load (seconds): one line, exit 130, nothing written
+    import os
+    import signal
 
-            os._exit(130)
-        sys.__excepthook__(kind, value, tb)
+    def _interrupted_at_start_up(signum, frame):
+        os.write(2, b"train.py: interrupted during start-up; nothing was written\n")
+        os._exit(130)  # at once: an import cut short can leave a module half-made and fail in another way
 
-    sys.excepthook = _interrupted_hook
+    signal.signal(signal.SIGINT, _interrupted_at_start_up)
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
@@ -35,6 +34,7 @@ import importlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
+import signal  # noqa: E402
 import types  # noqa: E402
 import typing  # noqa: E402
 import warnings  # noqa: E402
@@ -497,4 +497,5 @@ def _main(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on Ctrl-C is a KeyboardInterrupt
     sys.exit(main())
