@@ -92,6 +92,16 @@ def _theta_bounds(theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return theta0 - half, theta0 + half
 
 
+def _task_defaults(cfg):
+    """The training defaults of a built-in task's ``Config`` as a ``TaskDefaults``."""
+    from torch_mpcrl.task import TaskDefaults
+
+    return TaskDefaults(total_batches=int(cfg.total_batches), exploitation_steps=int(cfg.exploitation_steps),
+                        alpha=float(cfg.alpha), p_step=int(cfg.p_step), idw_max_points=int(cfg.idw_max_points),
+                        action_noise_std=float(cfg.action_noise_std),
+                        parameter_noise_std=float(cfg.parameter_noise_std), q_update=cfg.q_update)
+
+
 from torch_mpcrl.envs.cartpole import CartPole  # noqa: E402  (helpers above must exist first)
 from torch_mpcrl.envs.lqr import LQR  # noqa: E402
 

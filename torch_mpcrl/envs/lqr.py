@@ -60,7 +60,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _theta_bounds,
+from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds,
                               quadratic_cost_type)
 from torch_mpcrl.task import TaskDefaults
 
@@ -235,11 +235,7 @@ class LQR:
     @property
     def defaults(self) -> TaskDefaults:
         """The training defaults of ``config`` (the paper's), as a :class:`~torch_mpcrl.TaskDefaults`."""
-        cfg = self.config
-        return TaskDefaults(total_batches=int(cfg.total_batches), exploitation_steps=int(cfg.exploitation_steps),
-                            alpha=float(cfg.alpha), p_step=int(cfg.p_step), idw_max_points=int(cfg.idw_max_points),
-                            action_noise_std=float(cfg.action_noise_std),
-                            parameter_noise_std=float(cfg.parameter_noise_std), q_update=cfg.q_update)
+        return _task_defaults(self.config)
 
     # ------------------------------------------------------------------ true system
     def true_model(self) -> tuple[np.ndarray, np.ndarray]:
