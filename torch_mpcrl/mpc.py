@@ -44,8 +44,8 @@ from torch_mpcrl._cvxpylayers import CustomLayerFunction as _CustomLayerFunction
 from torch_mpcrl._cvxpylayers import CvxpyLayer
 from torch_mpcrl._cvxpylayers import flatten_and_batch_params as _flatten_and_batch_params
 from torch_mpcrl._cvxpylayers import recover_results as _recover_results
-from torch_mpcrl.qp import (NativeQP, QPSolveError, _daqp_active_set, _interior_point, _schur_solve,
-                            _solve_active_set)
+from torch_mpcrl.qp import (NativeQP, QPSolveError, _active_order, _daqp_active_set, _interior_point,
+                            _schur_solve, _solve_active_set)
 
 __all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints"]
 
@@ -775,7 +775,7 @@ class FixedThetaMPC:
         PZ = torch.einsum("bij,ja->bia", P, prog.ZN) * disc[N]
         self.Kg = 2.0 * (torch.einsum("kin,bkia->bna", prog.Ys_z, WZ) + torch.einsum("in,bia->bna", prog.Ys_N, PZ))
         self.WZ, self.PZ = WZ, PZ
-        self.Kw = Kw = -torch.cholesky_solve(self.Kg.mT, L).mT  # w_free = s @ Kw + kw
+        Kw = -torch.cholesky_solve(self.Kg.mT, L).mT  # w_free = s @ Kw + kw
         C = prog.C  # (k + m, d): the bounds G, then u_0 = F w + u_0,p(s)
         self.HiC = torch.cholesky_solve(C.T.expand(R, -1, -1), L)  # (R, d, k + m)
         self.M = C @ self.HiC  # Schur complements of all constraint rows
@@ -815,16 +815,17 @@ class FixedThetaMPC:
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
         self.cw = cw.index_copy(1, self._v0_col, self.V0[:, None])
 
-    def update(self, theta: torch.Tensor) -> None:
+    def update(self, theta: torch.Tensor, validate: bool = True) -> None:
         """Move to new parameter rows (R, p), reusing the factorisations when the weights
         W(theta), P(theta) did not change (e.g. theta holding only references and V0).
 
         dV/dtheta after an update is a vector-Jacobian product through the cost (one
         backward per :meth:`solve`) instead of the Jacobian formed once.
         """
-        theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype)
-        if theta.shape[0] != self.rows:
-            raise ValueError(f"theta must have {self.rows} rows; got {theta.shape[0]}")
+        if validate:  # the trainer's rows are known to be valid (its update checks finiteness)
+            theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype)
+            if theta.shape[0] != self.rows:
+                raise ValueError(f"theta must have {self.rows} rows; got {theta.shape[0]}")
         with _one_thread():
             self._set_theta(theta)
         self._vjp = True
@@ -845,10 +846,8 @@ class FixedThetaMPC:
 
     def _factorise(self, act: torch.Tensor) -> tuple:
         """Schur system of the active rows ``act`` (R, k + m), compacted and inverted."""
-        n_act = act.sum(1)
-        K = int(n_act.max())
-        order = torch.argsort((~act).to(torch.int8), dim=1, stable=True)[:, :K]
-        valid = (torch.arange(K, device=act.device) < n_act[:, None]).to(self.W.dtype)
+        order, valid = _active_order(act)
+        valid = valid.to(self.W.dtype)
         Msub = self.M[self._arange[:, None, None], order[:, :, None], order[:, None, :]]
         Msub = Msub * (valid[:, :, None] * valid[:, None, :]) + torch.diag_embed(1.0 - valid)
         Minv, info = torch.linalg.inv_ex(Msub)

@@ -489,7 +489,8 @@ class LockstepQLearning:
             return nxt.action[:A], nxt.value[:A], nxt.value[-A:], q.detach(), grad_q
         fixed = self._fixed_rows(A)
         if self.update == "step":  # theta_tilde moved since the last step: new offsets, same factorisations
-            self._prepared.update(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]))
+            self._prepared.update(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]),
+                                  validate=False)
         value, u, grad = self._prepared.solve(torch.cat([s_next, s_next, s]), torch.cat([a, a, a]),
                                               fixed, theta_gradient=True, validate=False)
         return u[:A], value[:A], value[A:2 * A], value[2 * A:], grad[2 * A:]

@@ -870,6 +870,17 @@ class _ReducedKKT(torch.autograd.Function):
 # ----------------------------------------------------------------------------------------------
 # Warm-started active-set solves of the reduced QP (used by torch_mpcrl.mpc's structured path)
 # ----------------------------------------------------------------------------------------------
+def _active_order(act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of each row's active constraints, in index order, padded to the largest count.
+
+    ``act`` (B, k) bool -> ``order`` (B, K) long and ``valid`` (B, K) bool (False on padding).
+    """
+    n_act = act.sum(1)
+    K = int(n_act.max()) if act.shape[1] else 0
+    order = torch.argsort((~act).to(torch.int8), dim=1, stable=True)[:, :K]
+    return order, torch.arange(K, device=act.device) < n_act.unsqueeze(1)
+
+
 def _schur_solve(L, g, G, h, act, F, f, has_eq):
     """Minimiser of 1/2 w'Hw + g'w s.t. G_S w = h_S (S = ``act``) and F w = f (rows ``has_eq``).
 
@@ -892,14 +903,11 @@ def _schur_solve(L, g, G, h, act, F, f, has_eq):
     lam = g.new_zeros(B, k)
     nu = g.new_zeros(B, m_f)
     singular = torch.zeros(B, dtype=torch.bool, device=g.device)
-    n_act = act.sum(1)
-    K_in = int(n_act.max()) if k else 0
     with_eq = bool(m_f) and has_eq is not None and bool(has_eq.any())
-    if K_in == 0 and not with_eq:
+    if not (k and bool(act.any())) and not with_eq:
         return w, lam, nu, singular
-    # the active inequality rows of each batch row first, in index order, padded
-    order = torch.argsort((~act).to(torch.int8), dim=1, stable=True)[:, :K_in]
-    valid = torch.arange(K_in, device=g.device) < n_act.unsqueeze(1)
+    order, valid = _active_order(act)  # the active inequality rows of each batch row, padded
+    K_in = order.shape[1]
     C = G[order] * valid.unsqueeze(-1).to(g.dtype)  # (B, K_in, d)
     rhs_d = torch.gather(h, 1, order)
     if with_eq:  # then the equality rows F w = f of the rows that have them
