@@ -64,8 +64,9 @@ import proxsuite
 import scipy.sparse as sp
 import torch
 
+from mpc_solve import make_batch  # this script's folder is on sys.path when run as a script
 from torch_mpcrl.envs import make
-from torch_mpcrl.mpc import MPCSolveError
+from torch_mpcrl.mpc import MPC, MPCSolveError
 from torch_mpcrl.qp import _solve_reduced
 
 U_MAX = 7.0
@@ -93,7 +94,7 @@ class ReducedQP:
             if not hasattr(self.solver, attr):
                 raise RuntimeError(f"the Q layer's solver {type(self.solver).__name__} has no {attr}: "
                                    "this benchmark reads NativeQP's null-space reduction")
-        self.st = self.solver._structure(torch.float64, torch.device("cpu"))
+        self.st = self.solver._structure(layer.ctx.cone_dims, torch.float64, torch.device("cpu"))
         G = self.st.G.numpy()
         # pair the one-sided rows G_i w <= h_i, G_j = -G_i into lo <= C w <= up
         used, up_rows, lo_rows, single = set(), [], [], []
@@ -337,40 +338,8 @@ def reference(qp: ReducedQP, H, g, h):
 
 # ----------------------------------------------------------------------------------- the rows
 def draw_rows(task, n: int, gen: torch.Generator):
-    """n realistic (s, a, theta) rows of the cart pendulum (as in mpc_solve.py), every 5th falling."""
-    mpc, f64 = task.mpc, dict(dtype=torch.float64)
-    out, falls = [], torch.arange(n) % 5 == 4
-    for falling in (False, True):
-        k = int((falls == falling).sum())
-        m = 3 * k + 8
-        u = lambda lo, hi: lo + (hi - lo) * torch.rand(m, generator=gen, **f64)  # noqa: E731
-        s = torch.stack([u(-1.5, 1.0), u(-0.5, 0.5), u(-0.05, 0.05), u(-0.3, 0.3)], 1)
-        if falling:
-            sign = torch.where(torch.rand(m, generator=gen) < 0.5, -1.0, 1.0).double()
-            s[:, 2], s[:, 3] = sign * u(0.11, 0.15), sign * u(0.45, 0.6)
-        th = task.theta0 + 0.02 * torch.randn(m, task.theta0.numel(), generator=gen, **f64)
-        th[:, -1] = u(0.0, 0.5)
-        keep = []
-        for i in range(m):  # one row at a time: a row from which the pendulum cannot be caught fails
-            try:
-                with torch.no_grad():
-                    a = mpc.policy(s[i:i + 1], theta=th[i:i + 1])
-                    a = (a + 0.3 * torch.randn(a.shape, generator=gen, **f64)).clamp(-U_MAX, U_MAX)
-                    mpc.q_value(s[i:i + 1], a, theta=th[i:i + 1])
-            except MPCSolveError:
-                continue
-            keep.append((s[i], a[0], th[i]))
-            if len(keep) == k:
-                break
-        if len(keep) < k:
-            raise RuntimeError(f"only {len(keep)} of {m} candidate rows solvable; wanted {k}")
-        out.append(keep)
-    rows = [None] * n
-    it = {False: iter(out[0]), True: iter(out[1])}
-    for i in range(n):
-        rows[i] = next(it[bool(falls[i])])
-    s, a, th = (torch.stack(t) for t in zip(*rows))
-    return s, a, th
+    """n realistic (s, a, theta) rows of the cart pendulum, every 5th falling: mpc_solve.py's rows."""
+    return make_batch(task, task.mpc, n, gen, falling_every=5)
 
 
 def trajectory(task, s0, steps: int, gen: torch.Generator):
@@ -409,7 +378,9 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     load0 = os.getloadavg()
     task = make("cartpole")
-    qp = ReducedQP(task.mpc)
+    m0 = task.mpc  # the same MPC on the layer path, whose NativeQP exposes the reduced QP it solves
+    qp = ReducedQP(MPC(*task.prediction_model(), horizon=task.horizon, cost=task.cost, theta0=task.theta0,
+                       gamma=task.gamma, u_min=m0._u_bounds[0], u_max=m0._u_bounds[1], backend="native-layer"))
     gen = torch.Generator().manual_seed(0)
     s, a, th = draw_rows(task, N_ROWS, gen)
     H, g, h = qp(s, a, th)

@@ -930,7 +930,7 @@ class FixedThetaMPC:
     def _solve(self, s, a, fixed):
         """(value, u_0, envelope statistics) for validated, detached inputs."""
         mpc, prog, R = self.mpc, self.prog, self.rows
-        k, m, N = prog.k, prog.m, prog.N
+        k, m = prog.k, prog.m
         s_aug = torch.cat([s, a], 1).unsqueeze(1)
         xi = torch.baddbmm(self.x0, s.unsqueeze(1), self.X).squeeze(1)  # free trajectory
         res = torch.baddbmm(self.t0, s_aug, self.T).squeeze(1)  # C w_free - rhs
@@ -1175,7 +1175,7 @@ def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tens
     ``statistics . cost data`` and, by the envelope theorem, d value / d theta is
     ``statistics . d (cost data) / d theta``.
     """
-    R, N = xi.shape[0], prog.N
+    R = xi.shape[0]
     zz = xi[:, prog.z_index] - z_ref.unsqueeze(1)  # (R, N, n+m)
     zd = zz * prog.sqrt_disc  # sqrt(gamma^k) z_k
     s1 = prog.disc_N @ zz  # sum_k gamma^k z_k, (R, n+m)
