@@ -374,3 +374,35 @@ def test_non_finite_queries_are_refused_like_non_finite_data():
 def test_a_dtype_it_cannot_use_is_refused_at_construction(dtype):
     with pytest.raises(TypeError, match="real floating-point"):
         IDWVariance(np.zeros(2), np.ones(2), dtype=dtype)
+
+
+def _rule27_reference(points, targets, new, new_targets, lo, hi):
+    """Rule (27) from its definition, one candidate at a time, all sums from scratch."""
+    pts, tgt = [list(p) for p in points], list(targets)
+    for y, vy in zip(new, new_targets):
+        phi = np_scale(np.array(pts), lo, hi)
+        S = ((phi[:, None] - phi[None]) ** 2).sum(-1).sum(1)
+        s_new = ((np_scale(y[None], lo, hi) - phi) ** 2).sum()
+        k = int(np.argmin(S))
+        if s_new > S[k]:
+            pts[k], tgt[k] = list(y), vy
+    return np.array(pts), np.array(tgt)
+
+
+def test_rule27_one_call_equals_definition_with_repeated_slots():
+    # many candidates in one call, spreading outwards, so the same slot is replaced more
+    # than once within the call (the last candidate must hold it)
+    rng = np.random.default_rng(11)
+    lo, hi = -np.ones(2), np.ones(2)
+    idw = IDWVariance(lo, hi, max_samples=6)
+    first = rng.uniform(-0.2, 0.2, (6, 2))
+    idw.add(first, np.arange(6.0))
+    new = rng.uniform(-1, 1, (40, 2)) * np.linspace(0.5, 3.0, 40)[:, None]
+    vals = 10.0 + np.arange(40.0)
+    n_add, n_rep = idw.add(new, vals)
+    ref_pts, ref_tgt = _rule27_reference(first, np.arange(6.0), new, vals, lo, hi)
+    assert n_add == 0 and n_rep > 6  # more replacements than slots: some slot twice
+    np.testing.assert_array_equal(idw.points.numpy(), ref_pts)
+    np.testing.assert_array_equal(idw.targets.numpy(), ref_tgt)
+    phi = np_scale(ref_pts, lo, hi)
+    np.testing.assert_allclose(idw.sum_d2.numpy(), ((phi[:, None] - phi[None]) ** 2).sum(-1).sum(1), rtol=1e-10)

@@ -217,8 +217,9 @@ class IDWVariance(torch.nn.Module):
         Below ``max_samples`` points are appended.  For a full set each new point
         is processed in order: with ``S_new = sum_i d^2(eta, eta_i)`` and
         ``S_i = sum_j d^2(eta_i, eta_j)``, it replaces ``argmin_i S_i`` if
-        ``S_new > min_i S_i`` (27), otherwise it is dropped.  ``S`` is updated
-        incrementally in O(M q) per insertion.
+        ``S_new > min_i S_i`` (27), otherwise it is dropped.  Both sums come from
+        the closed form ``M |b|^2 - 2 b . sum_j b_j + sum_j |b_j|^2``, O(M q) per
+        replacement.
 
         Parameters
         ----------
@@ -255,24 +256,53 @@ class IDWVariance(torch.nn.Module):
             self.v_data[n : n + k] = v[c : c + k]
             n += k
         self.count.fill_(n)
-        n_rep, pts, S = 0, self._phi_aug[:, :n], self.sum_d2[:n]
+        n_rep = 0
         if n_add < x.shape[0]:  # rule (27) for the remaining points, one at a time
-            new = phi[n_add:]
-            D = _sq_dist(new, pts, refine=False)[0]  # d^2(new_r, eta_i), kept current
-            s_new = D.sum(1)  # sum_i d^2(new_r, eta_i), left-hand side of (27)
-            k = int(torch.argmin(S))  # least different stored point, right-hand side
-            for r in range(len(new)):
-                if s_new[r] > S[k]:  # replace eta_k by new_r; O(M q) updates
-                    S += D[r] - _sq_dist(pts[: self.dim, k][None], pts, refine=False)[0][0]
-                    S[k] = s_new[r] - D[r, k]
-                    d_rk = (new[r + 1 :] - new[r]).square().sum(-1)  # later points vs new_r
-                    s_new[r + 1 :] += d_rk - D[r + 1 :, k]
-                    D[r + 1 :, k] = d_rk
-                    self.eta_data[k], self.v_data[k] = x[n_add + r], v[n_add + r]
-                    pts[:, k] = _augment(new[r : r + 1])[:, 0]
-                    k, n_rep = int(torch.argmin(S)), n_rep + 1
+            n_rep = self._replace(phi[n_add:], x[n_add:], v[n_add:])
         self._refresh_cache()  # O(M q): new _origin and target mean
         return n_add, n_rep
+
+    @torch.no_grad()
+    def _replace(self, new: Tensor, x: Tensor, v: Tensor) -> int:
+        """Rule (27) for the points ``new`` (scaled, relative to ``_origin``) into a full set.
+
+        With the stored points ``b_i`` (M of them), ``sigma = sum_i b_i`` and
+        ``tau = sum_i |b_i|^2``, the sums of (27) are
+        ``S_i = M |b_i|^2 - 2 b_i . sigma + tau`` and, for a candidate ``y``,
+        ``S(y) = M |y|^2 - 2 y . sigma + tau``.  Each candidate in turn replaces
+        ``argmin_i S_i`` if ``S(y) > min_i S_i``.  Between two replacements sigma and
+        tau are fixed, so the candidates up to the next replacement are tested in
+        one vector operation; a replacement costs one O(M q) product.  The loop is
+        sequential and its vectors are small, so it runs in NumPy on the host (views
+        of the buffers on CPU, a round trip of the data set from another device).
+        """
+        q, M = self.dim, self.max_samples
+        on_host = self._phi_aug.device.type == "cpu"
+        pts = (self._phi_aug if on_host else self._phi_aug.cpu()).numpy()[:, :M]
+        new = new.cpu().numpy()
+        new_sq = np.square(new).sum(-1)
+        sigma, tau = pts[:q].sum(1), pts[q].sum()
+        S = M * pts[q] - 2.0 * (sigma @ pts[:q]) + tau
+        k, replaced, n_rep = int(S.argmin()), {}, 0  # slot -> the candidate that holds it last
+        r = 0
+        while r < len(new):
+            passes = np.flatnonzero(M * new_sq[r:] - 2.0 * (new[r:] @ sigma) + tau > S[k])
+            if passes.size == 0:
+                break
+            r += int(passes[0])  # the first candidate that passes (27) replaces eta_k
+            sigma = sigma + (new[r] - pts[:q, k])
+            tau = tau + (new_sq[r] - pts[q, k])
+            pts[:q, k], pts[q, k], pts[q + 1, k] = new[r], new_sq[r], 1.0
+            replaced[k], n_rep = r, n_rep + 1
+            S = M * pts[q] - 2.0 * (sigma @ pts[:q]) + tau
+            k, r = int(S.argmin()), r + 1
+        if not on_host:
+            self._phi_aug[:, :M] = torch.from_numpy(pts).to(self._phi_aug.device)
+        self.sum_d2.copy_(torch.from_numpy(S))
+        if replaced:
+            slots, rows = (torch.tensor(c, device=x.device) for c in zip(*replaced.items()))
+            self.eta_data[slots], self.v_data[slots] = x[rows], v[rows]
+        return n_rep
 
     # ------------------------------------------------------------------ IDW
     def _prepare(self, eta: ArrayLike) -> tuple[Tensor, bool]:
