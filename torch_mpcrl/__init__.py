@@ -9,7 +9,7 @@ batched QP backend (:class:`NativeQP`), the IDW variance (18)-(24), (27)-(28)
 """
 
 from torch_mpcrl.idw import IDWVariance
-from torch_mpcrl.mpc import MPC, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
+from torch_mpcrl.mpc import MPC, Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
 from torch_mpcrl.qp import NativeQP, QPSolveError
 from torch_mpcrl.task import Task, TaskDefaults, check_task
 from torch_mpcrl.training import TrainResult, train
@@ -21,6 +21,8 @@ __all__ = [
     "MPCSolveError",
     "QuadraticCost",
     "SoftConstraints",
+    "LinearModel",
+    "Bounds",
     "NativeQP",
     "QPSolveError",
     "IDWVariance",

@@ -44,10 +44,13 @@ from torch_mpcrl._cvxpylayers import CustomLayerFunction as _CustomLayerFunction
 from torch_mpcrl._cvxpylayers import CvxpyLayer
 from torch_mpcrl._cvxpylayers import flatten_and_batch_params as _flatten_and_batch_params
 from torch_mpcrl._cvxpylayers import recover_results as _recover_results
-from torch_mpcrl.qp import (NativeQP, QPSolveError, _active_order, _daqp_active_set, _interior_point,
+from torch_mpcrl import _sparse
+from torch_mpcrl._sparse import Bounds, LinearModel
+from torch_mpcrl.qp import (NativeQP, QPSolveError, _active_order, _bmv, _daqp_active_set, _interior_point,
                             _schur_solve, _solve_active_set)
 
-__all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints"]
+__all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints",
+           "LinearModel", "Bounds"]
 
 
 class QuadraticCost(NamedTuple):
@@ -108,6 +111,8 @@ class MPCSolveError(RuntimeError):
 
 
 CostFn = Callable[[torch.Tensor], QuadraticCost]
+ModelFn = Callable[[torch.Tensor], LinearModel]
+BoundsFn = Callable[[torch.Tensor], Bounds]
 StorageFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -137,6 +142,23 @@ class MPC(torch.nn.Module):
     storage : callable, optional
         Storage function ``lambda_theta(s)`` as ``storage(theta, state) -> (B,)``;
         subtracted from the value as in (5a). It does not change the minimiser.
+    model : callable, optional
+        theta in the prediction model (5b): ``model(theta)`` maps rows (B, p) to a
+        :class:`LinearModel` ``(A (B, n, n), B (B, n, m), c (B, n))``; ``A``, ``B``
+        and ``c`` above then give the shapes (and the nominal model) only.
+    bounds : callable, optional
+        theta in the bounds (5c)-(5d): ``bounds(theta)`` maps rows (B, p) to a
+        :class:`Bounds` (input bounds ``u_min``, ``u_max`` (B, m), finite where the
+        constant ones above are; soft-constraint right-hand sides ``e`` (B, n_c)
+        and ``e_N`` (B, n_cN)); fields left None keep the constant ones.
+        With ``model`` or ``bounds`` the constraint matrix of (5) varies with
+        theta, and every backend gives way to the sparse path
+        (``backend == "sparse"``, :mod:`torch_mpcrl._sparse`): (5) reduced per
+        row on an orthonormal null-space basis of its equalities, the QPs solved
+        by the batched interior point, the value's gradients by the envelope
+        theorem (with the model's multipliers) and u_0's by the KKT system on the
+        active set, exact as on the other paths; slower than the structured path
+        (no warm start, a QR per row).
     backend : {"native", "native-layer", "diffcp"}
         ``"native"`` (default): the QP (5) reduced once to its free directions and
         solved batched in torch by a warm-started active-set method (each row starts
@@ -202,6 +224,8 @@ class MPC(torch.nn.Module):
         soft: SoftConstraints | None = None,
         storage: StorageFn | None = None,
         backend: Literal["native", "native-layer", "diffcp"] = "native",
+        model: ModelFn | None = None,
+        bounds: BoundsFn | None = None,
         solver_options: dict | None = None,
         dtype: torch.dtype = torch.float64,
     ) -> None:
@@ -252,6 +276,12 @@ class MPC(torch.nn.Module):
         if backend == "native" and soft is not None:
             backend = "native-layer"  # the slacks have no curvature: the reduced H would be singular
             self.backend = backend
+        for name, fn in (("model", model), ("bounds", bounds)):
+            if fn is not None and not callable(fn):
+                raise TypeError(f"{name} must be a callable of theta; got {type(fn).__name__}")
+        self._model_fn, self._bounds_fn = model, bounds
+        if model is not None or bounds is not None:
+            backend = self.backend = "sparse"
         #: the structured path of backend "native"
         self._structured = backend == "native"
         self._programs: dict = {}
@@ -361,6 +391,7 @@ class MPC(torch.nn.Module):
                 raise ValueError(f"fixed must be a bool tensor of shape ({B},); got {fixed.dtype} {tuple(fixed.shape)}")
         if action is not None:
             action = action.expand(B, m)
+        if action is not None and self._bounds_fn is None:
             outside = ((action < self._u_min - 1e-9) | (action > self._u_max + 1e-9)).any(1)
             if fixed is not None:
                 outside &= fixed
@@ -368,6 +399,9 @@ class MPC(torch.nn.Module):
                 rows = torch.nonzero(outside).flatten().tolist()
                 raise ValueError(f"action outside the input bounds in batch rows {rows}")
         qc = self._cost(theta, B)
+        if self.backend == "sparse":
+            sol = self._solve_sparse(state, theta, action, fixed, qc, differentiable_action)
+            return MPCSolution(*(t[0] for t in sol)) if unbatched and B == 1 else sol
         if self._structured:
             if action is not None and fixed is None:
                 fixed = torch.ones(B, dtype=torch.bool, device=state.device)
@@ -556,6 +590,99 @@ class MPC(torch.nn.Module):
         if nu.shape[1]:
             nu[rows] = nu_r
         return w, lam, nu, active
+
+    def _condensed_data(self, theta: torch.Tensor) -> tuple[LinearModel, Bounds]:
+        """model(theta) and bounds(theta) (or the constant ones), checked: shapes, finiteness, order."""
+        n, m, B = self.n_state, self.n_action, theta.shape[0]
+        if self._model_fn is None:
+            model = LinearModel(self._A.expand(B, n, n), self._B.expand(B, n, m), self._c.expand(B, n))
+        else:
+            model = LinearModel(*self._model_fn(theta))
+            for name, shape in (("A", (B, n, n)), ("B", (B, n, m)), ("c", (B, n))):
+                t = getattr(model, name)
+                if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != theta.dtype:
+                    got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+                    raise ValueError(f"model(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
+                if not bool(torch.isfinite(t.detach()).all()):
+                    raise ValueError(f"model(theta).{name} is not finite")
+        given = Bounds(*self._bounds_fn(theta)) if self._bounds_fn is not None else Bounds()
+        soft = self._soft
+        shapes = {"u_min": (B, m), "u_max": (B, m), "e": (B, 0 if soft is None else soft.C.shape[0]),
+                  "e_N": (B, 0 if soft is None or soft.C_N is None else soft.C_N.shape[0])}
+        for name, shape in shapes.items():
+            t = getattr(given, name)
+            if t is None:
+                continue
+            if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != theta.dtype:
+                got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+                raise ValueError(f"bounds(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
+            if name in ("e", "e_N") and (soft is None or shape[1] == 0):
+                raise ValueError(f"bounds(theta).{name} needs soft constraints with that right-hand side")
+            const = {"u_min": self._u_min, "u_max": self._u_max}.get(name)
+            finite = torch.isfinite(t.detach())
+            if const is None and not bool(finite.all()):
+                raise ValueError(f"bounds(theta).{name} is not finite")
+            if const is not None and not bool((finite == torch.isfinite(const)).all()):
+                raise ValueError(f"bounds(theta).{name} must be finite exactly where the MPC's {name} is "
+                                 f"({torch.isfinite(const).tolist()})")
+        u_min = self._u_min.expand(B, m) if given.u_min is None else given.u_min
+        u_max = self._u_max.expand(B, m) if given.u_max is None else given.u_max
+        if bool((u_min.detach() > u_max.detach()).any()):
+            rows = torch.nonzero((u_min.detach() > u_max.detach()).any(1)).flatten().tolist()
+            raise ValueError(f"bounds(theta) give u_min > u_max in batch rows {rows}")
+        return model, Bounds(u_min, u_max, given.e, given.e_N)
+
+    def _solve_sparse(self, state, theta, action, fixed, qc, differentiable_action: bool) -> MPCSolution:
+        """theta in the model or bounds: (5) per row in sparse form (see :mod:`torch_mpcrl._sparse`)."""
+        n, m, N = self.n_state, self.n_action, self.horizon
+        B = state.shape[0]
+        model, bounds = self._condensed_data(theta)
+        if action is not None:
+            outside = ((action < bounds.u_min.detach() - 1e-9) | (action > bounds.u_max.detach() + 1e-9)).any(1)
+            outside = outside if fixed is None else outside & fixed
+            if bool(outside.any()):
+                rows = torch.nonzero(outside).flatten().tolist()
+                raise ValueError(f"action outside the input bounds in batch rows {rows}")
+        everything = torch.arange(B, device=state.device)
+        if action is None or fixed is None or bool(fixed.all()):
+            groups = [(everything, action is not None)]
+        else:  # V rows and Q rows have different equalities: one solve each
+            groups = [(torch.nonzero(~fixed).flatten(), False), (torch.nonzero(fixed).flatten(), True)]
+        opts = self.solver_options
+        tol, max_iter = float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60))
+        finite_min, finite_max = torch.isfinite(self._u_min), torch.isfinite(self._u_max)
+        value, xi_all = state.new_zeros(B), None
+        for rows, with_action in groups:
+            if rows.numel() == 0:
+                continue
+            pick = lambda t: None if t is None else t[rows]  # noqa: E731
+            qp = _sparse.sparse_qp(LinearModel(*map(pick, model)), QuadraticCost(*map(pick, qc)),
+                                   Bounds(*map(pick, bounds)), self._soft, self._discount, state[rows],
+                                   action[rows] if with_action else None, finite_min, finite_max)
+            xi, z, s, nu, ok, retried = _sparse.solve(qp, tol, max_iter)
+            self.solver_stats["retries"] += int(retried)
+            with torch.no_grad():  # the solution's own check: finite, equalities and inequalities hold
+                scale = 1.0 + qp.f.detach().abs().amax(1, keepdim=True)
+                ok &= torch.isfinite(xi).all(1)
+                ok &= ((_bmv(qp.F.detach(), xi) - qp.f.detach()).abs() <= 1e-6 * scale).all(1)
+                ok &= (xi @ qp.G.T - qp.h.detach() <= 1e-6 * (1.0 + qp.h.detach().abs())).all(1)
+            if not bool(ok.all()):
+                self.solver_stats["failures"] += 1
+                bad = rows[~ok].tolist()
+                raise MPCSolveError(bad, ["not_solved"] * len(bad), f"MPC solve failed in batch rows {bad}")
+            obj, lagr = _sparse.lagrangian(qp, xi, z, nu)
+            value = value.index_put((rows,), obj.detach() + (lagr - lagr.detach()))  # envelope gradients
+            needs = any(t.requires_grad for t in (qp.H, qp.g, qp.F, qp.f, qp.h))
+            if not with_action and differentiable_action and torch.is_grad_enabled() and needs:
+                xi = _sparse.kkt_solution(qp, z, s)  # u_0's exact derivative on the active set
+            xi_all = xi.new_zeros(B, xi.shape[1]) if xi_all is None else xi_all
+            xi_all = xi_all.index_put((rows,), xi)
+        x = xi_all[:, : n * (N + 1)].reshape(B, N + 1, n)
+        u = xi_all[:, n * (N + 1): n * (N + 1) + N * m].reshape(B, N, m)
+        if self.storage is not None:
+            value = value - self.storage(theta, state)
+        _check_finite(value)
+        return MPCSolution(value, u[:, 0], x, u)
 
     def _program(self, dtype, device) -> "_Program":
         key = (dtype, device)

@@ -47,6 +47,11 @@ Choices the paper leaves open, and what this module does
   2000-step run visits s in about [-0.34, 0.46] x [-0.21, 0.43] (std about
   0.1), so the box holds the trajectories with a margin. Parameters:
   theta0 +- max(0.5, |theta0|) elementwise.
+* **Learnable model** (``Config.learn_model``, not in the paper): theta =
+  [x_ref, u_ref, V0, A (4, row-major), B (4), c (2)] started from A0, B0 and
+  c = 0, the model entering (36b) as ``MPC(..., model=...)``; P stays the DARE
+  solution of (A0, B0). The IDW box of the model entries is theta0 +-
+  max(0.5, |theta0|) as for the others.
 * **Episode attributes.** The task is continuing: ``episode_length`` is the
   batch length (200) and the state is not reset at batch boundaries.
 """
@@ -113,6 +118,9 @@ class Config:
     """Best sigma of Gaussian parameter noise (and variance-based) in Table I."""
     state_radius: float = 0.5
     """Half-width of the IDW state box (18) around s_ref."""
+    learn_model: bool = False
+    """theta also holds the prediction model (35): the entries of A0 and B0 (row-major) and
+    an affine term c (started at 0), x+ = A(theta) x + B(theta) u + c(theta); p = 15."""
 
     def __post_init__(self) -> None:
         for name in ("b_diag", "b0_diag", "state_ref", "initial_state"):
@@ -179,10 +187,11 @@ class LQR:
         20 and 25.
     action_low, action_high : torch.Tensor, shape (2,)
         -inf and +inf: the paper bounds no input.
-    theta0 : torch.Tensor, shape (5,)
-        [x_ref (2), u_ref (2), V0], see the module docstring.
+    theta0 : torch.Tensor, shape (p,)
+        [x_ref (2), u_ref (2), V0] (p = 5), then A0, B0 and c = 0 with
+        ``config.learn_model`` (p = 15); see the module docstring.
     theta_names : list of str
-        ``["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]``.
+        ``["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]`` (and ``A_ij``, ``B_ij``, ``c_i``).
 
     Examples
     --------
@@ -226,8 +235,13 @@ class LQR:
         self._P = cfg.stage_cost_scale * scipy.linalg.solve_discrete_are(
             self._A0, self._B0, np.eye(2), np.eye(2))
 
-        self.theta0 = torch.tensor(np.concatenate([s_ref, u_ref0, [0.0]]), dtype=torch.float64)
+        theta0 = [s_ref, u_ref0, [0.0]]
         self.theta_names = ["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]
+        if cfg.learn_model:
+            theta0 += [self._A0.reshape(-1), self._B0.reshape(-1), np.zeros(2)]
+            self.theta_names += ([f"A_{i}{j}" for i in range(2) for j in range(2)]
+                                 + [f"B_{i}{j}" for i in range(2) for j in range(2)] + ["c_0", "c_1"])
+        self.theta0 = torch.tensor(np.concatenate(theta0), dtype=torch.float64)
 
     state_names = ["s0", "s1"]
     """Labels of the state entries (figures)."""
@@ -366,7 +380,7 @@ class LQR:
 
         Returns
         -------
-        low, high : torch.Tensor, shape (5,), float64
+        low, high : torch.Tensor, shape (p,), float64
         """
         return _theta_bounds(self.theta0)
 
@@ -386,8 +400,9 @@ class LQR:
 
         Parameters
         ----------
-        theta : torch.Tensor, shape (B, 5)
-            Rows [x_ref_0, x_ref_1, u_ref_0, u_ref_1, V0].
+        theta : torch.Tensor, shape (B, p)
+            Rows [x_ref_0, x_ref_1, u_ref_0, u_ref_1, V0] (p = 5), followed by the
+            model entries with ``config.learn_model`` (p = 15).
 
         Returns
         -------
@@ -400,9 +415,9 @@ class LQR:
         Raises
         ------
         ValueError
-            If ``theta`` is not (B, 5).
+            If ``theta`` is not (B, p).
         """
-        _check_batch(theta, 5, "theta")
+        _check_batch(theta, self.theta0.numel(), "theta")
         b = theta.shape[0]
         kw = dict(dtype=theta.dtype, device=theta.device)
         W = self.config.stage_cost_scale * torch.eye(4, **kw).expand(b, 4, 4)
@@ -422,7 +437,22 @@ class LQR:
 
         A0, B0 = self.prediction_model()
         return MPC(A0, B0, horizon=self.horizon, cost=self.cost, theta0=self.theta0,
-                   theta_names=self.theta_names, gamma=self.gamma, u_min=None, u_max=None, c=None)
+                   theta_names=self.theta_names, gamma=self.gamma, u_min=None, u_max=None, c=None,
+                   model=self.model if self.config.learn_model else None)
+
+    def model(self, theta: torch.Tensor):
+        """The learnable prediction model of ``config.learn_model``: A, B, c from theta[:, 5:15].
+
+        Returns
+        -------
+        LinearModel
+            ``A`` (B, 2, 2), ``B`` (B, 2, 2), ``c`` (B, 2), differentiable in ``theta``.
+        """
+        from torch_mpcrl.mpc import LinearModel
+
+        _check_batch(theta, 15, "theta")
+        b = theta.shape[0]
+        return LinearModel(theta[:, 5:9].reshape(b, 2, 2), theta[:, 9:13].reshape(b, 2, 2), theta[:, 13:15])
 
     def __repr__(self) -> str:
         return f"LQR({self.config!r})"
