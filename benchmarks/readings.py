@@ -2,6 +2,7 @@
 
     python benchmarks/readings.py --env lqr --seeds 20 --explore variance variance-randdir --saturation norm
     python benchmarks/readings.py --env lqr --seeds 20 --explore param action variance-nograd
+    python benchmarks/readings.py --env lqr --learn-model --update gauss-newton --saturation componentwise norm
     python benchmarks/readings.py summarise docs/runs/lqr-readings-*   # markdown table of run folders
 
 Drives :class:`torch_mpcrl.qlearning.LockstepQLearning` directly (one process,
@@ -99,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--saturation", nargs="+", default=["componentwise"], choices=["componentwise", "norm", "max"],
                     help="several: the bound-dependent explorers run once per reading, in the same lockstep")
     ap.add_argument("--stage-cost-scale", type=float, default=None)
+    ap.add_argument("--learn-model", action="store_true",
+                    help="LQR: theta also holds the prediction model A, B, c (Config.learn_model)")
     ap.add_argument("--update", default=None, choices=["step", "batch", "gauss-newton"])
     ap.add_argument("--alpha", type=float, default=None)
     ap.add_argument("--batches", type=int, default=None, help="default: the task's full protocol")
@@ -109,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also write results.json (marked by settings.batches_done) every N batches")
     opts = ap.parse_args(argv)
     torch.set_num_threads(opts.threads)
-    task = make(opts.env, **({} if opts.stage_cost_scale is None else {"stage_cost_scale": opts.stage_cost_scale}))
+    options = {} if opts.stage_cost_scale is None else {"stage_cost_scale": opts.stage_cost_scale}
+    task = make(opts.env, **options, **({"learn_model": True} if opts.learn_model else {}))
     cfg = task.config
     readings = list(dict.fromkeys(opts.saturation))
     agents, reading_of = [], []
