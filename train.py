@@ -48,7 +48,8 @@ from torch_mpcrl.cluster import GroupFailed  # noqa: E402
 from torch_mpcrl.qlearning import TrainingError  # noqa: E402
 from torch_mpcrl.task import check_task  # noqa: E402
 from torch_mpcrl.training import (PAPER_EXPLORERS, Interrupted, RunFolderError, agent_specs,  # noqa: E402,F401
-                                  build_trainer, check_options, explore_choices, read_run_config, train)
+                                  build_trainer, check_options, check_sweep, explore_choices, read_run_config,
+                                  train)
 
 ExploreName = Literal[tuple(explore_choices())]  # every explorer of torch_mpcrl.explore.EXPLORERS, and the groups
 
@@ -84,6 +85,7 @@ class TrainArgs:
     project_bounds: bool = _arg(False, "project theta~ onto the parameter bounds after each update")
     gn_regularisation: float = _arg(1e-6, "relative regulariser of --update gauss-newton")
     exploitation_steps: int | None = _arg(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
+    sweep: dict = _arg(None, "OPTION=V1,V2,... sweeps an open choice in one run (repeatable: every combination), e.g. --sweep saturation=componentwise,norm,max; needs --ray (alone: a local Ray); agents are named variance_saturation-norm_seed0")
     task_options: dict = _arg(None, "KEY=VALUE passed to the task (a Config field of lqr/cartpole, a keyword of your factory); VALUE is read as JSON, else as a string; repeatable")
     config: str | None = _arg(None, "a .json or .toml file of settings: keys are these flags' names (with _ or -), and a 'task' table of task options; flags given on the command line win")
     logdir: str = _arg("runs", "parent folder of the run folder")
@@ -100,6 +102,8 @@ class TrainArgs:
     def __post_init__(self) -> None:
         if self.task_options is None:
             self.task_options = {}
+        if self.sweep is None:
+            self.sweep = {}
 
 
 #: fields not part of a run's configuration (what --resume may still set, or what was merged in)
@@ -131,6 +135,10 @@ def _parser() -> argparse.ArgumentParser:
             parser.add_argument("--task-option", dest="task_options", action="append", metavar="KEY=VALUE",
                                 type=_key_value, default=None, help=f.metadata["help"])
             continue
+        if f.name == "sweep":
+            parser.add_argument("--sweep", dest="sweep", action="append", metavar="OPTION=V1,V2",
+                                type=_key_values, default=None, help=f.metadata["help"])
+            continue
         if tp is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kwargs)
             continue
@@ -153,6 +161,14 @@ def _key_value(text: str) -> tuple[str, Any]:
         return key.strip(), value
 
 
+def _key_values(text: str) -> tuple[str, list]:
+    """``saturation=norm,max`` -> ("saturation", ["norm", "max"]); each value read as JSON, else a string."""
+    key, sep, values = text.partition("=")
+    if not sep or not key.strip() or not values.strip():
+        raise argparse.ArgumentTypeError(f"expected OPTION=V1,V2,...; got {text!r}")
+    return key.strip().replace("-", "_"), [_key_value(f"v={v.strip()}")[1] for v in values.split(",")]
+
+
 def parse_args(argv: list[str] | None = None) -> TrainArgs:
     """Build the CLI from :class:`TrainArgs` (one flag per field); bad values exit with code 2.
 
@@ -166,12 +182,14 @@ def parse_args(argv: list[str] | None = None) -> TrainArgs:
             from_file = load_config(Path(first.config))
         except ValueError as err:
             parser.error(str(err))
-        parser.set_defaults(**{k: v for k, v in from_file.items() if k != "task_options"})
+        parser.set_defaults(**{k: v for k, v in from_file.items() if k not in ("task_options", "sweep")})
         ns = parser.parse_args(argv)
         ns.task_options = {**from_file.get("task_options", {}), **dict(ns.task_options or [])}
+        ns.sweep = {**from_file.get("sweep", {}), **dict(ns.sweep or [])}
     else:
         ns = first
         ns.task_options = dict(ns.task_options or [])
+        ns.sweep = dict(ns.sweep or [])
     args = TrainArgs(**vars(ns))
     problems = validate(args)
     if problems:
@@ -292,7 +310,13 @@ def validate(args: TrainArgs) -> list[str]:
                                              "save_every")}
     from torch_mpcrl.cluster import check_cluster_options
 
-    return check_options(task, options, flag=_flag) + check_cluster_options(args.ray, args.agents_per_worker, _flag)
+    out = check_options(task, options, flag=_flag) + check_cluster_options(args.ray, args.agents_per_worker, _flag)
+    if args.sweep:
+        out += check_sweep(task, options, args.sweep, flag=_flag)
+        if args.ray is None and args.resume is None:
+            out.append("--sweep runs its combinations as Ray groups: add --ray (alone, it starts a local Ray on "
+                       "this machine), or run one process per combination")
+    return out
 
 
 def _writable_folder(path: Path) -> str | None:
@@ -378,7 +402,7 @@ def _train_kwargs(args: TrainArgs) -> dict:
                 beta_a=args.beta_a, omega=args.omega, saturation=args.saturation, optimizer=args.optimizer,
                 project_bounds=args.project_bounds, gn_regularisation=args.gn_regularisation,
                 exploitation_steps=args.exploitation_steps,
-                save_every=args.save_every)
+                save_every=args.save_every, **({"sweep": args.sweep} if args.sweep else {}))
 
 
 def build(args: TrainArgs):

@@ -202,3 +202,42 @@ def test_a_failing_group_stops_the_run_without_retries(address, tmp_path, capsys
     assert not (run_dir / "results.json").exists()
     assert list((run_dir / "groups" / "g000").glob("checkpoint_*.pt"))  # the state at the failed batch's start
     assert not list((run_dir / "ray").glob("tune-1/*/error.txt"))  # an error of the training is not retried
+
+
+def test_a_sweep_of_open_choices_equals_one_local_run_per_choice(address, tmp_path, capsys):
+    # variance, 2 seeds, alpha 0.1 and 0.05: 4 agents, groups of 2 never mix the choices
+    base = ["--env", "lqr", "--explore", "variance", "--seeds", "2", "--batches", "3", "--task-option",
+            "batch_length=20", "--p", "5", "--no-progress"]
+    assert train.main([*base, "--sweep", "alpha=0.1,0.05", "--agents-per-worker", "2",
+                       "--logdir", str(tmp_path / "ray"), "--ray", address]) == 0
+    out = capsys.readouterr().out
+    (run_dir,) = (tmp_path / "ray").iterdir()
+    got = results(run_dir)["agents"]
+    assert [r["name"] for r in got] == [f"variance_alpha-{a}_seed{k}" for a in (0.1, 0.05) for k in (0, 1)]
+    layout = json.loads((run_dir / "cluster.json").read_text())
+    assert [{a["choices"][0][1] for a in g["agents"]} for g in layout["groups"]] == [{0.1}, {0.05}]
+    assert "variance alpha=0.05" in out
+    for alpha in (0.1, 0.05):
+        assert train.main([*base, "--alpha", str(alpha), "--logdir", str(tmp_path / str(alpha))]) == 0
+        (local,) = (tmp_path / str(alpha)).iterdir()
+        for ref in results(local)["agents"]:
+            (r,) = [r for r in got if r["name"] == f"variance_alpha-{alpha}_seed{ref['seed']}"]
+            assert r["choices"] == {"alpha": alpha}
+            np.testing.assert_allclose(r["theta"], ref["theta"], rtol=0, atol=1e-12)
+            assert r["exploration_cost"] == pytest.approx(ref["exploration_cost"], rel=1e-12)
+    # the two settings differ (the sweep really changes the setting), seed by seed
+    assert not np.allclose(got[0]["theta"], got[2]["theta"])
+
+
+def test_sweep_option_checks(capsys):
+    assert train.parse_args(["--env", "lqr", "--ray", "--sweep", "saturation=norm,max", "--sweep", "alpha=0.1,0.05"]
+                            ).sweep == {"saturation": ["norm", "max"], "alpha": [0.1, 0.05]}
+    for argv, msg in ((["--sweep", "saturation=norm"], "add --ray"),
+                      (["--ray", "--sweep", "sigma=0.1,0.2"], "'sigma' cannot be swept"),
+                      (["--ray", "--sweep", "saturation=norm,norm"], "more than once"),
+                      (["--ray", "--sweep", "saturation=norm,bogus"], "--sweep (saturation=bogus): --saturation")):
+        with pytest.raises(SystemExit) as exc:
+            train.parse_args(["--env", "lqr", *argv])
+        assert exc.value.code == 2 and msg in capsys.readouterr().err
+    agents = [AgentSpec("variance", 0, 0.1, choices=(("saturation", c),)) for c in ("norm", "norm", "max")]
+    assert [len(g) for g in split_groups(agents, 3)] == [2, 1]  # a group never mixes choices

@@ -89,10 +89,19 @@ def check_cluster_options(ray: str | None, agents_per_worker: Any, flag=lambda n
 
 
 def split_groups(agents: Sequence[AgentSpec], agents_per_worker: int) -> list[list[AgentSpec]]:
-    """Consecutive lockstep groups of ``agents_per_worker`` agents (the last may be smaller), in run order."""
+    """Consecutive lockstep groups of at most ``agents_per_worker`` agents, in run order.
+
+    A group never mixes the open choices of a sweep (one trainer has one setting),
+    so each combination of a sweep starts a new group.
+    """
     if agents_per_worker < 1:
         raise ValueError(f"agents_per_worker must be >= 1; got {agents_per_worker}")
-    return [list(agents[i:i + agents_per_worker]) for i in range(0, len(agents), agents_per_worker)]
+    groups: list[list[AgentSpec]] = []
+    for a in agents:
+        if not groups or len(groups[-1]) == agents_per_worker or groups[-1][-1].choices != a.choices:
+            groups.append([])
+        groups[-1].append(a)
+    return groups
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -159,7 +168,8 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     if problems:
         raise ValueError("; ".join(problems))
     run_config = dict(run_config)
-    all_agents = agent_specs(task, options["explore"], options["seeds"], options["seed"], options["sigma"])
+    all_agents = agent_specs(task, options["explore"], options["seeds"], options["seed"], options["sigma"],
+                             options.get("sweep"))
     names = [a.name for a in all_agents]
 
     # --- the run folder: a new one with its groups, or the one to resume
@@ -421,6 +431,7 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
                                    "update", "noise_scale", "weighting", "variance_states", "beta_a", "omega",
                                    "saturation", "optimizer", "project_bounds", "gn_regularisation",
                                    "exploitation_steps", "save_every")}
+    kwargs.update(dict(agents[0].choices))  # a sweep's combination: the group's own setting
     with _exclusive(gdir):
         try:
             result = train(task, **kwargs, trainer_options=trainer_options, agents=agents, logdir=gdir.parent,

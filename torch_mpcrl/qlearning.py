@@ -68,19 +68,27 @@ class TrainingError(RuntimeError):
 
 @dataclasses.dataclass(frozen=True)
 class AgentSpec:
-    """One learning agent: its explorer, noise level and seed."""
+    """One learning agent: its explorer, noise level and seed (and, in a sweep, its open choices)."""
 
     explore: str
     seed: int
     sigma: float
     sweep: bool = False  #: part of a sigma sweep: the name carries sigma
+    #: in a sweep of open choices, the agent's ((option, value), ...), e.g. (("saturation", "norm"),);
+    #: they do not enter its seed, so the agents of one seed share their random draws across choices
+    choices: tuple = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "choices", tuple((str(k), v) for k, v in self.choices))  # JSON lists -> tuples
 
     @property
     def name(self) -> str:
-        """Run name of the agent, e.g. ``variance_seed0`` (``variance_sigma0.1_seed0`` in a sweep)."""
+        """Run name, e.g. ``variance_seed0``, ``variance_sigma0.1_seed0`` (sigma sweep),
+        ``variance_saturation-norm_seed0`` (sweep of an open choice)."""
+        label = self.explore + "".join(f"_{k}-{v}" for k, v in self.choices)
         if self.sweep:
-            return f"{self.explore}_sigma{self.sigma:g}_seed{self.seed}"
-        return f"{self.explore}_seed{self.seed}"
+            return f"{label}_sigma{self.sigma:g}_seed{self.seed}"
+        return f"{label}_seed{self.seed}"
 
 
 @dataclasses.dataclass

@@ -33,11 +33,16 @@ def _stats(values: Sequence[float]) -> tuple[float, float, float]:
     return mean, std, statistics.median(values)
 
 
+def _label(explore: str, choices: dict | None) -> str:
+    """``variance`` or, in a sweep of open choices, ``variance saturation=norm``."""
+    return " ".join([explore] + [f"{k}={v}" for k, v in (choices or {}).items()])
+
+
 def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (explorer, sigma): mean, std and median of both costs over seeds."""
+    """One row per (explorer, open choices of a sweep, sigma): mean, std and median of both costs over seeds."""
     rows: dict[tuple[str, float], list[dict[str, Any]]] = {}
     for r in records:
-        rows.setdefault((r["explore"], r["sigma"]), []).append(r)
+        rows.setdefault((_label(r["explore"], r.get("choices")), r["sigma"]), []).append(r)
     out = []
     for (explore, sigma), rs in rows.items():
         e_mean, e_std, e_med = _stats([r["exploration_cost"] for r in rs])
@@ -51,21 +56,22 @@ def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
     """The measured table, like Tables I/II, with the paper's row beside each explorer (for the paper's tasks)."""
     paper = PAPER_TABLES.get(env, {})
-    head = (f"{'explorer':<16}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
+    rows = summarise(records)
+    w = max([16] + [len(r["explore"]) + 1 for r in rows])
+    head = (f"{'explorer':<{w}}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
             f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}"
             + (f"  {'paper: exploration / exploitation':>34}" if paper else ""))
     lines = [head, "-" * len(head)]
-    rows = summarise(records)
     best = {}  # in a sigma sweep: the sigma of least mean exploration cost, per explorer
     for row in rows:
         if row["explore"] not in best or row["exploration_mean"] < best[row["explore"]]["exploration_mean"]:
             best[row["explore"]] = row
     swept = {r["explore"] for r in rows if sum(x["explore"] == r["explore"] for x in rows) > 1}
     for row in rows:
-        p = paper.get(row["explore"])
+        p = paper.get(row["explore"].split(" ")[0])
         ref = f"{p[1]:.2f} ({p[2]:.2f}) / {p[3]:.3f} (sigma {p[0]:g})" if p else "-"
         lines.append(
-            f"{row['explore']:<16}{row['sigma']:>8g}{row['seeds']:>6}{row['steps']:>8}  "
+            f"{row['explore']:<{w}}{row['sigma']:>8g}{row['seeds']:>6}{row['steps']:>8}  "
             f"{row['exploration_mean']:>14.3f} ({row['exploration_std']:>9.3f})"
             f"{row['exploration_median']:>11.3f}  "
             f"{row['exploitation_mean']:>12.4f} ({row['exploitation_std']:>8.4f})"

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import itertools
 import json
 import math
 import numbers
@@ -68,6 +69,9 @@ _CHOICES = {
     "saturation": ("componentwise", "norm", "max"), "optimizer": ("sgd", "adam", "momentum"),
 }
 SEED_MAX = 2**32 - 1  #: the largest seed numpy and the agents' generators take
+#: the options a sweep (``train(..., sweep=...)``, ``train.py --sweep``) may vary across the agents of one run
+SWEEPABLE = ("saturation", "noise_scale", "weighting", "variance_states", "update", "optimizer", "alpha", "p",
+             "max_samples", "beta_a", "omega", "project_bounds", "gn_regularisation")
 
 
 def explore_choices() -> list[str]:
@@ -233,6 +237,44 @@ def check_options(task: Any, options: Mapping[str, Any], flag=lambda name: name)
     return out
 
 
+def check_sweep(task: Any, options: Mapping[str, Any], sweep: Any, flag=lambda name: name) -> list[str]:
+    """Problems with a sweep of open choices (``{option: [values]}``), one message each.
+
+    Every combination of the values, with the other options, must pass :func:`check_options`.
+    """
+    if sweep is None:
+        return []
+    if not isinstance(sweep, Mapping) or not sweep:
+        return [f"{flag('sweep')} must map options to lists of values, e.g. {{'saturation': ['norm', 'max']}}; "
+                f"got {sweep!r}"]
+    out = []
+    for key, values in sweep.items():
+        if key not in SWEEPABLE:
+            out.append(f"{flag('sweep')}: {key!r} cannot be swept; choose from {list(SWEEPABLE)}")
+        elif isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+            out.append(f"{flag('sweep')}: {key} needs a non-empty list of values; got {values!r}")
+        elif any(values.count(v) > 1 for v in values):
+            out.append(f"{flag('sweep')}: {key} lists a value more than once ({list(values)})")
+        elif key in ("sigma", "explore", "seeds", "seed"):
+            out.append(f"{flag('sweep')}: {key} is swept by its own option")
+    if out:
+        return out
+    seen = []
+    for combo in itertools.product(*sweep.values()):
+        where = ", ".join(f"{k}={v}" for k, v in zip(sweep, combo))
+        for msg in check_options(task, {**options, **dict(zip(sweep, combo))}, flag):
+            if msg not in seen:
+                seen.append(f"{flag('sweep')} ({where}): {msg}")
+    return seen
+
+
+def _combinations(sweep: Mapping[str, Sequence] | None) -> list[tuple]:
+    """The sweep's combinations as ``((option, value), ...)`` tuples, in order; [()] without a sweep."""
+    if not sweep:
+        return [()]
+    return [tuple(zip(sweep, combo)) for combo in itertools.product(*sweep.values())]
+
+
 def _explorer_names(explore: str) -> tuple[str, ...]:
     return EXPLORE_GROUPS.get(explore, (explore,))
 
@@ -277,16 +319,19 @@ def available_memory() -> int | None:
         return None
 
 
-def agent_specs(task: Any, explore: str, seeds: int, seed: int, sigma=None) -> list[AgentSpec]:
-    """The agents of a run: for each explorer, for each sigma (the task's default if None), ``seeds`` seeds."""
-    sweep = _sigmas(sigma)
+def agent_specs(task: Any, explore: str, seeds: int, seed: int, sigma=None,
+                sweep: Mapping[str, Sequence] | None = None) -> list[AgentSpec]:
+    """The agents of a run: for each combination of a ``sweep`` of open choices (if any), each
+    explorer, each sigma (the task's default if None), ``seeds`` seeds."""
+    sigmas = _sigmas(sigma)
     d = task.defaults
     agents = []
-    for name in _explorer_names(explore):
-        default = d.action_noise_std if name == "action" else (0.0 if name == "none" else d.parameter_noise_std)
-        for s in sweep or [default]:
-            agents += [AgentSpec(name, seed + i, float(s), sweep=bool(sweep and len(sweep) > 1))
-                       for i in range(seeds)]
+    for choices in _combinations(sweep):
+        for name in _explorer_names(explore):
+            default = d.action_noise_std if name == "action" else (0.0 if name == "none" else d.parameter_noise_std)
+            for s in sigmas or [default]:
+                agents += [AgentSpec(name, seed + i, float(s), sweep=bool(sigmas and len(sigmas) > 1),
+                                     choices=choices) for i in range(seeds)]
     return agents
 
 
@@ -327,7 +372,7 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
           progress: bool = True, run_config: Mapping[str, Any] | None = None,
           on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
           agents: Sequence[AgentSpec] | None = None, ray: str | None = None,
-          agents_per_worker: int = 1) -> TrainResult:
+          agents_per_worker: int = 1, sweep: Mapping[str, Sequence] | None = None) -> TrainResult:
     """Train MPC-based Q-learning agents on a task with the paper's explorers (Algorithm 1).
 
     Parameters
@@ -393,6 +438,14 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
         Resuming a Ray run folder uses Ray whatever this is (the local Ray if None).
     agents_per_worker : int
         With ``ray``: agents per lockstep group, each one Ray Tune trial on one CPU.
+    sweep : mapping, optional
+        A sweep of open choices in one run, ``{option: [values, ...]}`` over
+        :data:`SWEEPABLE` (e.g. ``{"saturation": ["componentwise", "norm", "max"]}``):
+        every combination trains every explorer x sigma x seed, named e.g.
+        ``variance_saturation-norm_seed0``, with ``choices`` in its record. Needs
+        ``ray`` (each combination's agents form their own lockstep groups). An
+        agent's seed does not depend on its choices, so the agents of a seed share
+        their random draws across combinations (common random numbers).
 
     Returns
     -------
@@ -431,9 +484,14 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
                    optimizer=optimizer, project_bounds=project_bounds, gn_regularisation=gn_regularisation,
                    exploitation_steps=exploitation_steps,
                    save_every=save_every)
-    problems = check_options(task, options)
+    problems = check_options(task, options) + check_sweep(task, options, sweep)
+    if sweep is not None and ray is None and not (resume is not None and (Path(resume) / "cluster.json").is_file()):
+        problems.append("sweep runs its combinations as Ray groups: give ray ('' starts a local Ray on this "
+                        "machine), or run one process per combination")
     if problems:
         raise ValueError("; ".join(problems))
+    if sweep is not None:
+        options["sweep"] = {k: list(v) for k, v in sweep.items()}
     if run_config is None:
         run_config = {"env": task.name, **options, "sigma": _sigmas(sigma),
                       "trainer_options": dict(trainer_options or {})}
@@ -567,6 +625,7 @@ def _run(task, options, run_config, trainer_options, logdir: Path, resume, progr
                     max_samples=next(iter(trainer.datasets.values())).max_samples if trainer.datasets else None,
                     gamma=trainer.gamma, exploitation_steps=steps)
     records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma,
+                    **({"choices": dict(a.choices)} if a.choices else {}),
                     exploration_cost=trainer.exploration_cost[i].item(), exploitation_cost=None,
                     steps=trainer.global_step, exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
                for i, a in enumerate(trainer.agents)]
