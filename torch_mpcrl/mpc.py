@@ -11,8 +11,11 @@
 
 with the quadratic stage and terminal costs l_theta(x, u) = (z - z_ref)' W (z - z_ref),
 z = [x; u], and T_theta(x) = (x - x_ref)' P (x - x_ref). A task maps its parameter
-vector theta to (W, z_ref, P, x_ref, V0) with a ``cost`` function; theta enters
-only the objective, so the constraint data of the QP stay constant.
+vector theta to (W, z_ref, P, x_ref, V0) with a ``cost`` function. Optionally
+theta also enters the model (``model(theta) -> LinearModel(A, B, c)``) and the
+bounds (``bounds(theta) -> Bounds(u_min, u_max, e, e_N)``); such an MPC is solved
+row by row in sparse form (:mod:`torch_mpcrl._sparse`). Otherwise the constraint
+data of the QP stay constant, which the default path exploits.
 
 Values and their gradients (the paper's "sensitivity analysis", [3]) use the
 envelope theorem: at a primal-dual optimum, dV/dtheta is the partial derivative
