@@ -206,3 +206,17 @@ def test_bad_model_and_bounds_give_clear_errors():
         make_mpc().q_value(s, torch.full((3, 1), 0.9, dtype=DT), th)  # above u_max(theta) = 0.35
     with pytest.raises(TypeError, match="model must be a callable"):
         MPC(A0, B0, horizon=N, cost=cost, theta0=THETA, model="A")
+
+
+def test_training_with_a_learnable_model_moves_the_model_entries(tmp_path):
+    import torch_mpcrl
+
+    task = make("lqr", learn_model=True, batch_length=20)
+    assert task.mpc.backend == "sparse" and task.theta0.numel() == 15
+    res = torch_mpcrl.train(task, explore="all", seeds=1, batches=2, p=5, update="gauss-newton",
+                            logdir=tmp_path, progress=False)
+    theta0 = task.theta0.numpy()
+    for r in res.records:
+        theta = np.array(r["theta"])
+        assert np.isfinite(theta).all() and np.isfinite(r["exploitation_cost"])
+        assert np.abs(theta[5:] - theta0[5:]).max() > 1e-4  # A, B, c learn
