@@ -516,7 +516,7 @@ class CartPole:
         b = theta.shape[0]
         theta_c = theta[:, 16:17]
         z_ref = torch.cat([theta_c, theta.new_zeros(b, 4)], dim=1)
-        P = torch.as_tensor(self._P, dtype=theta.dtype, device=theta.device).expand(b, 4, 4)
+        P = torch.tensor(self._P, dtype=theta.dtype, device=theta.device).expand(b, 4, 4)  # a copy: Ray may unpickle _P read-only
         return quadratic_cost_type()(
             stage_weight=W,
             stage_ref=z_ref,

@@ -421,7 +421,7 @@ class LQR:
         b = theta.shape[0]
         kw = dict(dtype=theta.dtype, device=theta.device)
         W = self.config.stage_cost_scale * torch.eye(4, **kw).expand(b, 4, 4)
-        P = torch.as_tensor(self._P, **kw).expand(b, 2, 2)
+        P = torch.tensor(self._P, **kw).expand(b, 2, 2)  # a copy: Ray may unpickle _P read-only
         return quadratic_cost_type()(
             stage_weight=W,
             stage_ref=theta[:, :4],
