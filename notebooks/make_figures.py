@@ -60,7 +60,7 @@ def readings_figure(panels: list[list[str]], out: Path) -> Path:
     fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
     rng = np.random.default_rng(0)
     for ax, (name, *runs) in zip(axes[0], panels):
-        groups: dict[str, list[float]] = {}
+        groups: dict[str, dict[int, float]] = {}  # an agent found in two runs (the same seed) counts once
         for run in runs:
             res = json.loads((Path(run) / "results.json").read_text())
             sat = res["settings"].get("saturation", "componentwise")
@@ -68,12 +68,12 @@ def readings_figure(panels: list[list[str]], out: Path) -> Path:
             for a in res["agents"]:
                 key = (a["explore"] if a["explore"] in ("param", "action", "variance-nograd")
                        else f"{a['explore']}\n{a.get('saturation', sat)}")
-                groups.setdefault(key, []).append(a["exploration_cost"])
+                groups.setdefault(key, {})[a["seed"]] = a["exploration_cost"]
         order = ["param", "action", "variance-nograd"] + [f"{e}\n{r}" for r in ("componentwise", "norm", "max")
                                                           for e in ("variance", "variance-randdir")]
         keys = [k for k in order if k in groups]
         for i, k in enumerate(keys):
-            v = np.array(groups[k])
+            v = np.array(list(groups[k].values()))
             ax.scatter(i + rng.uniform(-0.15, 0.15, v.size), v, s=9, alpha=0.6)
             ax.plot([i - 0.3, i + 0.3], [np.median(v)] * 2, color="k", lw=1.5)
             ax.plot([i - 0.3, i + 0.3], [v.mean()] * 2, color="r", lw=1, ls="--")
