@@ -14,8 +14,8 @@ warm-started active sets, one joint solve per step through ``MPC.at``) and
 "native-layer" (the previous default: the CvxpyLayer with the NativeQP interior point,
 two layer calls per step) run the same agents side by side in this process, batch by
 batch interleaved, and the ratio is printed. A cartpole batch slows down once the
-variance agents' IDW data sets are full (M_max = 5000 after 27 episodes), so one batch
-is also timed with the data sets filled by random points, and the protocol's wall time
+variance agents' IDW data sets are full (M_max = 5000 after 27 episodes), so batches are
+also timed (the median of ``--batches``) with the data sets filled by random points, and the protocol's wall time
 is extrapolated from both (the final exploitation run is left out). Times are the
 process's CPU time (what one idle core takes: on a shared machine the wall time is
 longer by the share other processes take, printed as wall/CPU); the load average is
@@ -125,8 +125,11 @@ def main() -> None:
         if n_grow < total:
             for b, tr in trainers.items():
                 fill_datasets(tr, torch.Generator().manual_seed(0))
-            for b, tr in trainers.items():
-                full[b] = timed(tr.run_batch)
+            walls_full = {b: [] for b in backends}
+            for _ in range(opts.batches):  # interleaved; the median, as for the batches above
+                for b, tr in trainers.items():
+                    walls_full[b].append(timed(tr.run_batch))
+            full = {b: statistics.median(t) for b, t in walls_full.items()}
         steady = {b: statistics.median(t) for b, t in times.items()}
         for b in backends:
             A, steps = len(trainers[b].agents), trainers[b].b
