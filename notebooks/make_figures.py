@@ -57,9 +57,13 @@ def strip(ax, run_dir: Path, key: str, env: str, title: str) -> None:
 
 def readings_figure(panels: list[list[str]], out: Path) -> Path:
     """Per-seed exploration costs, one column per (explorer, reading of (30)), one panel per run group."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 3.8 * rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
     rng = np.random.default_rng(0)
-    for ax, (name, *runs) in zip(axes[0], panels):
+    for ax, (name, *runs) in zip(axes.flat, panels):
         groups: dict[str, dict[int, float]] = {}  # an agent found in two runs (the same seed) counts once
         for run in runs:
             res = json.loads((Path(run) / "results.json").read_text())
