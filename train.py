@@ -271,6 +271,11 @@ def load_config(path: Path) -> dict:
                 raise ValueError(f"--config {path}: '{key}' must be a table of task options")
             out["task_options"] = dict(value)
             continue
+        if name == "sweep":  # a table OPTION = [values], option names with - or _
+            if not isinstance(value, dict) or not all(isinstance(v, list) for v in value.values()):
+                raise ValueError(f"--config {path}: 'sweep' must be a table of option = [values]")
+            out["sweep"] = {str(k).replace("-", "_"): list(v) for k, v in value.items()}
+            continue
         if name not in names:
             raise ValueError(f"--config {path}: unknown setting {key!r}; expected some of {sorted(names)} or 'task'")
         if name == "sigma" and isinstance(value, list) and all(_accepts(float, v) for v in value):

@@ -155,6 +155,14 @@ def test_config_files_set_defaults_and_flags_win(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_a_config_sweep_table_merges_with_sweep_flags(tmp_path):
+    pytest.importorskip("ray.tune")  # a sweep runs on Ray: --ray is checked for Ray Tune
+    sw = tmp_path / "sweep.toml"  # a sweep table: option names with - or _, merged with --sweep flags
+    sw.write_text('env = "lqr"\nray = ""\n[sweep]\nnoise-scale = ["absolute", "normalised"]\n')
+    args = train.parse_args(["--config", str(sw), "--sweep", "alpha=0.1,0.05"])
+    assert args.sweep == {"noise_scale": ["absolute", "normalised"], "alpha": [0.1, 0.05]}
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda c: c.update(colour="red"), "config.json has unknown key(s) ['colour']"),
     (lambda c: c.update(seeds=-3), "config.json: --seeds must be an integer >= 1; got -3"),
