@@ -317,10 +317,7 @@ def validate(args: TrainArgs) -> list[str]:
 
     out = check_options(task, options, flag=_flag) + check_cluster_options(args.ray, args.agents_per_worker, _flag)
     if args.sweep:
-        out += check_sweep(task, options, args.sweep, flag=_flag)
-        if args.ray is None and args.resume is None:
-            out.append("--sweep runs its combinations as Ray groups: add --ray (alone, it starts a local Ray on "
-                       "this machine), or run one process per combination")
+        out += check_sweep(task, options, args.sweep, args.ray is not None or args.resume is not None, flag=_flag)
     return out
 
 

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from torch_mpcrl.qlearning import AgentSpec
-from torch_mpcrl.results import read_json, trajectory_figure, write_json
+from torch_mpcrl.results import finished_results, read_json, trajectory_figure, write_json
 
 __all__ = ["train_on_ray", "check_cluster_options", "split_groups", "is_cluster_run", "CLUSTER_FILE",
            "GroupFailed"]
@@ -187,7 +187,7 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
         if agents_per_worker not in (1, layout["agents_per_worker"]):
             raise ValueError(f"--resume {run_dir} keeps its groups of {layout['agents_per_worker']} agents; "
                              f"do not pass agents_per_worker={agents_per_worker}")
-        done = _complete_results(run_dir)
+        done = finished_results(run_dir)
         if done is not None:
             return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
                                done.get("settings", {}), None, already_finished=True)
@@ -206,7 +206,7 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     run_dir = run_dir.resolve()
 
     # --- the groups still to train, as Tune trials
-    todo = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
+    todo = [n for n in groups if finished_results(run_dir / "groups" / n) is None]
     if todo:
         try:
             outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address, progress,
@@ -220,7 +220,7 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
             lines = "; ".join(f"group {n} ({', '.join(a.name for a in groups[n])}): {why}" for n, why in failed.items())
             raise GroupFailed(f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: where the cause can "
                               f"be fixed, continue with resume (python train.py --resume {run_dir})")
-        left = [n for n in groups if _complete_results(run_dir / "groups" / n) is None]
+        left = [n for n in groups if finished_results(run_dir / "groups" / n) is None]
         if left:
             raise Interrupted(f"interrupted: groups {left} stopped at their newest checkpoints", run_dir,
                               _newest_step(run_dir, left), "training")
@@ -232,21 +232,6 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
 def _group_config(run_config: Mapping[str, Any], name: str, group: Sequence[AgentSpec]) -> dict:
     """The config.json of one group's run folder: the run's configuration and which agents it trains."""
     return json.loads(json.dumps({**run_config, "ray_group": name, "ray_agents": [a.name for a in group]}))
-
-
-def _complete_results(run_dir: Path) -> dict | None:
-    """The results of a finished run folder (exploitation included), else None."""
-    path = run_dir / "results.json"
-    try:
-        results = read_json(path)
-    except (OSError, ValueError):
-        return None
-    if not isinstance(results, dict) or not results.get("complete", False):
-        return None
-    agents = results.get("agents") or []
-    if not agents or any(a.get("exploitation_cost") is None for a in agents):
-        return None
-    return results
 
 
 def _newest_step(run_dir: Path, groups: Sequence[str]) -> int:
@@ -451,7 +436,7 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
     """The groups' folders into the run's: TensorBoard runs moved up, results.json, trajectories.npz, figures."""
     from torch_mpcrl.training import TrainResult
 
-    results = {n: _complete_results(run_dir / "groups" / n) for n in groups}
+    results = {n: finished_results(run_dir / "groups" / n) for n in groups}
     records, settings = [], None
     for name, res in results.items():
         expected = [a.name for a in groups[name]]

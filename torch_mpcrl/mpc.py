@@ -594,7 +594,7 @@ class MPC(torch.nn.Module):
             nu[rows] = nu_r
         return w, lam, nu, active
 
-    def _condensed_data(self, theta: torch.Tensor) -> tuple[LinearModel, Bounds]:
+    def _model_and_bounds(self, theta: torch.Tensor) -> tuple[LinearModel, Bounds]:
         """model(theta) and bounds(theta) (or the constant ones), checked: shapes, finiteness, order."""
         n, m, B = self.n_state, self.n_action, theta.shape[0]
         if self._model_fn is None:
@@ -639,7 +639,7 @@ class MPC(torch.nn.Module):
         """theta in the model or bounds: (5) per row in sparse form (see :mod:`torch_mpcrl._sparse`)."""
         n, m, N = self.n_state, self.n_action, self.horizon
         B = state.shape[0]
-        model, bounds = self._condensed_data(theta)
+        model, bounds = self._model_and_bounds(theta)
         if action is not None:
             outside = ((action < bounds.u_min.detach() - 1e-9) | (action > bounds.u_max.detach() + 1e-9)).any(1)
             outside = outside if fixed is None else outside & fixed

@@ -10,7 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PAPER_TABLES", "summarise", "format_table", "write_json", "read_json", "trajectory_figure"]
+__all__ = ["PAPER_TABLES", "summarise", "format_table", "write_json", "read_json", "finished_results",
+           "trajectory_figure"]
 
 #: Tables I and II: explorer -> (sigma, exploration mean, std, exploitation mean, std).
 PAPER_TABLES: dict[str, dict[str, tuple[float, float, float, float, float]]] = {
@@ -103,6 +104,24 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, float) and math.isnan(x):
         return None
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def finished_results(run_dir: str | os.PathLike) -> dict | None:
+    """The ``results.json`` of a run folder whose run completed (exploitation included), else None.
+
+    A results file without the ``complete`` key (written before the key existed) counts as complete
+    when every agent has its exploitation cost.
+    """
+    try:
+        results = read_json(Path(run_dir) / "results.json")
+    except (OSError, ValueError):
+        return None
+    if not isinstance(results, dict) or not results.get("complete", True):
+        return None
+    agents = results.get("agents") or []
+    if not agents or any(a.get("exploitation_cost") is None for a in agents):
+        return None
+    return results
 
 
 def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_names: Sequence[str],

@@ -46,7 +46,7 @@ import torch
 
 from torch_mpcrl.explore import EXPLORERS
 from torch_mpcrl.qlearning import AgentSpec, BatchLog, LockstepQLearning, TrainingError
-from torch_mpcrl.results import format_table, read_json, trajectory_figure, write_json
+from torch_mpcrl.results import finished_results, format_table, trajectory_figure, write_json
 from torch_mpcrl.task import check_task
 
 __all__ = ["train", "TrainResult", "RunFolderError", "Interrupted", "EXPLORE_GROUPS", "PAPER_EXPLORERS",
@@ -237,17 +237,21 @@ def check_options(task: Any, options: Mapping[str, Any], flag=lambda name: name)
     return out
 
 
-def check_sweep(task: Any, options: Mapping[str, Any], sweep: Any, flag=lambda name: name) -> list[str]:
+def check_sweep(task: Any, options: Mapping[str, Any], sweep: Any, on_ray: bool = True,
+                flag=lambda name: name) -> list[str]:
     """Problems with a sweep of open choices (``{option: [values]}``), one message each.
 
-    Every combination of the values, with the other options, must pass :func:`check_options`.
+    Every combination of the values, with the other options, must pass :func:`check_options`;
+    ``on_ray`` says whether the run goes to Ray (a sweep runs its combinations as Ray groups).
     """
     if sweep is None:
         return []
     if not isinstance(sweep, Mapping) or not sweep:
         return [f"{flag('sweep')} must map options to lists of values, e.g. {{'saturation': ['norm', 'max']}}; "
                 f"got {sweep!r}"]
-    out = []
+    out = [] if on_ray else [
+        f"{flag('sweep')} runs its combinations as Ray groups: add {flag('ray')} (without an address it starts a "
+        "local Ray on this machine), or run one process per combination"]
     for key, values in sweep.items():
         if key not in SWEEPABLE:
             out.append(f"{flag('sweep')}: {key!r} cannot be swept; choose from {list(SWEEPABLE)}")
@@ -255,8 +259,6 @@ def check_sweep(task: Any, options: Mapping[str, Any], sweep: Any, flag=lambda n
             out.append(f"{flag('sweep')}: {key} needs a non-empty list of values; got {values!r}")
         elif any(values.count(v) > 1 for v in values):
             out.append(f"{flag('sweep')}: {key} lists a value more than once ({list(values)})")
-        elif key in ("sigma", "explore", "seeds", "seed"):
-            out.append(f"{flag('sweep')}: {key} is swept by its own option")
     if out:
         return out
     seen = []
@@ -484,10 +486,8 @@ def train(task: Any, explore: str = "variance", seeds: int = 1, seed: int = 0,
                    optimizer=optimizer, project_bounds=project_bounds, gn_regularisation=gn_regularisation,
                    exploitation_steps=exploitation_steps,
                    save_every=save_every)
-    problems = check_options(task, options) + check_sweep(task, options, sweep)
-    if sweep is not None and ray is None and not (resume is not None and (Path(resume) / "cluster.json").is_file()):
-        problems.append("sweep runs its combinations as Ray groups: give ray ('' starts a local Ray on this "
-                        "machine), or run one process per combination")
+    on_ray = ray is not None or (resume is not None and (Path(resume) / "cluster.json").is_file())
+    problems = check_options(task, options) + check_sweep(task, options, sweep, on_ray)
     if problems:
         raise ValueError("; ".join(problems))
     if sweep is not None:
@@ -534,7 +534,7 @@ def _run(task, options, run_config, trainer_options, logdir: Path, resume, progr
     if resume is not None:
         run_dir = Path(resume)
         saved = _check_config(run_dir, run_config)
-        done = _finished(run_dir)
+        done = finished_results(run_dir)
         if done is not None:  # nothing to do: leave results and TensorBoard events as they are
             return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
                                done.get("settings", {}), None, already_finished=True)
@@ -777,23 +777,6 @@ def _load_checkpoint(run_dir: Path, saved: dict) -> dict | None:
         raise RunFolderError(f"--resume {run_dir}: checkpoint {ckpts[-1].name} belongs to another configuration "
                              f"than {run_dir / 'config.json'}")
     return ckpt
-
-
-def _finished(run_dir: Path) -> dict | None:
-    """The results of a run that completed (exploitation included), else None."""
-    path = run_dir / "results.json"
-    if not path.is_file():
-        return None
-    try:
-        results = read_json(path)
-    except (OSError, ValueError):
-        return None
-    if not isinstance(results, dict) or not results.get("complete", True):
-        return None
-    agents = results.get("agents") or []
-    if not agents or any(a.get("exploitation_cost") is None for a in agents):
-        return None
-    return results
 
 
 def _log_batch(writers: dict, trainer: LockstepQLearning, log, sps: float) -> None:
