@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
+from types import SimpleNamespace
 from typing import Literal, NamedTuple
 
 import cvxpy as cp
@@ -867,6 +868,9 @@ class FixedThetaMPC:
         prog = self.prog = mpc._program(theta.dtype, theta.device)
         self._arange = torch.arange(R, device=theta.device)
         self._masks: tuple | None = None  # (fixed, free rows, active equality rows)
+        # few rows on the CPU: the per-call solve in NumPy (a small op costs ~1 us there, ~5 us in torch)
+        self._host = theta.device.type == "cpu" and R <= _HOST_ROWS
+        self._ops = _HOST_OPS if self._host else _TORCH_OPS
         k = prog.k
         self._tol = float(mpc.solver_options.get("tol", 1e-10))
         # |h| <= h0max + |s|max * gsmax bounds the scale of the bound residuals
@@ -882,7 +886,7 @@ class FixedThetaMPC:
             self.qc = mpc._cost(self.theta, R, check_weights=False)  # kept with its graph for dV/dtheta
         W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
         self.z_ref, self.x_ref, self.V0 = z_ref, x_ref, V0
-        self._J = None
+        self._J = self._J_arr = None
         self._vjp = False
         if getattr(self, "W", None) is not None and torch.equal(W, self.W) and torch.equal(P, self.P):
             self._set_offsets()  # the weights did not move (and were checked): H and its factorisations stay
@@ -944,6 +948,8 @@ class FixedThetaMPC:
         self.t0 = torch.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
         self.cw = cw.index_copy(1, self._v0_col, self.V0[:, None])
+        names = ("x0", "X", "t0", "T", "W", "z_ref", "P", "x_ref", "cw")
+        self._data = (SimpleNamespace(**{k: getattr(self, k).numpy() for k in names}) if self._host else self)
 
     def update(self, theta: torch.Tensor, validate: bool = True) -> None:
         """Move to new parameter rows (R, p), reusing the factorisations when the weights
@@ -984,7 +990,7 @@ class FixedThetaMPC:
         M_S = torch.gather(self.M, 2, order[:, None, :].expand(-1, self.M.shape[1], -1))
         ZHiC_S = torch.gather(self.ZHiC, 2, order[:, None, :].expand(-1, self.ZHiC.shape[1], -1))
         dual = (order < self.prog.k) & (valid > 0)  # inequality multipliers, which must be >= 0
-        return act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
+        return tuple(map(self._ops.array, (act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0)))
 
     def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
               fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True):
@@ -1039,15 +1045,19 @@ class FixedThetaMPC:
                     raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
-        with torch.no_grad(), _one_thread():
+        ops, grad = self._ops, None
+        J = self._jacobian() if theta_gradient and not self._vjp else None
+        with torch.no_grad(), _one_thread(), ops.quiet():  # quiet: overflow is reported as MPCSolveError
             value, u0, stats = self._solve(s, a, fixed)
-        grad = None
+            if J is not None:  # (14)'s gradient: statistics . d (cost data) / d theta
+                if self._J_arr is None:
+                    self._J_arr = ops.array(J)
+                grad = ops.tensor((stats[:, None] @ self._J_arr)[:, 0])
+            value, u0, stats = ops.tensor(value), ops.tensor(u0), ops.tensor(stats)
         if theta_gradient and self._vjp:
             flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
             grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
                     if flat.requires_grad else torch.zeros_like(self.theta))
-        elif theta_gradient:
-            grad = torch.bmm(stats.unsqueeze(1), self._jacobian()).squeeze(1)
         if mpc.storage is not None:
             with torch.enable_grad():
                 st = mpc.storage(self.theta, s)
@@ -1058,46 +1068,53 @@ class FixedThetaMPC:
         return value, u0, grad
 
     def _solve(self, s, a, fixed):
-        """(value, u_0, envelope statistics) for validated, detached inputs."""
-        mpc, prog, R = self.mpc, self.prog, self.rows
+        """(value, u_0, envelope statistics) for validated, detached inputs.
+
+        The same arithmetic on torch tensors or, on the host path, NumPy views of them
+        (``self._ops``); the results are in that form. The rare steps (a new active
+        set's factorisation, the repair of rows failing the KKT check) run in torch.
+        """
+        mpc, prog, R, ops, d = self.mpc, self.prog, self.rows, self._ops, self._data
         k, m = prog.k, prog.m
-        s_aug = torch.cat([s, a], 1).unsqueeze(1)
-        xi = torch.baddbmm(self.x0, s.unsqueeze(1), self.X).squeeze(1)  # free trajectory
-        res = torch.baddbmm(self.t0, s_aug, self.T).squeeze(1)  # C w_free - rhs
-        warm = mpc._warm.get((R, s.device))
+        key = (R, s.device)
+        xp, s, a = ops.xp, ops.array(s), ops.array(a)
+        xi = ops.baddbmm(d.x0, s[:, None], d.X)[:, 0]  # free trajectory
+        res = ops.baddbmm(d.t0, xp.concatenate([s, a], 1)[:, None], d.T)[:, 0]  # C w_free - rhs
+        warm = mpc._warm.get(key)
         if warm is None or warm.shape != (R, k):
-            warm = torch.zeros(R, k, dtype=torch.bool, device=s.device)
+            warm = torch.zeros(R, k, dtype=torch.bool, device=key[1])
         if self._masks is None or self._masks[0] is not fixed:
-            self._masks = (fixed, ~(fixed[:, None] & prog.u0_rows), fixed[:, None].expand(R, m))
+            self._masks = (fixed, ops.array(~(fixed[:, None] & prog.u0_rows)), ops.array(fixed[:, None].expand(R, m)))
         _, free, eq = self._masks
-        act = torch.cat([warm & free, eq], 1)
+        act = xp.concatenate([ops.array(warm) & free, eq], 1)
         tol = self._tol
         f = self._factor
-        if f is None or not torch.equal(f[0], act):
-            f = self._factor = self._factorise(act) if bool(act.any()) else (act, None)
+        if f is None or not ops.equal(f[0], act):
+            f = self._factor = self._factorise(ops.tensor(act)) if bool(act.any()) else (act, None)
         if f[1] is not None:
             _, order, dual, Minv, M_S, ZHiC_S, singular = f
-            mu = torch.bmm(Minv, torch.gather(res, 1, order).unsqueeze(-1))  # (R, K, 1)
-            xi = xi - torch.bmm(ZHiC_S, mu).squeeze(-1)
-            res = res - torch.bmm(M_S, mu).squeeze(-1)
-            neg = ((mu.squeeze(-1) < -tol) & dual).any(1) | singular
+            mu = Minv @ ops.take(res, order)[:, :, None]  # (R, K, 1)
+            xi = xi - (ZHiC_S @ mu)[:, :, 0]
+            res = res - (M_S @ mu)[:, :, 0]
+            neg = ((mu[:, :, 0] < -tol) & dual).any(1) | singular
         else:
-            neg = torch.zeros(R, dtype=torch.bool, device=s.device)
+            neg = ops.array(torch.zeros(R, dtype=torch.bool, device=key[1]))
         if k:
-            tol_p = (tol * (1.0 + self._h0max)) + (tol * self._gsmax) * s.abs().amax(1, keepdim=True)
+            tol_p = (tol * (1.0 + self._h0max)) + (tol * self._gsmax) * xp.amax(xp.abs(s), axis=1, keepdims=True)
             viol = ((res[:, :k] > tol_p) & free & ~act[:, :k]).any(1) | neg
         else:
             viol = neg
         ok = ~viol
         act_G = act[:, :k]
         if not bool(ok.all()):
-            xi, act_G = self._repair(s, a, fixed, ok, xi, act_G, free, tol)
-        mpc._warm[(R, s.device)] = act_G
+            t = ops.tensor
+            xi, act_G = map(ops.array, self._repair(t(s), t(a), fixed, t(ok), t(xi), t(act_G), t(free), tol))
+        mpc._warm[key] = ops.tensor(act_G)
         # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
-        stats = _envelope_statistics(prog, xi, self.W, self.z_ref, self.P, self.x_ref)
-        value = (stats * self.cw).sum(1)
-        if not bool(torch.isfinite(value).all()):  # NaN anywhere in xi reaches the value
-            rows = torch.nonzero(~torch.isfinite(value)).flatten().tolist()
+        stats = _envelope_statistics(prog.host if self._host else prog, xi, d.W, d.z_ref, d.P, d.x_ref, xp)
+        value = (stats * d.cw).sum(1)
+        if not bool(xp.isfinite(value).all()):  # NaN anywhere in xi reaches the value
+            rows = torch.nonzero(~torch.isfinite(ops.tensor(value))).flatten().tolist()
             raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
         return value, xi[:, prog.nx: prog.nx + m], stats
 
@@ -1122,6 +1139,18 @@ class FixedThetaMPC:
         xi[rows] = sr @ prog.Y_s.T + prog.xi_c + w @ prog.Z.T
         act_G[rows] = act
         return xi, act_G
+
+
+_HOST_ROWS = 64
+"""FixedThetaMPC solves at most this many rows on the CPU in NumPy (benchmarks/README.md)."""
+
+_identity = lambda t: t  # noqa: E731
+_TORCH_OPS = SimpleNamespace(xp=torch, array=_identity, tensor=_identity, baddbmm=torch.baddbmm,
+                             take=lambda x, i: torch.gather(x, 1, i), equal=torch.equal,
+                             quiet=contextlib.nullcontext)
+_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(), tensor=torch.from_numpy,
+                            baddbmm=lambda c, a, b: c + a @ b, take=lambda x, i: x[np.arange(len(x))[:, None], i],
+                            equal=np.array_equal, quiet=lambda: np.errstate(over="ignore", invalid="ignore"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1214,6 +1243,9 @@ class _Program:
         self.xic_z, self.xic_N = t(xi_c[zi]), t(xi_c[ix(N)])
         self.C = torch.cat([self.G, self.F])  # (k + m, d)
         self.k = self.G.shape[0]
+        # the constants of _envelope_statistics as NumPy arrays (FixedThetaMPC's host path)
+        self.host = SimpleNamespace(N=N, n=n, m=m, nx=nx, sqrt_disc=self.sqrt_disc.cpu().numpy(),
+                                    disc_N=self.disc_N.cpu().numpy(), disc_last=self.disc_last)
 
     def hessian(self, W: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """H = Z' P_xi Z (B, d, d), linear in the stage and terminal weights."""
@@ -1298,21 +1330,24 @@ def _check_finite(value: torch.Tensor) -> None:
                             f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
 
 
-def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tensor:
+def _envelope_statistics(prog, xi, W, z_ref, P, x_ref, xp=torch):
     """d (5a) / d (W, z_ref, P, x_ref, V0) at the solution xi, flattened per row (R, O).
 
     The objective is linear in these cost data at a fixed solution, so the value is
     ``statistics . cost data`` and, by the envelope theorem, d value / d theta is
-    ``statistics . d (cost data) / d theta``.
+    ``statistics . d (cost data) / d theta``. The same arithmetic on torch tensors
+    (``prog`` a :class:`_Program`) or NumPy arrays (``prog.host``, ``xp = numpy``).
     """
-    R = xi.shape[0]
-    zz = xi[:, prog.z_index] - z_ref.unsqueeze(1)  # (R, N, n+m)
+    R, N, n = xi.shape[0], prog.N, prog.n
+    x = xi[:, : prog.nx].reshape(R, N + 1, n)  # xi = [x_0..x_N, u_0..u_{N-1}]
+    zz = xp.concatenate([x[:, :N], xi[:, prog.nx:].reshape(R, N, prog.m)], 2) - z_ref[:, None]  # (R, N, n+m)
     zd = zz * prog.sqrt_disc  # sqrt(gamma^k) z_k
     s1 = prog.disc_N @ zz  # sum_k gamma^k z_k, (R, n+m)
-    eN = (xi[:, prog.ix_N] - x_ref).unsqueeze(2)  # (R, n, 1)
+    eN = (x[:, N] - x_ref)[:, :, None]  # (R, n, 1)
     gN = prog.disc_last * eN
-    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * (W @ s1.unsqueeze(2)).squeeze(2),
-                      (gN @ eN.mT).reshape(R, -1), -2.0 * (P @ gN).squeeze(2), prog.ones[:1].expand(R, 1)], 1)
+    return xp.concatenate([(zd.swapaxes(-1, -2) @ zd).reshape(R, -1), -2.0 * (W @ s1[:, :, None])[:, :, 0],
+                           (gN @ eN.swapaxes(-1, -2)).reshape(R, -1), -2.0 * (P @ gN)[:, :, 0],
+                           xp.ones_like(s1[:, :1])], 1)
 
 
 def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:

@@ -419,37 +419,39 @@ class LockstepQLearning:
         self._prepared = None
         if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
             self._prepared = mpc.at(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]))
-        like = {"dtype": self.theta.dtype, "device": self.theta.device}
-        states = torch.empty(A, b, mpc.n_state, **like)
-        actions = torch.empty(A, b, mpc.n_action, **like)
-        costs = torch.empty(A, b, **like)
-        values = torch.empty(A, b, **like)
-        tds = torch.empty(A, b, **like)
-        grads = torch.empty(A, b, self.theta.shape[1], **like)  # grad_theta Q at each step
+        # the batch's records, one entry per step (stacked to (A, b, ...) after the loop)
+        states, actions, costs, values, tds, grads = [], [], [], [], [], []  # grads: grad_theta Q
         s = self.state
         for j in range(b):
             a = self._act(greedy)  # line 9 (with action noise (15) where chosen)
             s_next = task.step(s, a)
             cost = task.stage_cost(s, a)
-            states[:, j], actions[:, j], costs[:, j], values[:, j] = s, a, cost, v_bar
+            states.append(s), actions.append(a), costs.append(cost), values.append(v_bar)
             last = j == b - 1
             try:  # pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+) and Q_theta_tilde(s, a) with its gradient
                 nxt_action, nxt_value, v_tilde_next, q, grad_q = self._step_values(s, a, s_next, last)
             except MPCSolveError as err:
                 self._fail(err, err.rows, s, j)
             delta = td_error(cost, v_tilde_next, q, self.gamma)
-            # gradient of the semi-gradient loss -(delta.detach() Q).sum(), one row per agent;
-            # an SGD step of size alpha on it is (14)
-            loss_grad = -delta[:, None] * grad_q
-            if not torch.isfinite(loss_grad).all():
-                self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
             if self.update == "step":
+                # gradient of the semi-gradient loss -(delta.detach() Q).sum(), one row per agent;
+                # an SGD step of size alpha on it is (14)
+                loss_grad = -delta[:, None] * grad_q
+                if not torch.isfinite(loss_grad).all():
+                    self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
                 self._optimizer_step(loss_grad)
                 self._check_finite(s, j)
-            tds[:, j], grads[:, j] = delta, grad_q
+            tds.append(delta), grads.append(grad_q)
             if not last:
                 greedy, v_bar = nxt_action, nxt_value
             s = s_next
+        states, actions, grads = torch.stack(states, 1), torch.stack(actions, 1), torch.stack(grads, 1)
+        costs, values, tds = torch.stack(costs, 1), torch.stack(values, 1), torch.stack(tds, 1)
+        if self.update != "step":  # the per-step gradients of (14), checked once for the batch
+            bad = ~torch.isfinite(tds[:, :, None] * grads).all(2)  # (A, b)
+            if bad.any():
+                j = int(torch.nonzero(bad.any(0))[0])
+                self._fail(None, torch.nonzero(bad[:, j]).flatten().tolist(), states[:, j], j)
         if self.update == "batch":  # batch mean of the gradients of (14), one step
             self._optimizer_step(-(tds[:, :, None] * grads).sum(1) / b)
         elif self.update == "gauss-newton":

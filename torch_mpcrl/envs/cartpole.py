@@ -330,7 +330,11 @@ class CartPole:
         r2 = b * g * s
         z_dd = (d * r1 - bc * r2) / det
         phi_dd = (a * r2 - bc * r1) / det
-        return xp.stack([z_d, z_dd, phi_d, phi_dd], -1)
+        if xp is np:  # columns in place: np.stack costs more than the arithmetic on small batches
+            out = np.empty_like(x)
+            out[:, 0], out[:, 1], out[:, 2], out[:, 3] = z_d, z_dd, phi_d, phi_dd
+            return out
+        return torch.stack([z_d, z_dd, phi_d, phi_dd], -1)
 
     def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
                       device: torch.device | str | None = None) -> torch.Tensor:
@@ -419,6 +423,10 @@ class CartPole:
             self._cost_data = (key, torch.tensor(self.config.state_ref, dtype=state.dtype, device=state.device),
                                torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device))
         _, s_ref, q = self._cost_data
+        if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
+            # numpy: the same arithmetic (equal to the bit), without torch's per-operation overhead
+            x, u, r, w = state.numpy(), action.numpy(), s_ref.numpy(), q.numpy()
+            return torch.from_numpy(((x - r) ** 2 * w).sum(-1) + self.config.action_weight * (u[:, 0] ** 2))
         return ((state - s_ref) ** 2 * q).sum(-1) + self.config.action_weight * (action[:, 0] ** 2)
 
     @property
