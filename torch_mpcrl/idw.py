@@ -81,12 +81,14 @@ def _sq_dist(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Ten
         return d2.clamp_min_(0.0), torch.empty(0, dtype=torch.long, device=a.device)
     # cancellation zone of the expanded form; entries above it are > D2_FLOOR
     thr = (torch.finfo(a.dtype).eps ** 0.25 * (a_sq + b_aug[q].max())).clamp_min(D2_FLOOR)
-    d2_min, nearest = d2.detach().min(-1, keepdim=True)
-    if bool((d2_min <= thr).any()):
-        i, j = (d2.detach() <= thr).nonzero(as_tuple=True)
-        d2 = d2.index_put((i, j), (a[i] - b_aug[:q, j].mT).square().sum(-1).clamp_min(D2_FLOOR))
-        nearest = d2.detach().argmin(-1, keepdim=True)
-    return d2, nearest
+    if bool((d2.detach().amin(-1, keepdim=True) <= thr).any()):
+        # usually few stored points are near a query: the columns that can hold a pair in the zone
+        # (a cheap superset), then the pairs among them, recomputed in difference form
+        cols = (d2.detach().amin(0) <= thr.max()).nonzero().flatten()
+        i, j = (d2.detach()[:, cols] <= thr).nonzero(as_tuple=True)
+        b_near = b_aug[:q, cols].mT.contiguous()
+        d2 = d2.index_put_((i, cols[j]), (a[i] - b_near[j]).square().sum(-1).clamp_min(D2_FLOOR))
+    return d2, d2.detach().min(-1, keepdim=True)[1]
 
 
 class IDWVariance(torch.nn.Module):
@@ -337,7 +339,8 @@ class IDWVariance(torch.nn.Module):
             return torch.reciprocal(d2), d2_k, k
         nlw, nlw_k = torch.log(d2).add_(d2), torch.log(d2_k) + d2_k  # -log w, (21)
         m = nlw_k.detach()
-        return torch.exp(m - nlw), torch.exp(nlw_k - m), k
+        # exp(m - nlw) in place (Q x M arrays: a new one per operation costs as much as the arithmetic)
+        return nlw.neg_().add_(m).exp_(), torch.exp(nlw_k - m), k
 
     def _sums(self, eta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Sums for (22)-(24): ``s_j = sum_{i != k} u_i t_i^j`` (j = 0, 1, 2) and ``t_k``.

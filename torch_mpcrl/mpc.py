@@ -1141,7 +1141,7 @@ class FixedThetaMPC:
         return xi, act_G
 
 
-_HOST_ROWS = 64
+_HOST_ROWS = 512
 """FixedThetaMPC solves at most this many rows on the CPU in NumPy (benchmarks/README.md)."""
 
 _identity = lambda t: t  # noqa: E731
