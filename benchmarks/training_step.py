@@ -15,8 +15,11 @@ warm-started active sets, one joint solve per step through ``MPC.at``) and
 two layer calls per step) run the same agents side by side in this process, batch by
 batch interleaved, and the ratio is printed. A cartpole batch slows down once the
 variance agents' IDW data sets are full (M_max = 5000 after 27 episodes), so batches are
-also timed (the median of ``--batches``) with the data sets filled by random points, and the protocol's wall time
-is extrapolated from both (the final exploitation run is left out). Times are the
+also timed (the median of ``--batches``) once the data sets are full: by default they are filled by running
+the protocol (every batch up to then is timed too: the agents' own points sit close to each other, which
+costs the IDW more than random points, ``--fill random``, an earlier and optimistic shortcut), and the
+protocol's time is the measured batches plus the rest at the full-set median (the final exploitation run is
+left out). Times are the
 process's CPU time (what one idle core takes: on a shared machine the wall time is
 longer by the share other processes take, printed as wall/CPU); the load average is
 printed at the start and the end.
@@ -96,6 +99,9 @@ def main() -> None:
     parser.add_argument("--protocols", nargs="+", default=list(PROTOCOLS), choices=list(PROTOCOLS))
     parser.add_argument("--batches", type=int, default=2, help="measured batches per backend (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
+    parser.add_argument("--fill", choices=["run", "random"], default="run",
+                        help="how the IDW data sets reach M_max before the full-set batches are timed: by running "
+                             "(the agents' own points, as in a run; every batch up to then is timed) or random points")
     parser.add_argument("--no-layer", dest="layer", action="store_false",
                         help="skip the native-layer baseline (slow on the 80-agent protocol)")
     opts = parser.parse_args()
@@ -122,9 +128,15 @@ def main() -> None:
         total = any_tr.task.total_batches
         n_grow = (math.ceil(max(ds.max_samples for ds in any_tr.datasets.values()) / (any_tr.b - any_tr.p))
                   if any_tr.datasets else total)
+        grown = {b: [] for b in backends}  # batches run until the data sets are full ("run")
         if n_grow < total:
-            for b, tr in trainers.items():
-                fill_datasets(tr, torch.Generator().manual_seed(0))
+            if opts.fill == "random":
+                for b, tr in trainers.items():
+                    fill_datasets(tr, torch.Generator().manual_seed(0))
+            else:
+                while any(ds.n_points < ds.max_samples for ds in any_tr.datasets.values()):
+                    for b, tr in trainers.items():
+                        grown[b].append(timed(tr.run_batch))
             walls_full = {b: [] for b in backends}
             for _ in range(opts.batches):  # interleaved; the median, as for the batches above
                 for b, tr in trainers.items():
@@ -133,7 +145,10 @@ def main() -> None:
         steady = {b: statistics.median(t) for b, t in times.items()}
         for b in backends:
             A, steps = len(trainers[b].agents), trainers[b].b
-            if b in full:
+            if b in full and opts.fill == "run":  # measured up to full data sets (the warm-up as a median batch)
+                done = 1 + len(times[b]) + len(grown[b])
+                wall = steady[b] + sum(times[b]) + sum(grown[b]) + (total - done) * full[b]
+            elif b in full:
                 wall = (n_grow * (steady[b] + full[b]) / 2 + (total - n_grow) * full[b])
             else:
                 wall = total * steady[b]

@@ -942,14 +942,23 @@ class FixedThetaMPC:
                 (kw_c @ prog.C.T - const).unsqueeze(1), Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
                 torch.cat([self.W.reshape(R, -1), torch.zeros_like(self.z_ref), self.P.reshape(R, -1),
                            torch.zeros_like(self.x_ref), torch.zeros_like(self.V0)[:, None]], 1))
-        x0_c, X_ref, t0_c, T_ref, cw = self._ref_maps
-        ref = torch.cat([self.z_ref, self.x_ref], 1).unsqueeze(1)
-        self.x0 = torch.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
-        self.t0 = torch.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
+            # the solve's form of the maps (NumPy views on the host path; X and T C-ordered, copied once per H)
+            host = self._ref_maps + (self.X, self.T) if self._host else ()
+            self._maps = tuple(np.ascontiguousarray(t.numpy()) for t in host) or self._ref_maps + (self.X, self.T)
+        x0_c, X_ref, t0_c, T_ref, cw, X, T = self._maps
+        ops = self._ops
+        z_ref, x_ref, V0 = (ops.array(t) for t in (self.z_ref, self.x_ref, self.V0))
+        ref = ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
+        x0 = ops.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
+        t0 = ops.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
-        self.cw = cw.index_copy(1, self._v0_col, self.V0[:, None])
-        names = ("x0", "X", "t0", "T", "W", "z_ref", "P", "x_ref", "cw")
-        self._data = (SimpleNamespace(**{k: getattr(self, k).numpy() for k in names}) if self._host else self)
+        if self._host:
+            cw = cw.copy()
+            cw[:, int(self._v0_col)] = V0
+        else:
+            cw = cw.index_copy(1, self._v0_col, V0[:, None])
+        self._data = SimpleNamespace(x0=x0, X=X, t0=t0, T=T, W=ops.array(self.W), z_ref=z_ref, P=ops.array(self.P),
+                                     x_ref=x_ref, cw=cw)
 
     def update(self, theta: torch.Tensor, validate: bool = True) -> None:
         """Move to new parameter rows (R, p), reusing the factorisations when the weights

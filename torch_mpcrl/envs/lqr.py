@@ -340,6 +340,10 @@ class LQR:
         """
         _check_pair(state, action, 2, 2)
         _, _, _, s_ref, a_ref = self._tensors(state)
+        if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
+            # numpy: the same arithmetic (equal to the bit), without torch's per-operation overhead
+            x, u, xr, ur = state.numpy(), action.numpy(), s_ref.numpy(), a_ref.numpy()
+            return torch.from_numpy(0.5 * ((x - xr) ** 2).sum(-1) + 0.5 * ((u - ur) ** 2).sum(-1))
         return 0.5 * ((state - s_ref) ** 2).sum(-1) + 0.5 * ((action - a_ref) ** 2).sum(-1)
 
     def _tensors(self, like: torch.Tensor) -> tuple:
