@@ -73,6 +73,25 @@ def _gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], lik
     return torch.stack(rows).to(like.device)
 
 
+def _gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator],
+                   like: torch.Tensor) -> torch.Tensor:
+    """The rows of ``steps`` successive :func:`_gaussian` calls at once, (A, steps, *shape).
+
+    Equal to the bit to drawing them step by step: torch draws fewer than 16 normals
+    from a CPU generator one after another, so chunks of fewer than 16 numbers give
+    the same stream (tests/test_explore.py checks it) and leave each generator where
+    the step-by-step draws would.
+    """
+    per = max(1, math.prod(shape))
+    out = []
+    for g in generators:
+        chunk = max(1, 15 // per) if g.device.type == "cpu" else 1
+        parts = [torch.randn((min(chunk, steps - i), *shape), generator=g, dtype=like.dtype, device=g.device)
+                 for i in range(0, steps, chunk)]
+        out.append(torch.cat(parts))
+    return torch.stack(out).to(like.device)
+
+
 class NoExploration:
     """Greedy policy: theta_bar = theta and a = pi_theta(s)."""
 
@@ -108,8 +127,10 @@ class ActionNoise(NoExploration):
         self.sigma = float(sigma)
         self.low, self.high = low, high
 
-    def act(self, action, generators):  # noqa: D102
-        noisy = action + self.sigma * _gaussian(action.shape[1:], generators, action)
+    def act(self, action, generators, noise=None):
+        """Greedy action (A, m) -> noisy action; ``noise`` (A, m): standard normals drawn ahead
+        (:func:`_gaussian_steps`), else drawn here from ``generators``."""
+        noisy = action + self.sigma * (_gaussian(action.shape[1:], generators, action) if noise is None else noise)
         if self.low is not None:
             noisy = torch.maximum(noisy, self.low.to(noisy))
         if self.high is not None:

@@ -34,7 +34,7 @@ from typing import Any, Literal
 
 import torch
 
-from torch_mpcrl.explore import SATURATIONS, make_explorer
+from torch_mpcrl.explore import SATURATIONS, _gaussian_steps, make_explorer
 from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.mpc import MPCSolveError, _one_thread
 
@@ -295,6 +295,7 @@ class LockstepQLearning:
         scale = None if noise_scale == "absolute" else ((high - low) / 2).to(theta0)
         self.generators = [torch.Generator(device=device).manual_seed(_agent_seed(a)) for a in self.agents]
         self.groups: dict[tuple[str, float], tuple[Any, torch.Tensor]] = {}
+        self._action_noise: dict[tuple[str, float], torch.Tensor] = {}  # a batch's normals per action group
         self.datasets: dict[int, IDWVariance] = {}
         for name, sigma in dict.fromkeys((a.explore, a.sigma) for a in self.agents):
             rows = [i for i, a in enumerate(self.agents) if (a.explore, a.sigma) == (name, sigma)]
@@ -423,7 +424,7 @@ class LockstepQLearning:
         states, actions, costs, values, tds, grads = [], [], [], [], [], []  # grads: grad_theta Q
         s = self.state
         for j in range(b):
-            a = self._act(greedy)  # line 9 (with action noise (15) where chosen)
+            a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
             s_next = task.step(s, a)
             cost = task.stage_cost(s, a)
             states.append(s), actions.append(a), costs.append(cost), values.append(v_bar)
@@ -533,13 +534,17 @@ class LockstepQLearning:
             theta_bar[rows] = explorer.perturb(theta[rows], where[rows], gens, self.global_step)
         return theta_bar
 
-    def _act(self, greedy: torch.Tensor) -> torch.Tensor:
+    def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
+        """Line 9 at step j of the batch: the greedy action, with action noise (15) where chosen
+        (its normals drawn for the whole batch at j = 0, the same numbers as step by step)."""
         action = greedy
-        for explorer, rows in self.groups.values():
+        for key, (explorer, rows) in self.groups.items():
             if explorer.name == "action":
                 action = action.clone()
                 gens = [self.generators[i] for i in rows.tolist()]
-                action[rows] = explorer.act(greedy[rows], gens)
+                if j == 0:
+                    self._action_noise[key] = _gaussian_steps(self.b, greedy.shape[1:], gens, greedy)
+                action[rows] = explorer.act(greedy[rows], gens, noise=self._action_noise[key][:, j])
         return action
 
     def _collect_targets(self, states, costs, values):
