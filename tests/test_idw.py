@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mpcrl.idw import IDWVariance, _augment, _sq_dist
+from torch_mpcrl.idw import IDWVariance, _augment, _sq_dist, _rule_27, _sums_27
 
 WEIGHTINGS = ["exp", "inverse"]
 
@@ -406,3 +406,46 @@ def test_rule27_one_call_equals_definition_with_repeated_slots():
     np.testing.assert_array_equal(idw.targets.numpy(), ref_tgt)
     phi = np_scale(ref_pts, lo, hi)
     np.testing.assert_allclose(idw.sum_d2.numpy(), ((phi[:, None] - phi[None]) ** 2).sum(-1).sum(1), rtol=1e-10)
+
+
+def _rule27_full_passes(pts, new):
+    """Rule (27) with every sum recomputed after each replacement (the compiled full pass)."""
+    q, M = pts.shape[0] - 2, pts.shape[1]
+    S, slot_of = np.empty(M), np.full(len(new), -1)
+    sigma, tau = np.zeros(q), 0.0
+    for i in range(M):  # in the kernel's order
+        sigma, tau = sigma + pts[:q, i], tau + pts[q, i]
+    k = _sums_27(pts, sigma, tau, S)
+    for r, y in enumerate(new):
+        y_sq = dot = 0.0
+        for c in range(q):  # in the kernel's order
+            y_sq, dot = y_sq + y[c] * y[c], dot + y[c] * sigma[c]
+        if not M * y_sq - 2.0 * dot + tau > S[k]:
+            continue
+        sigma, tau = sigma + (y - pts[:q, k]), tau + (y_sq - pts[q, k])
+        pts[:q, k], pts[q, k], pts[q + 1, k] = y, y_sq, 1.0
+        slot_of[r] = k
+        k = _sums_27(pts, sigma, tau, S)
+    return S, slot_of
+
+
+@pytest.mark.parametrize("spread", [0.02, 0.3, 3.0])
+def test_rule27_candidate_search_equals_full_passes(spread):
+    """The compiled rule (27) evaluates only the slots that can be nearest to the centroid;
+    its replacements and final sums must be those of a full pass after every replacement,
+    to the bit, from clustered points like a trajectory's (few replacements) to spreading
+    ones (the centroid moves far: new references)."""
+    rng = np.random.default_rng(5)
+    q, M = 9, 2000
+    b = np.cumsum(rng.normal(scale=0.05, size=(M, q)), 0)  # a random walk: neighbours close
+    b -= b.mean(0)
+    new = b[rng.integers(0, M, 600)] + rng.normal(scale=spread, size=(600, q))
+    pts = np.vstack([b.T, (b * b).sum(1), np.ones(M)])
+    pts_ref = pts.copy()
+    S, slot_of = np.empty(M), np.full(600, -1, dtype=np.int64)
+    n_rep = _rule_27(pts, new, S, slot_of)
+    S_ref, slot_ref = _rule27_full_passes(pts_ref, new)
+    assert n_rep == int((slot_ref >= 0).sum()) > 0
+    np.testing.assert_array_equal(slot_of, slot_ref)
+    np.testing.assert_array_equal(S, S_ref)
+    np.testing.assert_array_equal(pts, pts_ref)
