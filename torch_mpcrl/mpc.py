@@ -48,7 +48,7 @@ from torch_mpcrl._cvxpylayers import CustomLayerFunction as _CustomLayerFunction
 from torch_mpcrl._cvxpylayers import CvxpyLayer
 from torch_mpcrl._cvxpylayers import flatten_and_batch_params as _flatten_and_batch_params
 from torch_mpcrl._cvxpylayers import recover_results as _recover_results
-from torch_mpcrl import _sparse
+from torch_mpcrl import _host, _sparse
 from torch_mpcrl._sparse import Bounds, LinearModel
 from torch_mpcrl.qp import (NativeQP, QPSolveError, _active_order, _bmv, _daqp_active_set, _interior_point,
                             _schur_solve, _solve_active_set)
@@ -999,7 +999,8 @@ class FixedThetaMPC:
         M_S = torch.gather(self.M, 2, order[:, None, :].expand(-1, self.M.shape[1], -1))
         ZHiC_S = torch.gather(self.ZHiC, 2, order[:, None, :].expand(-1, self.ZHiC.shape[1], -1))
         dual = (order < self.prog.k) & (valid > 0)  # inequality multipliers, which must be >= 0
-        return tuple(map(self._ops.array, (act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0)))
+        parts = (act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0)
+        return tuple(np.ascontiguousarray(t.numpy()) for t in parts) if self._host else parts
 
     def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
               fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True):
@@ -1054,15 +1055,10 @@ class FixedThetaMPC:
                     raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
-        ops, grad = self._ops, None
+        ops = self._ops
         J = self._jacobian() if theta_gradient and not self._vjp else None
         with torch.no_grad(), _one_thread(), ops.quiet():  # quiet: overflow is reported as MPCSolveError
-            value, u0, stats = self._solve(s, a, fixed)
-            if J is not None:  # (14)'s gradient: statistics . d (cost data) / d theta
-                if self._J_arr is None:
-                    self._J_arr = ops.array(J)
-                grad = ops.tensor((stats[:, None] @ self._J_arr)[:, 0])
-            value, u0, stats = ops.tensor(value), ops.tensor(u0), ops.tensor(stats)
+            value, u0, stats, grad = map(ops.tensor, self._solve(s, a, fixed, J))
         if theta_gradient and self._vjp:
             flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
             grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
@@ -1076,12 +1072,14 @@ class FixedThetaMPC:
                 grad = grad if g_st is None else grad - g_st
         return value, u0, grad
 
-    def _solve(self, s, a, fixed):
-        """(value, u_0, envelope statistics) for validated, detached inputs.
+    def _solve(self, s, a, fixed, J=None):
+        """(value, u_0, envelope statistics, d value / d theta = statistics . J or None) for
+        validated, detached inputs.
 
         The same arithmetic on torch tensors or, on the host path, NumPy views of them
-        (``self._ops``); the results are in that form. The rare steps (a new active
-        set's factorisation, the repair of rows failing the KKT check) run in torch.
+        (``self._ops``) with the statistics and the correction's products compiled
+        (:mod:`torch_mpcrl._host`); the results are in that form. The rare steps (a new
+        active set's factorisation, the repair of rows failing the KKT check) run in torch.
         """
         mpc, prog, R, ops, d = self.mpc, self.prog, self.rows, self._ops, self._data
         k, m = prog.k, prog.m
@@ -1103,8 +1101,12 @@ class FixedThetaMPC:
         if f[1] is not None:
             _, order, dual, Minv, M_S, ZHiC_S, singular = f
             mu = Minv @ ops.take(res, order)[:, :, None]  # (R, K, 1)
-            xi = xi - (ZHiC_S @ mu)[:, :, 0]
-            res = res - (M_S @ mu)[:, :, 0]
+            if self._host:
+                _host.subtract_bmv(xi, ZHiC_S, mu[:, :, 0])
+                _host.subtract_bmv(res, M_S, mu[:, :, 0])
+            else:
+                xi = xi - (ZHiC_S @ mu)[:, :, 0]
+                res = res - (M_S @ mu)[:, :, 0]
             neg = ((mu[:, :, 0] < -tol) & dual).any(1) | singular
         else:
             neg = ops.array(torch.zeros(R, dtype=torch.bool, device=key[1]))
@@ -1120,12 +1122,24 @@ class FixedThetaMPC:
             xi, act_G = map(ops.array, self._repair(t(s), t(a), fixed, t(ok), t(xi), t(act_G), t(free), tol))
         mpc._warm[key] = ops.tensor(act_G)
         # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
-        stats = _envelope_statistics(prog.host if self._host else prog, xi, d.W, d.z_ref, d.P, d.x_ref, xp)
-        value = (stats * d.cw).sum(1)
+        if self._host:
+            if J is not None and self._J_arr is None:
+                self._J_arr = np.ascontiguousarray(J.numpy())
+            Jh = self._J_arr if J is not None else np.empty((0, 0, 0))
+            stats, value = np.empty(d.cw.shape), np.empty(R)
+            grad = np.empty((R, Jh.shape[2])) if J is not None else np.empty((0, 0))
+            h = prog.host
+            _host.statistics(xi, d.W, d.z_ref, d.P, d.x_ref, d.cw, h.disc_N, h.disc_last, h.n, h.m, h.nx,
+                             Jh, stats, value, grad)
+            grad = grad if J is not None else None
+        else:
+            stats = _envelope_statistics(prog, xi, d.W, d.z_ref, d.P, d.x_ref)
+            value = (stats * d.cw).sum(1)
+            grad = None if J is None else torch.bmm(stats.unsqueeze(1), J).squeeze(1)
         if not bool(xp.isfinite(value).all()):  # NaN anywhere in xi reaches the value
             rows = torch.nonzero(~torch.isfinite(ops.tensor(value))).flatten().tolist()
             raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
-        return value, xi[:, prog.nx: prog.nx + m], stats
+        return value, xi[:, prog.nx: prog.nx + m], stats, grad
 
     def _repair(self, s, a, fixed, ok, xi, act_G, free, tol):
         """Rows whose warm-started active set failed the KKT check: active-set iteration, fallback."""
@@ -1157,7 +1171,7 @@ _identity = lambda t: t  # noqa: E731
 _TORCH_OPS = SimpleNamespace(xp=torch, array=_identity, tensor=_identity, baddbmm=torch.baddbmm,
                              take=lambda x, i: torch.gather(x, 1, i), equal=torch.equal,
                              quiet=contextlib.nullcontext)
-_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(), tensor=torch.from_numpy,
+_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(), tensor=lambda a: None if a is None else torch.from_numpy(a),
                             baddbmm=lambda c, a, b: c + a @ b, take=lambda x, i: x[np.arange(len(x))[:, None], i],
                             equal=np.array_equal, quiet=lambda: np.errstate(over="ignore", invalid="ignore"))
 
@@ -1252,9 +1266,8 @@ class _Program:
         self.xic_z, self.xic_N = t(xi_c[zi]), t(xi_c[ix(N)])
         self.C = torch.cat([self.G, self.F])  # (k + m, d)
         self.k = self.G.shape[0]
-        # the constants of _envelope_statistics as NumPy arrays (FixedThetaMPC's host path)
-        self.host = SimpleNamespace(N=N, n=n, m=m, nx=nx, sqrt_disc=self.sqrt_disc.cpu().numpy(),
-                                    disc_N=self.disc_N.cpu().numpy(), disc_last=self.disc_last)
+        # the constants of the statistics for FixedThetaMPC's host path (torch_mpcrl._host.statistics)
+        self.host = SimpleNamespace(n=n, m=m, nx=nx, disc_N=self.disc_N.cpu().numpy(), disc_last=self.disc_last)
 
     def hessian(self, W: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """H = Z' P_xi Z (B, d, d), linear in the stage and terminal weights."""
@@ -1339,24 +1352,23 @@ def _check_finite(value: torch.Tensor) -> None:
                             f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
 
 
-def _envelope_statistics(prog, xi, W, z_ref, P, x_ref, xp=torch):
+def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tensor:
     """d (5a) / d (W, z_ref, P, x_ref, V0) at the solution xi, flattened per row (R, O).
 
     The objective is linear in these cost data at a fixed solution, so the value is
     ``statistics . cost data`` and, by the envelope theorem, d value / d theta is
-    ``statistics . d (cost data) / d theta``. The same arithmetic on torch tensors
-    (``prog`` a :class:`_Program`) or NumPy arrays (``prog.host``, ``xp = numpy``).
+    ``statistics . d (cost data) / d theta``. (FixedThetaMPC's host path computes the
+    same in :func:`torch_mpcrl._host.statistics`.)
     """
     R, N, n = xi.shape[0], prog.N, prog.n
     x = xi[:, : prog.nx].reshape(R, N + 1, n)  # xi = [x_0..x_N, u_0..u_{N-1}]
-    zz = xp.concatenate([x[:, :N], xi[:, prog.nx:].reshape(R, N, prog.m)], 2) - z_ref[:, None]  # (R, N, n+m)
+    zz = torch.cat([x[:, :N], xi[:, prog.nx:].reshape(R, N, prog.m)], 2) - z_ref[:, None]  # (R, N, n+m)
     zd = zz * prog.sqrt_disc  # sqrt(gamma^k) z_k
     s1 = prog.disc_N @ zz  # sum_k gamma^k z_k, (R, n+m)
     eN = (x[:, N] - x_ref)[:, :, None]  # (R, n, 1)
     gN = prog.disc_last * eN
-    return xp.concatenate([(zd.swapaxes(-1, -2) @ zd).reshape(R, -1), -2.0 * (W @ s1[:, :, None])[:, :, 0],
-                           (gN @ eN.swapaxes(-1, -2)).reshape(R, -1), -2.0 * (P @ gN)[:, :, 0],
-                           xp.ones_like(s1[:, :1])], 1)
+    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * (W @ s1[:, :, None])[:, :, 0],
+                      (gN @ eN.mT).reshape(R, -1), -2.0 * (P @ gN)[:, :, 0], prog.ones[:1].expand(R, 1)], 1)
 
 
 def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:
