@@ -146,6 +146,41 @@ def test_update_equals_a_fresh_fixed_theta(name, lqr, cartpole):
     torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-10)
 
 
+def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_refused(lqr):
+    """cost_affine: the Jacobian of the cost data is formed once (LQR: theta = x_ref, u_ref, V0)
+    and update() gives what a fresh FixedThetaMPC and finite differences give; a cost that is
+    not affine but claims to be is refused when the FixedThetaMPC is made."""
+    assert lqr.mpc.cost_affine
+    states, actions, thetas = _rows(lqr, 4, 9)
+    at = lqr.mpc.at(thetas)
+    at.solve(states, actions, theta_gradient=True)
+    J = at._J
+    new = thetas + 0.2 * torch.randn(thetas.shape, generator=torch.Generator().manual_seed(1), dtype=DT)
+    at.update(new)
+    assert at._J is J and not at.theta.requires_grad  # no autograd through cost after the update
+    v1, _, g1 = at.solve(states, actions, theta_gradient=True)
+    v2, _, g2 = lqr.mpc.at(new).solve(states, actions, theta_gradient=True)
+    torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-11)
+    torch.testing.assert_close(g1, g2, rtol=1e-11, atol=1e-11)
+    eps = 1e-6
+    for j in range(new.shape[1]):
+        e = torch.zeros_like(new)
+        e[:, j] = eps
+        vp, _, _ = lqr.mpc.at(new + e).solve(states, actions)
+        vm, _, _ = lqr.mpc.at(new - e).solve(states, actions)
+        torch.testing.assert_close(g1[:, j], (vp - vm) / (2 * eps), rtol=1e-6, atol=1e-6)
+
+    def quadratic_in_theta(theta):  # V0 = x_ref_0^2: not affine
+        qc = lqr.cost(theta)
+        return qc._replace(constant=theta[:, 0] ** 2)
+
+    A, B = lqr.prediction_model()
+    wrong = MPC(A, B, horizon=lqr.horizon, cost=quadratic_in_theta, theta0=lqr.theta0, gamma=lqr.gamma,
+                cost_affine=True)
+    with pytest.raises(ValueError, match="cost_affine=True, but"):
+        wrong.at(thetas)
+
+
 @pytest.mark.parametrize("fallback", ["daqp", "ipm"])
 def test_wrong_warm_start_and_the_cold_fallbacks_give_the_optimum(cartpole, fallback):
     """A warm start that is wrong everywhere, and no active-set updates at all (straight to the

@@ -188,6 +188,13 @@ class MPC(torch.nn.Module):
         own constraints are never returned.
     dtype : torch.dtype
         Floating type of theta and of all computations (float64 by default).
+    cost_affine : bool
+        Declare ``cost(theta)`` affine in theta (e.g. theta holds references, V0 and
+        weights that are linear in it). Then d (cost data) / d theta is a constant:
+        :class:`FixedThetaMPC` forms it once and keeps it through
+        :meth:`FixedThetaMPC.update` (the trainer's per-step updates of theta then
+        need no autograd pass through ``cost``). Checked when a FixedThetaMPC is
+        made: the Jacobian at its rows must equal the one at perturbed rows.
 
     Raises
     ------
@@ -232,8 +239,10 @@ class MPC(torch.nn.Module):
         bounds: BoundsFn | None = None,
         solver_options: dict | None = None,
         dtype: torch.dtype = torch.float64,
+        cost_affine: bool = False,
     ) -> None:
         super().__init__()
+        self.cost_affine = bool(cost_affine)
         A = np.atleast_2d(np.asarray(A, dtype=float))
         B = np.atleast_2d(np.asarray(B, dtype=float))
         n, m = B.shape
@@ -717,7 +726,7 @@ class MPC(torch.nn.Module):
             self.solver_stats["failures"] += 1
             raise MPCSolveError(list(range(B)), ["error"] * B, f"MPC solve failed: {err}") from err
 
-    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True) -> QuadraticCost:
+    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True, check_finite: bool = True) -> QuadraticCost:
         n, m = self.n_state, self.n_action
         qc = QuadraticCost(*self.cost(theta))
         expected = {"stage_weight": (B, n + m, n + m), "stage_ref": (B, n + m),
@@ -726,7 +735,7 @@ class MPC(torch.nn.Module):
             t = getattr(qc, name)
             if tuple(t.shape) != shape:
                 raise ValueError(f"cost(theta).{name} must have shape {shape}; got {tuple(t.shape)}")
-        if not bool(torch.isfinite(torch.cat([t.detach().reshape(B, -1) for t in qc], 1)).all()):
+        if check_finite and not bool(torch.isfinite(torch.cat([t.detach().reshape(B, -1) for t in qc], 1)).all()):
             bad = [name for name in expected if not torch.isfinite(getattr(qc, name)).all()]
             raise ValueError(f"cost(theta).{bad[0]} is not finite")
         if check_weights:
@@ -877,16 +886,43 @@ class FixedThetaMPC:
         self._h0max = float(prog.h0.abs().max()) if k else 0.0
         self._gsmax = float(prog.Gs.abs().sum(1).max()) if k else 0.0
         self._set_theta(theta)
+        if mpc.cost_affine:
+            self._check_affine()
 
-    def _set_theta(self, theta: torch.Tensor) -> None:
-        """Everything that depends on theta: the weights' factorisations and the offsets."""
-        mpc, prog, R = self.mpc, self.prog, self.rows
-        self.theta = theta.detach().requires_grad_(True)
+    def _check_affine(self) -> None:
+        """cost_affine: the Jacobian at the rows must be the one at other rows (a necessary condition)."""
+        J = self._jacobian()
+        theta = self.theta.detach()
+        other = (theta + 0.37 * (1.0 + theta.abs())).requires_grad_(True)
         with torch.enable_grad():
-            self.qc = mpc._cost(self.theta, R, check_weights=False)  # kept with its graph for dV/dtheta
+            qc = self.mpc._cost(other, self.rows, check_weights=False)
+            flat = torch.cat([t.reshape(self.rows, -1) for t in qc], 1)
+            O = flat.shape[1]
+            go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, self.rows, O)
+            J2 = (torch.autograd.grad(flat, other, go, is_grads_batched=True, allow_unused=True)[0]
+                  if flat.requires_grad else None)
+        J2 = torch.zeros_like(J) if J2 is None else J2.permute(1, 0, 2)
+        if not torch.allclose(J, J2, rtol=1e-12, atol=1e-12):
+            raise ValueError("cost_affine=True, but d cost(theta) / d theta changes with theta "
+                             f"(by up to {float((J - J2).abs().max()):.3g}); leave cost_affine False")
+
+    def _set_theta(self, theta: torch.Tensor, check: bool = True) -> None:
+        """Everything that depends on theta: the weights' factorisations and the offsets.
+
+        ``check=False`` skips the finiteness check of the cost data (the trainer's
+        updates: a non-finite value still ends in MPCSolveError)."""
+        mpc, prog, R = self.mpc, self.prog, self.rows
+        if mpc.cost_affine and getattr(self, "_J", None) is not None:  # the Jacobian holds for every theta
+            self.theta = theta.detach()
+            with torch.no_grad():
+                self.qc = mpc._cost(self.theta, R, check_weights=False, check_finite=check)
+        else:
+            self.theta = theta.detach().requires_grad_(True)
+            with torch.enable_grad():  # the cost kept with its graph for dV/dtheta
+                self.qc = mpc._cost(self.theta, R, check_weights=False, check_finite=check)
+            self._J = self._J_arr = None
         W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
         self.z_ref, self.x_ref, self.V0 = z_ref, x_ref, V0
-        self._J = self._J_arr = None
         self._vjp = False
         if getattr(self, "W", None) is not None and torch.equal(W, self.W) and torch.equal(P, self.P):
             self._set_offsets()  # the weights did not move (and were checked): H and its factorisations stay
@@ -965,15 +1001,16 @@ class FixedThetaMPC:
         W(theta), P(theta) did not change (e.g. theta holding only references and V0).
 
         dV/dtheta after an update is a vector-Jacobian product through the cost (one
-        backward per :meth:`solve`) instead of the Jacobian formed once.
+        backward per :meth:`solve`) instead of the Jacobian formed once, unless the
+        MPC's cost is declared affine (``cost_affine``): then the Jacobian stays.
         """
         if validate:  # the trainer's rows are known to be valid (its update checks finiteness)
             theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype)
             if theta.shape[0] != self.rows:
                 raise ValueError(f"theta must have {self.rows} rows; got {theta.shape[0]}")
         with _one_thread():
-            self._set_theta(theta)
-        self._vjp = True
+            self._set_theta(theta, check=validate)
+        self._vjp = not self.mpc.cost_affine
 
     def _jacobian(self) -> torch.Tensor:
         """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
@@ -1064,11 +1101,12 @@ class FixedThetaMPC:
             grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
                     if flat.requires_grad else torch.zeros_like(self.theta))
         if mpc.storage is not None:
+            theta = self.theta if self.theta.requires_grad else self.theta.detach().requires_grad_(True)
             with torch.enable_grad():
-                st = mpc.storage(self.theta, s)
+                st = mpc.storage(theta, s)
             value = value - st.detach()
             if theta_gradient and st.requires_grad:
-                (g_st,) = torch.autograd.grad(st.sum(), self.theta, allow_unused=True)
+                (g_st,) = torch.autograd.grad(st.sum(), theta, allow_unused=True)
                 grad = grad if g_st is None else grad - g_st
         return value, u0, grad
 

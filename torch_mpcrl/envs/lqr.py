@@ -423,13 +423,16 @@ class LQR:
         """
         _check_batch(theta, self.theta0.numel(), "theta")
         b = theta.shape[0]
-        kw = dict(dtype=theta.dtype, device=theta.device)
-        W = self.config.stage_cost_scale * torch.eye(4, **kw).expand(b, 4, 4)
-        P = torch.tensor(self._P, **kw).expand(b, 2, 2)  # a copy: Ray may unpickle _P read-only
+        key = (theta.dtype, theta.device)
+        if getattr(self, "_weights", (None,))[0] != key:  # made once per dtype and device
+            kw = dict(dtype=theta.dtype, device=theta.device)
+            self._weights = (key, self.config.stage_cost_scale * torch.eye(4, **kw),
+                             torch.tensor(self._P, **kw))  # a copy: Ray may unpickle _P read-only
+        _, W, P = self._weights
         return quadratic_cost_type()(
-            stage_weight=W,
+            stage_weight=W.expand(b, 4, 4),
             stage_ref=theta[:, :4],
-            terminal_weight=P,
+            terminal_weight=P.expand(b, 2, 2),
             terminal_ref=theta[:, :2],
             constant=theta[:, 4],
         )
@@ -442,7 +445,8 @@ class LQR:
         A0, B0 = self.prediction_model()
         return MPC(A0, B0, horizon=self.horizon, cost=self.cost, theta0=self.theta0,
                    theta_names=self.theta_names, gamma=self.gamma, u_min=None, u_max=None, c=None,
-                   model=self.model if self.config.learn_model else None)
+                   model=self.model if self.config.learn_model else None,
+                   cost_affine=True)  # (36a): theta enters as x_ref, u_ref and V0
 
     def model(self, theta: torch.Tensor):
         """The learnable prediction model of ``config.learn_model``: A, B, c from theta[:, 5:15].
