@@ -36,6 +36,7 @@ import math
 import os
 import statistics
 import time
+import timeit
 
 import torch
 
@@ -108,7 +109,7 @@ def main() -> None:
     if opts.threads:
         torch.set_num_threads(opts.threads)
     print(f"run_batch per backend, torch threads = {torch.get_num_threads()}, load average at start "
-          f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them)")
+          f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them); {speed()}")
     backends = ["native", "native-layer"] if opts.layer else ["native"]
     print(f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch CPU':>9} {'agent-steps/s':>13} {'batch, D full':>13} "
           f"{'extrapolated':>12} {'target':>15} {'layer/native':>12} {'wall/CPU':>8}")
@@ -157,7 +158,14 @@ def main() -> None:
             load = statistics.median(walls[b]) / steady[b]
             print(f"{name:<8} {A:>6} {b:<12} {steady[b]:>7.2f} s {A * steps / steady[b]:>13.0f} "
                   f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>15} {ratio:>12} {load:>8.1f}")
-    print(f"\nload average at the end {os.getloadavg()[0]:.2f}")
+    print(f"\nload average at the end {os.getloadavg()[0]:.2f}; {speed()}")
+
+
+def speed() -> str:
+    """The host's speed now: this shared VM's speed varies by up to 2.5x at the same load."""
+    x = torch.rand(3, 4)
+    us = min(timeit.repeat(lambda: x + 1, number=20000, repeat=5)) / 20000 * 1e6
+    return f"a tiny torch op (x + 1, 3 x 4) takes {us:.1f} us (4.6 us in this machine's quiet hours)"
 
 
 if __name__ == "__main__":
