@@ -180,6 +180,33 @@ def gauss_newton_step(grads: torch.Tensor, deltas: torch.Tensor, regularisation:
     return torch.linalg.lstsq(h, rhs[:, :, None], driver=driver).solution[:, :, 0]
 
 
+_MALLOC_TUNED = False
+
+
+def _keep_freed_memory() -> None:
+    """Ask glibc to keep freed memory up to 256 MB instead of returning it to the system.
+
+    The IDW statistics of a batch make arrays of Q x M_max = 300 x 5000 doubles (12 MB);
+    glibc serves such blocks by mmap and unmaps them on free, so every one is paid
+    again in page faults (10-20 % of a full cart-pendulum batch, measured with
+    getrusage: ~6000 minor faults per batch, ~600 with this). Once per process; a no-op
+    where the C library is not glibc.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return
+    _MALLOC_TUNED = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        libc.mallopt(M_MMAP_THRESHOLD, 128 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def _agent_seed(spec: AgentSpec) -> int:
     """A seed that depends only on the agent (its explorer and seed), not on its neighbours."""
     key = f"{spec.explore}/{spec.seed}" + (f"/{spec.sigma!r}" if spec.sweep else "")
@@ -280,6 +307,7 @@ class LockstepQLearning:
             raise TypeError(f"lr_scheduler must be None or a callable optimizer -> scheduler; got {lr_scheduler!r}")
         if not (math.isfinite(gn_regularisation) and gn_regularisation >= 0):
             raise ValueError(f"gn_regularisation must be finite and >= 0; got {gn_regularisation}")
+        _keep_freed_memory()
         self.task, self.mpc = task, task.mpc
         self.agents = list(agents)
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
