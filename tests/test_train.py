@@ -70,6 +70,13 @@ def test_tensorboard_tags(lqr_run):
                 "eval/exploitation_cost"):
         assert tag in tags, tag
     assert [e.step for e in acc.Scalars("cost/batch")] == [200, 400]
+    # the values are the run's: the last theta/V0 is the final theta (float32 in the event file)
+    results = json.loads((run_dir / "results.json").read_text())
+    final = {a["name"]: a["theta"] for a in results["agents"]}
+    v0 = results["theta_names"].index("V0")
+    assert acc.Scalars("theta/V0")[-1].value == pytest.approx(final["variance_seed0"][v0], rel=1e-6, abs=1e-7)
+    stage = [e.value for e in acc.Scalars("cost/stage_mean")]
+    assert stage == pytest.approx([e.value / 200 for e in acc.Scalars("cost/batch")], rel=1e-6)
     # idw/variance_* start once the data set holds points: after the first batch
     assert [e.step for e in acc.Scalars("idw/variance_mean")] == [400]
     for sub in run_dir.iterdir():

@@ -780,31 +780,35 @@ def _load_checkpoint(run_dir: Path, saved: dict) -> dict | None:
 
 
 def _log_batch(writers: dict, trainer: LockstepQLearning, log, sps: float) -> None:
-    """TensorBoard scalars of one batch, one sub-run per agent (x-axis: global_step)."""
-    step = log.global_step
+    """TensorBoard scalars of one batch, one sub-run per agent (x-axis: global_step).
+
+    Each agent's scalars go into one event (one Summary with a value per tag, what
+    ``add_scalar`` writes one at a time): 80 agents x 33 scalars cost ~0.3 s per batch
+    through ``add_scalar``, which was 15 % of a batch of the 80-agent protocol.
+    """
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    step, b = log.global_step, trainer.b
     names = trainer.mpc.theta_names
+    cols = {k: getattr(log, k).tolist() for k in ("cost", "update_norm", "perturbation_norm", "td_mean", "td_abs",
+                                                  "variance_mean", "variance_std", "n_points", "theta",
+                                                  "state_mean", "action_mean")}
+    stats = trainer.mpc.solver_stats
     for i, agent in enumerate(trainer.agents):
-        w = writers[agent.name]
-        w.add_scalar("cost/batch", log.cost[i].item(), step)
-        w.add_scalar("cost/stage_mean", log.cost[i].item() / trainer.b, step)
-        w.add_scalar("params/update_norm", log.update_norm[i].item(), step)
-        w.add_scalar("explore/perturbation_norm", log.perturbation_norm[i].item(), step)
-        w.add_scalar("losses/td_error", log.td_mean[i].item(), step)
-        w.add_scalar("losses/td_abs", log.td_abs[i].item(), step)
+        c = {k: v[i] for k, v in cols.items()}
+        values = [("cost/batch", c["cost"]), ("cost/stage_mean", c["cost"] / b),
+                  ("params/update_norm", c["update_norm"]), ("explore/perturbation_norm", c["perturbation_norm"]),
+                  ("losses/td_error", c["td_mean"]), ("losses/td_abs", c["td_abs"])]
         if i in trainer.datasets:
-            if not np.isnan(log.variance_mean[i].item()):
-                w.add_scalar("idw/variance_mean", log.variance_mean[i].item(), step)
-                w.add_scalar("idw/variance_std", log.variance_std[i].item(), step)
-            w.add_scalar("idw/n_points", int(log.n_points[i]), step)
-        for j, name in enumerate(names):
-            w.add_scalar(f"theta/{name}", log.theta[i, j].item(), step)
-        for j in range(log.state_mean.shape[1]):
-            w.add_scalar(f"rollout/state_{j}_mean", log.state_mean[i, j].item(), step)
-        for j in range(log.action_mean.shape[1]):
-            w.add_scalar(f"rollout/action_{j}_mean", log.action_mean[i, j].item(), step)
-        w.add_scalar("charts/SPS", sps, step)
-        w.add_scalar("solver/retries", trainer.mpc.solver_stats["retries"], step)
-        w.add_scalar("solver/failures", trainer.mpc.solver_stats["failures"], step)
+            if not math.isnan(c["variance_mean"]):
+                values += [("idw/variance_mean", c["variance_mean"]), ("idw/variance_std", c["variance_std"])]
+            values.append(("idw/n_points", int(c["n_points"])))
+        values += [(f"theta/{name}", c["theta"][j]) for j, name in enumerate(names)]
+        values += [(f"rollout/state_{j}_mean", x) for j, x in enumerate(c["state_mean"])]
+        values += [(f"rollout/action_{j}_mean", x) for j, x in enumerate(c["action_mean"])]
+        values += [("charts/SPS", sps), ("solver/retries", stats["retries"]), ("solver/failures", stats["failures"])]
+        summary = Summary(value=[Summary.Value(tag=tag, simple_value=float(x)) for tag, x in values])
+        writers[agent.name]._get_file_writer().add_summary(summary, step)
 
 
 def _figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_actions) -> None:
