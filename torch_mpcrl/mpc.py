@@ -29,7 +29,8 @@ How (5) is solved (backend "native", the default): :class:`_Program` reduces it
 once to its free directions; every call solves the reduced QPs of the batch by a
 warm-started primal-dual active-set method (exact KKT check) with a compiled (DAQP)
 or interior-point cold solve for rows whose warm start fails; :class:`FixedThetaMPC`
-(``MPC.at``) keeps everything that depends on theta for many solves. Backends
+(``MPC.at``) keeps everything that depends on theta for many solves (on the CPU, for
+up to ``_HOST_ROWS`` rows, in NumPy with the kernels of :mod:`torch_mpcrl._host`). Backends
 "native-layer" and "diffcp" solve the same problem through a ``CvxpyLayer``.
 """
 
