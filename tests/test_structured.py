@@ -317,3 +317,20 @@ def test_other_shapes_and_an_action_on_its_bound_match_cvxpy(n, m, N, u_min, u_m
                         actions[i].numpy() if fixed[i] else None, u_min, u_max)
         assert value[i].item() == pytest.approx(ref, rel=1e-8, abs=1e-9)
     torch.testing.assert_close(at_value, value.detach(), rtol=1e-12, atol=1e-12)
+
+
+def test_a_float32_mpc_solves_in_float32_on_both_paths(lqr, solve_path):
+    A, B = lqr.prediction_model()
+
+    def cost(theta):
+        return type(lqr.cost(theta))(*(t.float() for t in lqr.cost(theta.double())))
+
+    mpc32 = MPC(A, B, horizon=lqr.horizon, cost=cost, theta0=lqr.theta0, gamma=lqr.gamma, dtype=torch.float32)
+    fixed = torch.tensor([False, True])
+    value, u0, grad = mpc32.at(lqr.theta0.float().expand(2, -1)).solve(
+        torch.full((2, 2), 0.3), torch.zeros(2, 2), fixed, theta_gradient=True)
+    assert value.dtype == u0.dtype == grad.dtype == torch.float32
+    v64, _, g64 = lqr.mpc.at(lqr.theta0.expand(2, -1)).solve(
+        torch.full((2, 2), 0.3, dtype=DT), torch.zeros(2, 2, dtype=DT), fixed, theta_gradient=True)
+    torch.testing.assert_close(value.double(), v64, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(grad.double(), g64, rtol=1e-4, atol=1e-4)

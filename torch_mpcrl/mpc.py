@@ -1164,9 +1164,10 @@ class FixedThetaMPC:
         if self._host:
             if J is not None and self._J_arr is None:
                 self._J_arr = np.ascontiguousarray(J.numpy())
-            Jh = self._J_arr if J is not None else np.empty((0, 0, 0))
-            stats, value = np.empty(d.cw.shape), np.empty(R)
-            grad = np.empty((R, Jh.shape[2])) if J is not None else np.empty((0, 0))
+            dt = d.cw.dtype  # the MPC's dtype
+            Jh = self._J_arr if J is not None else np.empty((0, 0, 0), dtype=dt)
+            stats, value = np.empty(d.cw.shape, dtype=dt), np.empty(R, dtype=dt)
+            grad = np.empty((R, Jh.shape[2]), dtype=dt) if J is not None else np.empty((0, 0), dtype=dt)
             h = prog.host
             _host.statistics(xi, d.W, d.z_ref, d.P, d.x_ref, d.cw, h.disc_N, h.disc_last, h.n, h.m, h.nx,
                              Jh, stats, value, grad)
