@@ -273,9 +273,10 @@ class IDWVariance(torch.nn.Module):
         ``tau = sum_i |b_i|^2``, the sums of (27) are
         ``S_i = M |b_i|^2 - 2 b_i . sigma + tau`` and, for a candidate ``y``,
         ``S(y) = M |y|^2 - 2 y . sigma + tau``.  Each candidate in turn replaces
-        ``argmin_i S_i`` if ``S(y) > min_i S_i``; a replacement costs one O(M q) pass.
-        The loop is sequential, so it is compiled (:func:`_rule_27`, Numba) and runs on
-        the host (views of the buffers on CPU, a round trip from another device).
+        ``argmin_i S_i`` if ``S(y) > min_i S_i``.  The loop is sequential, so it is
+        compiled (:func:`_rule_27`, Numba; after a replacement it evaluates only the
+        slots that can hold the new minimum) and runs on the host (views of the
+        buffers on CPU, a round trip from another device).
         """
         M = self.max_samples
         on_host = self._phi_aug.device.type == "cpu"

@@ -896,13 +896,7 @@ class FixedThetaMPC:
         theta = self.theta.detach()
         other = (theta + 0.37 * (1.0 + theta.abs())).requires_grad_(True)
         with torch.enable_grad():
-            qc = self.mpc._cost(other, self.rows, check_weights=False)
-            flat = torch.cat([t.reshape(self.rows, -1) for t in qc], 1)
-            O = flat.shape[1]
-            go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, self.rows, O)
-            J2 = (torch.autograd.grad(flat, other, go, is_grads_batched=True, allow_unused=True)[0]
-                  if flat.requires_grad else None)
-        J2 = torch.zeros_like(J) if J2 is None else J2.permute(1, 0, 2)
+            J2 = _cost_jacobian(self.mpc._cost(other, self.rows, check_weights=False), other)
         if not torch.allclose(J, J2, rtol=1e-12, atol=1e-12):
             raise ValueError("cost_affine=True, but d cost(theta) / d theta changes with theta "
                              f"(by up to {float((J - J2).abs().max()):.3g}); leave cost_affine False")
@@ -966,7 +960,7 @@ class FixedThetaMPC:
         kg, and so w_free, the free trajectory and the residuals, are affine in
         ref = [z_ref, x_ref] for fixed weights; the maps are formed with the weights.
         """
-        prog, R = self.prog, self.rows
+        prog = self.prog
         if getattr(self, "_ref_maps", None) is None:
             c_ref = -2.0 * torch.cat([self.WZ.sum(1), self.PZ], 1)  # kg = kg_c + ref @ c_ref
             kg_c = 2.0 * (torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ) + torch.einsum("i,bia->ba", prog.xic_N, self.PZ))
@@ -977,8 +971,7 @@ class FixedThetaMPC:
             self._ref_maps = (
                 (prog.xi_c + kw_c @ prog.Z.T).unsqueeze(1), Hi_ref @ prog.Z.T,  # x0 = x0_c + ref @ X_ref
                 (kw_c @ prog.C.T - const).unsqueeze(1), Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
-                torch.cat([self.W.reshape(R, -1), torch.zeros_like(self.z_ref), self.P.reshape(R, -1),
-                           torch.zeros_like(self.x_ref), torch.zeros_like(self.V0)[:, None]], 1))
+                _cost_vector(self.W, self.z_ref, self.P, self.x_ref, torch.zeros_like(self.V0)))
             # the solve's form of the maps (NumPy views on the host path; X and T C-ordered, copied once per H)
             host = self._ref_maps + (self.X, self.T) if self._host else ()
             self._maps = tuple(np.ascontiguousarray(t.numpy()) for t in host) or self._ref_maps + (self.X, self.T)
@@ -1016,15 +1009,7 @@ class FixedThetaMPC:
     def _jacobian(self) -> torch.Tensor:
         """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
         if self._J is None:
-            R, p = self.theta.shape
-            flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
-            O = flat.shape[1]
-            if not flat.requires_grad:
-                self._J = flat.new_zeros(R, O, p)
-            else:
-                go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, R, O)
-                (J,) = torch.autograd.grad(flat, self.theta, go, is_grads_batched=True, allow_unused=True)
-                self._J = flat.new_zeros(R, O, p) if J is None else J.permute(1, 0, 2).contiguous()
+            self._J = _cost_jacobian(self.qc, self.theta)
         return self._J
 
     def _factorise(self, act: torch.Tensor) -> tuple:
@@ -1409,6 +1394,19 @@ def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tens
     gN = prog.disc_last * eN
     return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * (W @ s1[:, :, None])[:, :, 0],
                       (gN @ eN.mT).reshape(R, -1), -2.0 * (P @ gN)[:, :, 0], prog.ones[:1].expand(R, 1)], 1)
+
+
+def _cost_jacobian(qc: QuadraticCost, theta: torch.Tensor) -> torch.Tensor:
+    """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p), of ``qc = cost(theta)`` (with its
+    graph; zeros where qc does not depend on theta): one batched backward."""
+    R, p = theta.shape
+    flat = torch.cat([t.reshape(R, -1) for t in qc], 1)
+    O = flat.shape[1]
+    if not flat.requires_grad:
+        return flat.new_zeros(R, O, p)
+    go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, R, O)
+    (J,) = torch.autograd.grad(flat, theta, go, is_grads_batched=True, allow_unused=True)
+    return flat.new_zeros(R, O, p) if J is None else J.permute(1, 0, 2).contiguous()
 
 
 def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:
