@@ -4,6 +4,12 @@ Times the IDW variance (24) plus its gradient (28) w.r.t. eta and V_hat (autogra
 backward) for Q = 27 queries against M = 5000 stored points of dimension q = 30,
 single-threaded, float64, and ``add`` of 200 points into a full data set (rule 27).
 
+Then the statistics of a training batch, (24) without gradient at the batch's 300 states
+against a full data set of 5000 points of a run (q = 21, points on trajectories: thousands of
+query-point pairs in the cancellation zone of the expanded distance), on the host path
+(NumPy + Numba in blocks of rows, what ``torch.no_grad`` on the CPU uses) and on the torch
+path (``torch_mpcrl.idw._HOST_PATH = False``), interleaved.
+
 Run:  PYTHONPATH=. python benchmarks/idw.py
 """
 
@@ -15,7 +21,8 @@ from typing import Callable
 
 import torch
 
-from torch_mpcrl.idw import IDWVariance
+import torch_mpcrl.idw as idw_module
+from torch_mpcrl.idw import IDWVariance, _expanded_rows
 
 Q, M, DIM, TARGET_MS = 27, 5000, 30, 2.0
 
@@ -76,6 +83,45 @@ def main() -> None:
     for name, med, p10, p90, target in rows:
         print(f"{name:40s} {med:10.3f} {p10:8.3f} {p90:8.3f} {target:>10s}")
     print(f"add: {statistics.median(n_rep):.0f} of 200 points replaced a stored one (median)")
+    batch_statistics(gen)
+
+
+def trajectories(n: int, q: int, gen: torch.Generator) -> torch.Tensor:
+    """n points eta = (theta, s) in [-1, 1]^q on trajectories of 300 steps, as a run's: theta
+    moves little from batch to batch, the state settles from a random start to the equilibrium."""
+    decay = torch.exp(-torch.arange(300.0, dtype=torch.float64) / 30)[:, None]
+    rows = []
+    for _ in range(-(-n // 300)):
+        theta = 0.2 + 1e-3 * torch.randn(1, q - 4, generator=gen, dtype=torch.float64)
+        s = (torch.rand(1, 4, generator=gen, dtype=torch.float64) - 0.5) * decay
+        rows.append(torch.cat([theta.expand(300, -1), s + 4e-3 * torch.randn(300, 4, generator=gen, dtype=torch.float64)], 1))
+    return torch.cat(rows)[:n]
+
+
+def batch_statistics(gen: torch.Generator) -> None:
+    q, queries = 21, 300
+    idw = IDWVariance(-torch.ones(q, dtype=torch.float64), torch.ones(q, dtype=torch.float64), max_samples=M)
+    idw.add(trajectories(M, q, gen), 100.0 * torch.rand(M, generator=gen, dtype=torch.float64))
+    eta, v_hat = trajectories(queries, q, gen), 100.0 * torch.rand(queries, generator=gen, dtype=torch.float64)
+    a = idw.scale(eta) - idw._origin
+    rows, thr = _expanded_rows(a, idw._phi_aug[:, :M])
+    zone = int((rows @ idw._phi_aug[:, :M] <= thr).sum())
+    times: dict[bool, list[float]] = {True: [], False: []}
+    values = {}
+    for _ in range(30):  # interleaved
+        for host in (True, False):
+            idw_module._HOST_PATH = host
+            with torch.no_grad():
+                t0 = time.process_time()
+                values[host] = idw(eta, v_hat)
+                times[host].append(1e3 * (time.process_time() - t0))
+    idw_module._HOST_PATH = True
+    diff = float(((values[True] - values[False]).abs() / values[False].abs().clamp_min(1e-300)).max())
+    h, t = statistics.median(times[True]), statistics.median(times[False])
+    print(f"\nbatch statistics, (24) without gradient: {queries} queries x {M} points, q = {q}, "
+          f"{zone} pairs in the cancellation zone")
+    print(f"  host path (NumPy + Numba) {h:7.2f} ms   torch path {t:7.2f} ms   torch/host {t / h:4.1f}x   "
+          f"max rel. difference {diff:.1e}   (CPU ms, median of 30)")
 
 
 if __name__ == "__main__":

@@ -6,9 +6,18 @@ import numpy as np
 import pytest
 import torch
 
+import torch_mpcrl.idw as idw_module
 from torch_mpcrl.idw import IDWVariance, _augment, _sq_dist, _rule_27, _sums_27
 
 WEIGHTINGS = ["exp", "inverse"]
+
+
+@pytest.fixture(autouse=True, params=["host", "torch"])
+def evaluation_path(request, monkeypatch):
+    """Every test on both paths: without autograd on the CPU IDWVariance evaluates in blocks
+    through NumPy + Numba (``_sums_host``); with autograd, or switched off, through torch."""
+    monkeypatch.setattr(idw_module, "_HOST_PATH", request.param == "host")
+    return request.param
 
 
 # ----------------------------------------------------------------- numpy reference
@@ -198,6 +207,38 @@ def test_gradcheck(weighting):
     vh = t(rng.normal(size=5), grad=True)
     assert torch.autograd.gradcheck(idw, (X, vh), eps=1e-6, atol=1e-7, rtol=1e-5)
     assert torch.autograd.gradcheck(idw.interpolate, (X,), eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+@pytest.mark.parametrize("weighting", WEIGHTINGS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_host_path_equals_autograd_path(weighting, dtype, evaluation_path):
+    """A run's data: points 1e-6..1e-2 apart (thousands of pairs in the cancellation zone of
+    the expanded distance), queries among them, on them and far away, 37 rows (blocks of 16 and
+    a rest), a data set not full (its buffers are views); the two paths agree to rounding."""
+    if evaluation_path == "torch":
+        pytest.skip("compares the two paths itself")
+    rng = np.random.default_rng(11)
+    q, M = 9, 700
+    lo, hi = -np.ones(q), np.ones(q)
+    centres = rng.uniform(-0.5, 0.5, (5, q))
+    P = centres[rng.integers(0, 5, M)] + 10.0 ** rng.uniform(-6, -2, (M, 1)) * rng.normal(size=(M, q))
+    P[1] = P[0]  # two coincident points
+    V = rng.normal(size=M)
+    idw = IDWVariance(lo, hi, weighting=weighting, max_samples=1000, dtype=dtype)
+    idw.add(torch.tensor(P, dtype=dtype), torch.tensor(V, dtype=dtype))
+    X = np.vstack([P[:3], P[10:30] + 1e-7 * rng.normal(size=(20, q)), rng.uniform(-1, 1, (12, q)), 40.0 * hi[None]])
+    Xt, vh = torch.tensor(X, dtype=dtype), torch.tensor(rng.normal(size=len(X)), dtype=dtype)
+    with torch.no_grad():
+        host = idw(Xt, vh), idw.interpolate(Xt)
+    ref = idw(Xt.clone().requires_grad_(), vh), idw.interpolate(Xt.clone().requires_grad_())
+    rtol = 1e-11 if dtype == torch.float64 else 2e-4
+    for h, r in zip(host, ref):
+        assert h.dtype == dtype and torch.isfinite(h).all()
+        np.testing.assert_allclose(h.numpy(), r.detach().numpy(), rtol=rtol, atol=rtol * 1e-3)
+    # on stored points (22): one-hot at P[2], split between the coincident P[0] = P[1]
+    tol = dict(rtol=rtol, atol=0)
+    np.testing.assert_allclose(host[1][:3].numpy(), [(V[0] + V[1]) / 2, (V[0] + V[1]) / 2, V[2]], **tol)
+    np.testing.assert_allclose(float(host[0][2]), (V[2] - float(vh[2])) ** 2, **tol)
 
 
 # ----------------------------------------------------------------- no NaN / inf
