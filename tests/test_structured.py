@@ -158,6 +158,11 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
     new = thetas + 0.2 * torch.randn(thetas.shape, generator=torch.Generator().manual_seed(1), dtype=DT)
     at.update(new)
     assert at._J is J and not at.theta.requires_grad  # no autograd through cost after the update
+    # the weights do not depend on theta: update() maps theta to [z_ref, x_ref, V0] without the cost
+    assert at._affine_refs is not None and at.qc is None
+    qc = lqr.cost(new)
+    assert torch.equal(at.z_ref, qc.stage_ref) and torch.equal(at.x_ref, qc.terminal_ref)
+    assert torch.equal(at.V0, qc.constant)  # J selects entries of theta: equal to the bit
     v1, _, g1 = at.solve(states, actions, theta_gradient=True)
     v2, _, g2 = lqr.mpc.at(new).solve(states, actions, theta_gradient=True)
     torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-11)
@@ -170,11 +175,25 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
         vm, _, _ = lqr.mpc.at(new - e).solve(states, actions)
         torch.testing.assert_close(g1[:, j], (vp - vm) / (2 * eps), rtol=1e-6, atol=1e-6)
 
+    def weight_in_theta(theta):  # affine, but the stage weight moves with theta: the cost is evaluated
+        qc = lqr.cost(theta)
+        return qc._replace(stage_weight=qc.stage_weight * (2.0 + 0.1 * theta[:, 4])[:, None, None])
+
+    A, B = lqr.prediction_model()
+    scaled = MPC(A, B, horizon=lqr.horizon, cost=weight_in_theta, theta0=lqr.theta0, gamma=lqr.gamma,
+                 cost_affine=True)
+    at = scaled.at(thetas)
+    at.update(new)
+    assert at._affine_refs is None
+    v1, _, g1 = at.solve(states, actions, theta_gradient=True)
+    v2, _, g2 = scaled.at(new).solve(states, actions, theta_gradient=True)
+    torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-11)
+    torch.testing.assert_close(g1, g2, rtol=1e-11, atol=1e-11)
+
     def quadratic_in_theta(theta):  # V0 = x_ref_0^2: not affine
         qc = lqr.cost(theta)
         return qc._replace(constant=theta[:, 0] ** 2)
 
-    A, B = lqr.prediction_model()
     wrong = MPC(A, B, horizon=lqr.horizon, cost=quadratic_in_theta, theta0=lqr.theta0, gamma=lqr.gamma,
                 cost_affine=True)
     with pytest.raises(ValueError, match="cost_affine=True, but"):

@@ -889,6 +889,7 @@ class FixedThetaMPC:
         self._set_theta(theta)
         if mpc.cost_affine:
             self._check_affine()
+            self._affine_refs = self._reference_map()
 
     def _check_affine(self) -> None:
         """cost_affine: the Jacobian at the rows must be the one at other rows (a necessary condition)."""
@@ -901,12 +902,38 @@ class FixedThetaMPC:
             raise ValueError("cost_affine=True, but d cost(theta) / d theta changes with theta "
                              f"(by up to {float((J - J2).abs().max()):.3g}); leave cost_affine False")
 
+    def _reference_map(self) -> tuple | None:
+        """cost_affine with weights W, P that do not depend on theta (a zero Jacobian there, e.g.
+        theta holding references and V0): the map ``[z_ref, x_ref, V0] = c + J theta`` per row,
+        (J (R, n + m + n + 1, p), c (R, n + m + n + 1)) in the solve's array type, which lets
+        :meth:`update` skip the cost function, its checks and the comparison of the weights
+        (equal to evaluating the cost to rounding; exactly, where J selects entries of theta)."""
+        J, qc = self._jacobian(), self.qc
+        R, nz, n = self.rows, qc.stage_ref.shape[1], qc.terminal_ref.shape[1]
+        z_end, p_end = nz * nz + nz, nz * nz + nz + n * n  # the layout of _cost_vector: W, z_ref, P, x_ref, V0
+        if bool(J[:, : nz * nz].any()) or bool(J[:, z_end:p_end].any()):  # d W / dtheta, d P / dtheta
+            return None
+        cols = torch.cat([torch.arange(nz * nz, z_end), torch.arange(p_end, p_end + n + 1)]).to(J.device)
+        Jr = J[:, cols].contiguous()
+        flat = torch.cat([t.detach().reshape(R, -1) for t in qc], 1)[:, cols]
+        c = flat - (Jr @ self.theta.detach()[:, :, None])[:, :, 0]
+        return (np.ascontiguousarray(Jr.numpy()), np.ascontiguousarray(c.numpy())) if self._host else (Jr, c)
+
     def _set_theta(self, theta: torch.Tensor, check: bool = True) -> None:
         """Everything that depends on theta: the weights' factorisations and the offsets.
 
         ``check=False`` skips the finiteness check of the cost data (the trainer's
         updates: a non-finite value still ends in MPCSolveError)."""
         mpc, prog, R = self.mpc, self.prog, self.rows
+        if getattr(self, "_affine_refs", None) is not None:  # only z_ref, x_ref, V0 move, affinely in theta
+            self.theta = theta.detach()
+            ops, (J, c) = self._ops, self._affine_refs
+            refs = c + (J @ ops.array(self.theta)[:, :, None])[:, :, 0]  # [z_ref, x_ref, V0] per row
+            nz = self.z_ref.shape[1]
+            self.z_ref, self.x_ref, self.V0 = (ops.tensor(a) for a in (refs[:, :nz], refs[:, nz:-1], refs[:, -1]))
+            self.qc, self._vjp = None, False  # the cost is not evaluated: dV/dtheta uses the Jacobian
+            self._set_offsets()
+            return
         if mpc.cost_affine and getattr(self, "_J", None) is not None:  # the Jacobian holds for every theta
             self.theta = theta.detach()
             with torch.no_grad():

@@ -32,6 +32,7 @@ import zlib
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
+import numpy as np
 import torch
 
 from torch_mpcrl.explore import SATURATIONS, _gaussian_steps, make_explorer
@@ -109,6 +110,13 @@ class BatchLog:
     state_mean: torch.Tensor  #: (A, n)
     action_mean: torch.Tensor  #: (A, m)
     seconds: float  #: wall time of the batch
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    """``bool(torch.isfinite(t).all())``; in NumPy for a CPU tensor (a per-step check: ~2 us, not ~7)."""
+    if t.device.type == "cpu" and t.dtype in (torch.float64, torch.float32):
+        return bool(np.isfinite(t.detach().numpy()).all())
+    return bool(torch.isfinite(t).all())
 
 
 def td_error(cost: torch.Tensor, next_value: torch.Tensor, q_value: torch.Tensor,
@@ -466,7 +474,7 @@ class LockstepQLearning:
                 # gradient of the semi-gradient loss -(delta.detach() Q).sum(), one row per agent;
                 # an SGD step of size alpha on it is (14)
                 loss_grad = -delta[:, None] * grad_q
-                if not torch.isfinite(loss_grad).all():
+                if not _all_finite(loss_grad):
                     self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
                 self._optimizer_step(loss_grad)
                 self._check_finite(s, j)
@@ -541,8 +549,8 @@ class LockstepQLearning:
         return self._fixed_mask
 
     def _check_finite(self, s: torch.Tensor, j: int) -> None:
-        bad = ~torch.isfinite(self._theta_tilde).all(1)
-        if bad.any():
+        if not _all_finite(self._theta_tilde):
+            bad = ~torch.isfinite(self._theta_tilde).all(1)
             self._fail(None, torch.nonzero(bad).flatten().tolist(), s, j)
 
     def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
