@@ -932,7 +932,7 @@ class FixedThetaMPC:
             nz = self.z_ref.shape[1]
             self.z_ref, self.x_ref, self.V0 = (ops.tensor(a) for a in (refs[:, :nz], refs[:, nz:-1], refs[:, -1]))
             self.qc, self._vjp = None, False  # the cost is not evaluated: dV/dtheta uses the Jacobian
-            self._set_offsets()
+            self._set_offsets(refs)
             return
         if mpc.cost_affine and getattr(self, "_J", None) is not None:  # the Jacobian holds for every theta
             self.theta = theta.detach()
@@ -981,11 +981,12 @@ class FixedThetaMPC:
         self._factor: tuple | None = None  # (active pattern, order, valid, Minv, M_S, ZHiC_S)
         self._set_offsets()
 
-    def _set_offsets(self) -> None:
+    def _set_offsets(self, refs=None) -> None:
         """The parts that move with the references and V0 only (cheap: used by :meth:`update`).
 
         kg, and so w_free, the free trajectory and the residuals, are affine in
         ref = [z_ref, x_ref] for fixed weights; the maps are formed with the weights.
+        ``refs``: [z_ref, x_ref, V0] per row in the solve's array type, if at hand.
         """
         prog = self.prog
         if getattr(self, "_ref_maps", None) is None:
@@ -1002,10 +1003,15 @@ class FixedThetaMPC:
             # the solve's form of the maps (NumPy views on the host path; X and T C-ordered, copied once per H)
             host = self._ref_maps + (self.X, self.T) if self._host else ()
             self._maps = tuple(np.ascontiguousarray(t.numpy()) for t in host) or self._ref_maps + (self.X, self.T)
+            self._weights = (self._ops.array(self.W), self._ops.array(self.P))
         x0_c, X_ref, t0_c, T_ref, cw, X, T = self._maps
         ops = self._ops
-        z_ref, x_ref, V0 = (ops.array(t) for t in (self.z_ref, self.x_ref, self.V0))
-        ref = ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
+        if refs is None:
+            z_ref, x_ref, V0 = (ops.array(t) for t in (self.z_ref, self.x_ref, self.V0))
+            ref = ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
+        else:
+            nz = self.z_ref.shape[1]
+            z_ref, x_ref, V0, ref = refs[:, :nz], refs[:, nz:-1], refs[:, -1], refs[:, None, :-1]
         x0 = ops.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
         t0 = ops.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
@@ -1014,8 +1020,8 @@ class FixedThetaMPC:
             cw[:, int(self._v0_col)] = V0
         else:
             cw = cw.index_copy(1, self._v0_col, V0[:, None])
-        self._data = SimpleNamespace(x0=x0, X=X, t0=t0, T=T, W=ops.array(self.W), z_ref=z_ref, P=ops.array(self.P),
-                                     x_ref=x_ref, cw=cw)
+        W, P = self._weights
+        self._data = SimpleNamespace(x0=x0, X=X, t0=t0, T=T, W=W, z_ref=z_ref, P=P, x_ref=x_ref, cw=cw)
 
     def update(self, theta: torch.Tensor, validate: bool = True) -> None:
         """Move to new parameter rows (R, p), reusing the factorisations when the weights
