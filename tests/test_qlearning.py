@@ -10,7 +10,7 @@ import torch
 from torch_mpcrl.envs import ENVS, make
 from torch_mpcrl.explore import EXPLORERS, VarianceExploration
 from torch_mpcrl.idw import IDWVariance
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, p_step_targets, td_error
+from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError, p_step_targets, td_error
 
 DT = torch.float64
 
@@ -278,6 +278,31 @@ def test_project_bounds_keeps_theta_tilde_in_the_task_bounds():
     assert bool(((free.theta_tilde < low) | (free.theta_tilde > high)).any())
     assert bool(((clipped.theta_tilde >= low) & (clipped.theta_tilde <= high)).all())
     torch.testing.assert_close(clipped.theta_tilde, torch.maximum(torch.minimum(free.theta_tilde, high), low))
+
+
+@pytest.mark.parametrize("project_bounds", [False, True])
+@pytest.mark.parametrize("bad", [math.inf, math.nan])
+def test_a_non_finite_step_update_stops_the_batch_and_restores_it(monkeypatch, project_bounds, bad):
+    """update="step": a non-finite TD gradient ends in TrainingError at its step, also where the
+    projection onto the bounds would clip an infinite step to a finite theta; the trainer is
+    back at the batch start."""
+    from torch_mpcrl.envs.lqr import LQR
+
+    tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.1)], update="step",
+                       project_bounds=project_bounds)
+    tr.run_batch()
+    before = tr.theta_tilde.clone()
+    real, calls = LQR.stage_cost, {"n": 0}
+
+    def poisoned(self, s, a):
+        calls["n"] += 1
+        out = real(self, s, a)
+        return torch.stack([out[0], out[1] * bad]) if calls["n"] == 5 else out
+
+    monkeypatch.setattr(LQR, "stage_cost", poisoned)
+    with pytest.raises(TrainingError, match=r"step 16 \(batch 1\): non-finite theta update for \['param_seed1'\]"):
+        tr.run_batch()
+    assert torch.equal(tr.theta_tilde, before) and tr.batch == 1
 
 
 def test_optimiser_settings_are_validated():

@@ -474,7 +474,9 @@ class LockstepQLearning:
                 # gradient of the semi-gradient loss -(delta.detach() Q).sum(), one row per agent;
                 # an SGD step of size alpha on it is (14)
                 loss_grad = -delta[:, None] * grad_q
-                if not _all_finite(loss_grad):
+                # a non-finite gradient makes theta_tilde non-finite (checked next), unless the
+                # projection onto the bounds clips it: then it is checked itself
+                if self.project_bounds and not _all_finite(loss_grad):
                     self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
                 self._optimizer_step(loss_grad)
                 self._check_finite(s, j)
@@ -540,7 +542,7 @@ class LockstepQLearning:
                                   validate=False)
         value, u, grad = self._prepared.solve(torch.cat([s_next, s_next, s]), torch.cat([a, a, a]),
                                               fixed, theta_gradient=True, validate=False)
-        return u[:A], value[:A], value[A:2 * A], value[2 * A:], grad[2 * A:]
+        return u[:A], *value.split(A), grad[2 * A:]
 
     def _fixed_rows(self, A: int) -> torch.Tensor:
         """Row mask [V rows (2A), Q rows (A)] of the step's joint solve."""
