@@ -94,7 +94,8 @@ def trajectories(n: int, q: int, gen: torch.Generator) -> torch.Tensor:
     for _ in range(-(-n // 300)):
         theta = 0.2 + 1e-3 * torch.randn(1, q - 4, generator=gen, dtype=torch.float64)
         s = (torch.rand(1, 4, generator=gen, dtype=torch.float64) - 0.5) * decay
-        rows.append(torch.cat([theta.expand(300, -1), s + 4e-3 * torch.randn(300, 4, generator=gen, dtype=torch.float64)], 1))
+        noise = 4e-3 * torch.randn(300, 4, generator=gen, dtype=torch.float64)
+        rows.append(torch.cat([theta.expand(300, -1), s + noise], 1))
     return torch.cat(rows)[:n]
 
 

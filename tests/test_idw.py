@@ -235,6 +235,8 @@ def test_host_path_equals_autograd_path(weighting, dtype, evaluation_path):
     for h, r in zip(host, ref):
         assert h.dtype == dtype and torch.isfinite(h).all()
         np.testing.assert_allclose(h.numpy(), r.detach().numpy(), rtol=rtol, atol=rtol * 1e-3)
+    with torch.no_grad():  # no queries: empty results, as on the autograd path
+        assert idw(Xt[:0], vh[:0]).shape == (0,) and idw.interpolate(Xt[:0]).shape == (0,)
     # on stored points (22): one-hot at P[2], split between the coincident P[0] = P[1]
     tol = dict(rtol=rtol, atol=0)
     np.testing.assert_allclose(host[1][:3].numpy(), [(V[0] + V[1]) / 2, (V[0] + V[1]) / 2, V[2]], **tol)

@@ -370,9 +370,9 @@ class IDWVariance(torch.nn.Module):
         queries x 5000 points, make 12 MB arrays; each pass over them costs as much as
         its arithmetic): the expanded form (19) by one GEMM, then :func:`_refine`
         (Numba) for the cancellation zone (recomputed in difference form), ``k`` and
-        ``d_k^2`` (:func:`_nearest_terms`), then the weights in NumPy (its log and exp are vectorised) and the
-        sums by one GEMM.  Equal to the autograd path to rounding (log and exp of
-        another library: ~1e-14 relative in (24)).
+        ``d_k^2`` (:func:`_nearest_terms`), then the weights in NumPy (its log and exp
+        are vectorised) and the sums by one GEMM.  Equal to the autograd path to
+        rounding (log and exp of another library: ~1e-14 relative in (24)).
         """
         n, q, P = self.n_points, self.dim, eta.shape[0]
         a = self.scale(eta) - self._origin  # (18)
@@ -380,7 +380,7 @@ class IDWVariance(torch.nn.Module):
         a_rows, thr = _expanded_rows(a, pts)
         a_np, thr_np = a.numpy(), thr.numpy()[:, 0]
         b_np = np.ascontiguousarray(pts[:q].numpy().T)  # (M, q): a point per row for the difference form
-        rows = min(_HOST_BLOCK, P)
+        rows = max(min(_HOST_BLOCK, P), 1)
         d2, u = torch.empty(rows, n, dtype=a.dtype), torch.empty(rows, n, dtype=a.dtype)
         d2_np, u_np = d2.numpy(), u.numpy()
         sums, k, d2_k = torch.empty(P, 3, dtype=a.dtype), np.empty(P, np.int64), np.empty(P, a_np.dtype)
@@ -476,7 +476,8 @@ class IDWVariance(torch.nn.Module):
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _refine(d2, zone, a, b) -> None:  # pragma: no cover
     """The entries ``zone`` (flat indices) of d2 (R, M), (19) in expanded form, recomputed as
-    ``|a_p - b_i|^2`` (a (R, q), b (M, q)) and floored at D2_FLOOR, as :func:`_sq_dist` does in its cancellation zone."""
+    ``|a_p - b_i|^2`` (a (R, q), b (M, q)) and floored at D2_FLOOR, as :func:`_sq_dist` does
+    in its cancellation zone."""
     M = d2.shape[1]
     for f in zone:
         p, i = f // M, f % M
