@@ -209,14 +209,13 @@ def test_gradcheck(weighting):
     assert torch.autograd.gradcheck(idw.interpolate, (X,), eps=1e-6, atol=1e-7, rtol=1e-5)
 
 
+@pytest.mark.parametrize("evaluation_path", ["host"], indirect=True)  # it compares the two paths itself
 @pytest.mark.parametrize("weighting", WEIGHTINGS)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_host_path_equals_autograd_path(weighting, dtype, evaluation_path):
     """A run's data: points 1e-6..1e-2 apart (thousands of pairs in the cancellation zone of
     the expanded distance), queries among them, on them and far away, 37 rows (blocks of 16 and
     a rest), a data set not full (its buffers are views); the two paths agree to rounding."""
-    if evaluation_path == "torch":
-        pytest.skip("compares the two paths itself")
     rng = np.random.default_rng(11)
     q, M = 9, 700
     lo, hi = -np.ones(q), np.ones(q)
