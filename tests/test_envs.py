@@ -261,6 +261,20 @@ def test_cartpole_batched_step_equals_per_row_step():
     torch.testing.assert_close(batched, rows, rtol=0, atol=1e-15)
 
 
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-14), (torch.float32, 2e-6)])
+def test_cartpole_compiled_step_equals_the_torch_step(dtype, tol):
+    """The CPU step without autograd (compiled RK4, NumPy's cos and sin) and the torch step
+    (taken when the state requires grad) agree, in float64 and float32; the dtype is kept."""
+    task = CartPole()
+    g = torch.Generator().manual_seed(5)
+    x = (torch.randn(33, 4, generator=g, dtype=f64) * torch.tensor([1.0, 2.0, 3.0, 5.0], dtype=f64)).to(dtype)
+    u = (20.0 * torch.randn(33, 1, generator=g, dtype=f64)).to(dtype)
+    host = task.step(x, u)
+    reference = task.step(x.clone().requires_grad_(True), u).detach()
+    assert host.dtype == dtype and host.shape == (33, 4)
+    torch.testing.assert_close(host, reference, rtol=tol, atol=tol)
+
+
 def test_cartpole_step_does_not_clip():
     task = CartPole()
     x = torch.zeros(1, 4, dtype=f64)

@@ -86,6 +86,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.linalg
 import torch
@@ -385,13 +386,19 @@ class CartPole:
         u = action[:, 0].to(state.dtype)
         h = self.dt
         if state.device.type == "cpu" and not (state.requires_grad or u.requires_grad):
-            # numpy: the same RK4, without torch's per-operation overhead on small batches
+            # the same RK4 compiled (the arithmetic of _ode, operation by operation), with NumPy's
+            # cos and sin: 13 calls instead of ~90 NumPy operations on small batches
             x, un = state.numpy(), u.numpy()
-            k1 = self._ode(x, un)
-            k2 = self._ode(x + 0.5 * h * k1, un)
-            k3 = self._ode(x + 0.5 * h * k2, un)
-            k4 = self._ode(x + h * k3, un)
-            return torch.from_numpy(x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+            k, y = np.empty((4,) + x.shape, dtype=x.dtype), np.empty((4,) + x.shape, dtype=x.dtype)
+            y[0] = x
+            # the Python scalars of _ode in the state's dtype, as NumPy takes them
+            a, b, d, g = self._a, self._b, self._d, self._g
+            f = x.dtype.type
+            for i, coef in enumerate((0.5 * h, 0.5 * h, h, 0.0)):
+                phi = y[i][:, 2]
+                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, f(coef), f(b), f(d), f(a), f(a * d), f(b * g),
+                           k[i], y[(i + 1) % 4])
+            return torch.from_numpy(_rk4_combine(x, k, f(h / 6.0)))
         k1 = self._ode(state, u)
         k2 = self._ode(state + 0.5 * h * k1, u)
         k3 = self._ode(state + 0.5 * h * k2, u)
@@ -547,3 +554,30 @@ class CartPole:
     def __repr__(self) -> str:
         return f"CartPole({self.config!r})"
 
+
+@numba.njit(cache=True, nogil=True)
+def _rk4_stage(x, y, c, s, u, coef, b, d, a, ad, bg, k, y_next):  # pragma: no cover
+    """One RK4 stage: k = (37) at the states y (rows; c, s the cos and sin of their angle, u the
+    input), in the operations of :meth:`CartPole._ode` (ad = a d, bg = b g), and ``y_next = x +
+    coef k``."""
+    for r in range(x.shape[0]):
+        bc = b * c[r]
+        det = ad - bc * bc
+        r1 = b * y[r, 3] * y[r, 3] * s[r] + u[r]
+        r2 = bg * s[r]
+        k[r, 0] = y[r, 1]
+        k[r, 1] = (d * r1 - bc * r2) / det
+        k[r, 2] = y[r, 3]
+        k[r, 3] = (a * r2 - bc * r1) / det
+        for i in range(4):
+            y_next[r, i] = x[r, i] + coef * k[r, i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _rk4_combine(x, k, h6):  # pragma: no cover
+    """``x + h6 (k1 + 2 k2 + 2 k3 + k4)``, summed in that order (2 k as k + k: exact, in x's dtype)."""
+    out = np.empty_like(x)
+    for r in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            out[r, i] = x[r, i] + h6 * (k[0, r, i] + (k[1, r, i] + k[1, r, i]) + (k[2, r, i] + k[2, r, i]) + k[3, r, i])
+    return out
