@@ -337,6 +337,16 @@ class CartPole:
             return out
         return torch.stack([z_d, z_dd, phi_d, phi_dd], -1)
 
+    def _rk4_scalars(self, dtype: np.dtype) -> tuple:
+        """The Python scalars of RK4 and of _ode in ``dtype``, as NumPy takes them for arrays of it:
+        the stage coefficients (h/2, h/2, h, 0), (b, d, a, a d, b g) and h / 6 (made once per dtype)."""
+        cache = self.__dict__.setdefault("_rk4_cache", {})
+        if dtype not in cache:
+            f, h, a, b, d, g = dtype.type, self.dt, self._a, self._b, self._d, self._g
+            cache[dtype] = (tuple(f(c) for c in (0.5 * h, 0.5 * h, h, 0.0)),
+                            tuple(f(c) for c in (b, d, a, a * d, b * g)), f(h / 6.0))
+        return cache[dtype]
+
     def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
                       device: torch.device | str | None = None) -> torch.Tensor:
         """Initial states s0 = ``config.initial_state`` ([-1.15, 0, 0, 0]), plus optional noise.
@@ -391,14 +401,11 @@ class CartPole:
             x, un = state.numpy(), u.numpy()
             k, y = np.empty((4,) + x.shape, dtype=x.dtype), np.empty((4,) + x.shape, dtype=x.dtype)
             y[0] = x
-            # the Python scalars of _ode in the state's dtype, as NumPy takes them
-            a, b, d, g = self._a, self._b, self._d, self._g
-            f = x.dtype.type
-            for i, coef in enumerate((0.5 * h, 0.5 * h, h, 0.0)):
+            coefs, ode, h6 = self._rk4_scalars(x.dtype)
+            for i in range(4):
                 phi = y[i][:, 2]
-                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, f(coef), f(b), f(d), f(a), f(a * d), f(b * g),
-                           k[i], y[(i + 1) % 4])
-            return torch.from_numpy(_rk4_combine(x, k, f(h / 6.0)))
+                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, coefs[i], *ode, k[i], y[(i + 1) % 4])
+            return torch.from_numpy(_rk4_combine(x, k, h6))
         k1 = self._ode(state, u)
         k2 = self._ode(state + 0.5 * h * k1, u)
         k3 = self._ode(state + 0.5 * h * k2, u)
