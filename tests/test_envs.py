@@ -264,7 +264,8 @@ def test_cartpole_batched_step_equals_per_row_step():
 @pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-14), (torch.float32, 2e-6)])
 def test_cartpole_compiled_step_equals_the_torch_step(dtype, tol):
     """The CPU step without autograd (compiled RK4, NumPy's cos and sin) and the torch step
-    (taken when the state requires grad) agree, in float64 and float32; the dtype is kept."""
+    (taken when the state requires grad) agree, in float64 and float32, and so do the stage
+    costs; the dtype is kept."""
     task = CartPole()
     g = torch.Generator().manual_seed(5)
     x = (torch.randn(33, 4, generator=g, dtype=f64) * torch.tensor([1.0, 2.0, 3.0, 5.0], dtype=f64)).to(dtype)
@@ -273,6 +274,9 @@ def test_cartpole_compiled_step_equals_the_torch_step(dtype, tol):
     reference = task.step(x.clone().requires_grad_(True), u).detach()
     assert host.dtype == dtype and host.shape == (33, 4)
     torch.testing.assert_close(host, reference, rtol=tol, atol=tol)
+    cost = task.stage_cost(x, u)  # (39), compiled likewise
+    assert cost.dtype == dtype
+    torch.testing.assert_close(cost, task.stage_cost(x.clone().requires_grad_(True), u).detach(), rtol=tol, atol=tol)
 
 
 def test_cartpole_step_does_not_clip():

@@ -438,8 +438,11 @@ class CartPole:
                                torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device))
         _, s_ref, q = self._cost_data
         if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
-            # numpy: the same arithmetic (equal to the bit), without torch's per-operation overhead
+            # compiled (NumPy for mixed dtypes): the same arithmetic, equal to the bit, without
+            # torch's per-operation overhead
             x, u, r, w = state.numpy(), action.numpy(), s_ref.numpy(), q.numpy()
+            if x.dtype == u.dtype:
+                return torch.from_numpy(_stage_cost(x, u, r, w, x.dtype.type(self.config.action_weight)))
             return torch.from_numpy(((x - r) ** 2 * w).sum(-1) + self.config.action_weight * (u[:, 0] ** 2))
         return ((state - s_ref) ** 2 * q).sum(-1) + self.config.action_weight * (action[:, 0] ** 2)
 
@@ -587,4 +590,19 @@ def _rk4_combine(x, k, h6):  # pragma: no cover
     for r in range(x.shape[0]):
         for i in range(x.shape[1]):
             out[r, i] = x[r, i] + h6 * (k[0, r, i] + (k[1, r, i] + k[1, r, i]) + (k[2, r, i] + k[2, r, i]) + k[3, r, i])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _stage_cost(x, u, r, w, rho):  # pragma: no cover
+    """(39) per row, ``sum_i (x_i - r_i)^2 w_i + rho u_0^2`` in x's dtype, the sum from the first
+    entry on as NumPy's ``sum(-1)`` takes it over four entries."""
+    out = np.empty(x.shape[0], dtype=x.dtype)
+    for b in range(x.shape[0]):
+        e = x[b, 0] - r[0]
+        acc = e * e * w[0]
+        for i in range(1, x.shape[1]):
+            e = x[b, i] - r[i]
+            acc += e * e * w[i]
+        out[b] = acc + rho * (u[b, 0] * u[b, 0])
     return out
