@@ -320,21 +320,16 @@ class CartPole:
         return self._ode(state, action[:, 0].to(state.dtype))
 
     def _ode(self, x, u):
-        """(37) for torch tensors or numpy arrays (the same arithmetic on either)."""
-        xp = np if isinstance(x, np.ndarray) else torch
+        """(37) for torch tensors (its CPU form without autograd: :func:`_rk4_stage`)."""
         a, b, d, g = self._a, self._b, self._d, self._g
         z_d, phi, phi_d = x[:, 1], x[:, 2], x[:, 3]
-        c, s = xp.cos(phi), xp.sin(phi)
+        c, s = torch.cos(phi), torch.sin(phi)
         bc = b * c
         det = a * d - bc * bc
         r1 = b * phi_d * phi_d * s + u
         r2 = b * g * s
         z_dd = (d * r1 - bc * r2) / det
         phi_dd = (a * r2 - bc * r1) / det
-        if xp is np:  # columns in place: np.stack costs more than the arithmetic on small batches
-            out = np.empty_like(x)
-            out[:, 0], out[:, 1], out[:, 2], out[:, 3] = z_d, z_dd, phi_d, phi_dd
-            return out
         return torch.stack([z_d, z_dd, phi_d, phi_dd], -1)
 
     def _rk4_scalars(self, dtype: np.dtype) -> tuple:
@@ -589,7 +584,8 @@ def _rk4_combine(x, k, h6):  # pragma: no cover
     out = np.empty_like(x)
     for r in range(x.shape[0]):
         for i in range(x.shape[1]):
-            out[r, i] = x[r, i] + h6 * (k[0, r, i] + (k[1, r, i] + k[1, r, i]) + (k[2, r, i] + k[2, r, i]) + k[3, r, i])
+            two_k2, two_k3 = k[1, r, i] + k[1, r, i], k[2, r, i] + k[2, r, i]
+            out[r, i] = x[r, i] + h6 * (k[0, r, i] + two_k2 + two_k3 + k[3, r, i])
     return out
 
 
