@@ -1006,12 +1006,11 @@ class FixedThetaMPC:
             self._weights = (self._ops.array(self.W), self._ops.array(self.P))
         x0_c, X_ref, t0_c, T_ref, cw, X, T = self._maps
         ops = self._ops
+        z_ref, x_ref = ops.array(self.z_ref), ops.array(self.x_ref)
         if refs is None:
-            z_ref, x_ref, V0 = (ops.array(t) for t in (self.z_ref, self.x_ref, self.V0))
-            ref = ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
-        else:
-            nz = self.z_ref.shape[1]
-            z_ref, x_ref, V0, ref = refs[:, :nz], refs[:, nz:-1], refs[:, -1], refs[:, None, :-1]
+            V0, ref = ops.array(self.V0), ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
+        else:  # [z_ref, x_ref] side by side already
+            V0, ref = refs[:, -1], refs[:, None, :-1]
         x0 = ops.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
         t0 = ops.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
