@@ -305,6 +305,31 @@ def test_a_non_finite_step_update_stops_the_batch_and_restores_it(monkeypatch, p
     assert torch.equal(tr.theta_tilde, before) and tr.batch == 1
 
 
+@pytest.mark.parametrize("update", ["step", "batch"])
+def test_an_affine_cost_reuses_the_batch_solver_with_the_same_results(monkeypatch, update):
+    """cost_affine (LQR: theta = x_ref, u_ref, V0): a batch moves the last whole batch's
+    FixedThetaMPC to its rows instead of forming a new one; the training is the same to the
+    bit as forming it anew every batch, and a failed batch does not hand its solver on."""
+    agents = [AgentSpec("param", 0, 0.1), AgentSpec("variance", 1, 0.1)]
+    reused, fresh = short_trainer("lqr", agents, update=update), short_trainer("lqr", agents, update=update)
+    assert reused.mpc.cost_affine and reused.mpc is not fresh.mpc
+    solvers = []
+    for _ in range(3):
+        fresh._reusable = None  # forces MPC.at every batch
+        reused.run_batch(), fresh.run_batch()
+        solvers.append(reused._prepared)
+        assert torch.equal(reused.theta_tilde, fresh.theta_tilde)
+        assert torch.equal(reused.last_td, fresh.last_td) and torch.equal(reused.last_grad_q, fresh.last_grad_q)
+    assert solvers[0] is solvers[1] is solvers[2] and fresh._prepared is not solvers[0]
+    from torch_mpcrl.envs.lqr import LQR
+
+    real = LQR.stage_cost
+    monkeypatch.setattr(LQR, "stage_cost", lambda self, s, a: real(self, s, a) * float("nan"))
+    with pytest.raises(TrainingError, match="non-finite theta update"):
+        reused.run_batch()
+    assert reused._reusable is None
+
+
 def test_optimiser_settings_are_validated():
     one = [AgentSpec("none", 0, 0.0)]
     with pytest.raises(ValueError, match="optimizer"):

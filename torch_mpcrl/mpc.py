@@ -950,15 +950,15 @@ class FixedThetaMPC:
             self._set_offsets()  # the weights did not move (and were checked): H and its factorisations stay
             return
         mpc._check_weights(W)
-        self.W, self.P = W, P
-        self._ref_maps = None
-        self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]],
-                                    device=W.device)
         H = prog.hessian(W, P)
         L, info = torch.linalg.cholesky_ex(H)
         if bool((info != 0).any()):
             rows = torch.nonzero(info != 0).flatten().tolist()
             raise ValueError(f"the reduced Hessian of the MPC is not positive definite in batch rows {rows}")
+        self.W, self.P = W, P  # only now: the comparison above must see the weights H was formed from
+        self._ref_maps = None
+        self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]],
+                                    device=W.device)
         self.H, self.L = H, L
         disc, N, k, m = prog.disc, prog.N, prog.k, prog.m
         R = self.rows

@@ -360,6 +360,7 @@ class LockstepQLearning:
         self.exploration_cost = torch.zeros(A, dtype=dtype, device=device)
         self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32)
         self.previous_states = self.state[:, None, :].clone()  # (A, K, n) for variance_states
+        self._prepared = self._reusable = None  # the batch's FixedThetaMPC, and the last whole batch's
 
     @property
     def theta_tilde(self) -> torch.Tensor:
@@ -453,9 +454,17 @@ class LockstepQLearning:
         except MPCSolveError as err:
             self._fail(err, err.rows, self.state, 0)
         greedy, v_bar = sol.action, sol.value
-        self._prepared = None
+        prepared, self._reusable, self._prepared = self._reusable, None, None
         if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
-            self._prepared = mpc.at(torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde]))
+            rows = torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde])
+            if (mpc.cost_affine and prepared is not None and prepared.mpc is mpc and prepared.rows == rows.shape[0]
+                    and prepared.prog is mpc._program(rows.dtype, rows.device)):
+                # an affine cost: the last batch's Jacobian holds, its factorisations too where the
+                # weights did not move (the references-only theta of the LQR task: 3 ms -> 30 us)
+                prepared.update(rows)
+                self._prepared = prepared
+            else:
+                self._prepared = mpc.at(rows)
         # the batch's records, one entry per step (stacked to (A, b, ...) after the loop)
         states, actions, costs, values, tds, grads = [], [], [], [], [], []  # grads: grad_theta Q
         s = self.state
@@ -507,6 +516,7 @@ class LockstepQLearning:
         self.history.append({"states": states.float(), "actions": actions.float()})
         self.previous_states = states
         self.batch += 1
+        self._reusable = self._prepared  # only a batch that ran to its end hands its solver on
         return BatchLog(
             batch=self.batch - 1, global_step=self.global_step, cost=costs.sum(1),
             update_norm=(self.theta_tilde - self.theta).norm(dim=1),
@@ -660,6 +670,7 @@ class LockstepQLearning:
         for i, ds in self.datasets.items():
             ds.load_state_dict(sd["datasets"][i])
         self.history = list(sd["history"])
+        self._reusable = None  # the next batch forms its solver anew, as a fresh trainer would
         self.mpc.solver_stats.update(sd["solver_stats"])
         if "optim" in sd:
             self._load_optim_state(sd["optim"])
