@@ -27,7 +27,7 @@ starting at theta0, no input bounds.
      plus one V call at the batch start.
      torch.set_num_threads(1), and also with torch's default thread count.
 
-Run:  python benchmarks/vs_mpcrl.py      (about 2 minutes on 2 cores; needs the `bench` extra)
+Run:  python benchmarks/vs_mpcrl.py      (about 30 s on 2 cores; needs the `bench` extra)
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ try:  # keep casadi's legacy numpy behaviour (what mpcrl 1.4.1 is written for) w
 except AttributeError:
     pass
 STEPS = 200  # mpcrl steps per round (one episode)
-ROUNDS = 3
+ROUNDS = 5  # the medians of 3 moved by ~10 % from run to run on the shared machine
 N_DRAWS = 20
 # CasADi solvers for mpcrl's MPC: ipopt (csnlp's default NLP solver, the usual mpcrl setup) and
 # OSQP through CasADi's conic interface (the fastest of qrqp, qpOASES, DAQP, OSQP and ipopt in a
