@@ -454,13 +454,13 @@ class LockstepQLearning:
         except MPCSolveError as err:
             self._fail(err, err.rows, self.state, 0)
         greedy, v_bar = sol.action, sol.value
-        prepared, self._reusable, self._prepared = self._reusable, None, None
+        prepared, self._reusable = self._reusable, None  # from the last batch that ran to its end
+        self._prepared = None
         if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
             rows = torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde])
-            if (mpc.cost_affine and prepared is not None and prepared.mpc is mpc and prepared.rows == rows.shape[0]
-                    and prepared.prog is mpc._program(rows.dtype, rows.device)):
-                # an affine cost: the last batch's Jacobian holds, its factorisations too where the
-                # weights did not move (the references-only theta of the LQR task: 3 ms -> 30 us)
+            if mpc.cost_affine and prepared is not None:
+                # the same MPC and 3A rows; an affine cost: the last batch's Jacobian holds, its
+                # factorisations too where the weights did not move (the LQR task: 3 ms -> 30 us)
                 prepared.update(rows)
                 self._prepared = prepared
             else:
