@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import train  # noqa: E402
-from torch_mpcrl.results import summarise  # noqa: E402
+from torch_mpcrl.training.results import summarise  # noqa: E402
 
 CHOICES = {
     "literal": [],

@@ -5,7 +5,7 @@
     python benchmarks/readings.py --env lqr --learn-model --update gauss-newton --saturation componentwise norm
     python benchmarks/readings.py summarise docs/runs/lqr-readings-*   # markdown table of run folders
 
-Drives :class:`torch_mpcrl.qlearning.LockstepQLearning` directly (one process,
+Drives :class:`torch_mpcrl.training.LockstepQLearning` directly (one process,
 all agents in lockstep) and writes ``config.json`` and ``results.json`` (the
 format of train.py's, with ``saturation`` in ``settings``) into a new folder
 under ``--out``. Agents are independent of the agents beside them, so the
@@ -27,8 +27,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torch_mpcrl.envs import make  # noqa: E402
 from torch_mpcrl.explore import make_explorer  # noqa: E402
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError  # noqa: E402
-from torch_mpcrl.results import format_table, write_json  # noqa: E402
+from torch_mpcrl.training import AgentSpec, LockstepQLearning, TrainingError  # noqa: E402
+from torch_mpcrl.training.results import format_table, write_json  # noqa: E402
 
 
 BOUNDED = ("variance", "variance-randdir")

@@ -42,7 +42,7 @@ import torch
 
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 PAPER = ("variance", "param", "action")
 PROTOCOLS = {  # name: (env, explorers, seeds, target seconds or None)

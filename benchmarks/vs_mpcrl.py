@@ -48,7 +48,7 @@ from mpcrl import exploration as E
 from mpcrl.optim import GradientDescent
 
 from torch_mpcrl.envs import make
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 DEFAULT_THREADS = torch.get_num_threads()
 try:  # keep casadi's legacy numpy behaviour (what mpcrl 1.4.1 is written for) without its notice

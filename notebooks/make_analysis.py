@@ -95,7 +95,7 @@ CELLS = [
 
         from torch_mpcrl.envs import make
         from torch_mpcrl.idw import IDWVariance
-        from torch_mpcrl.results import PAPER_TABLES, format_table, summarise
+        from torch_mpcrl.training.results import PAPER_TABLES, format_table, summarise
 
         torch.set_default_dtype(torch.float64)  # as train.py
         plt.rcParams.update({"figure.dpi": 80, "axes.grid": True, "grid.alpha": 0.3})
@@ -378,7 +378,7 @@ CELLS = [
         the greedy run with the learned parameters (exploitation), mean (std) and median
         over seeds, with the paper's row beside it.  The paper's exploration costs are
         for the full runs (LQR 25 x 200 steps, cart pendulum 1000 x 300); shorter runs
-        are not comparable with them.  First `torch_mpcrl.results.format_table`, then the
+        are not comparable with them.  First `torch_mpcrl.training.results.format_table`, then the
         same numbers as a Markdown table and a matplotlib table.
     '''),
     code('''

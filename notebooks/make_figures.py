@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
-from torch_mpcrl.results import PAPER_TABLES  # noqa: E402
+from torch_mpcrl.training.results import PAPER_TABLES  # noqa: E402
 
 ORDER = ["variance", "variance-nograd", "param", "action", "none"]
 

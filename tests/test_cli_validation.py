@@ -256,7 +256,7 @@ def test_ctrl_c_during_start_up_gives_one_line_and_no_run_folder(tmp_path):
 
 def test_ctrl_c_in_the_exploitation_run_keeps_the_training_and_resume_finishes(finished_run, tmp_path,
                                                                               monkeypatch, capsys):
-    from torch_mpcrl.qlearning import LockstepQLearning
+    from torch_mpcrl.training import LockstepQLearning
 
     real = LockstepQLearning.exploit
 

@@ -13,7 +13,7 @@ from gymnasium.vector import AutoresetMode
 
 import torch_mpcrl
 from torch_mpcrl.envs import from_gymnasium, make
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 IDS = {"torch_mpcrl/LQR-v0": "lqr", "torch_mpcrl/CartPendulum-v0": "cartpole"}
 #: what check_env may say about the paper's spaces: unbounded states (both) and inputs (LQR has none)

@@ -10,7 +10,8 @@ import torch
 from torch_mpcrl.envs import ENVS, make
 from torch_mpcrl.explore import EXPLORERS, VarianceExploration
 from torch_mpcrl.idw import IDWVariance
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning, TrainingError, p_step_targets, td_error
+from torch_mpcrl.training import AgentSpec, LockstepQLearning, TrainingError
+from torch_mpcrl.training.qlearning import p_step_targets, td_error
 
 DT = torch.float64
 
@@ -203,7 +204,7 @@ def test_sgd_optimiser_is_equation_14(update):
 
 def test_gauss_newton_step_is_a_regularised_least_squares_solve():
     import numpy as np
-    from torch_mpcrl.qlearning import gauss_newton_step
+    from torch_mpcrl.training.qlearning import gauss_newton_step
     gen = torch.Generator().manual_seed(0)
     grads, deltas = torch.randn(2, 9, 4, generator=gen, dtype=DT), torch.randn(2, 9, generator=gen, dtype=DT)
     d = gauss_newton_step(grads, deltas, 1e-3)

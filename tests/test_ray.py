@@ -22,7 +22,7 @@ pytest.importorskip("ray.tune")
 
 import train  # noqa: E402
 from torch_mpcrl.cluster import check_cluster_options, split_groups  # noqa: E402
-from torch_mpcrl.qlearning import AgentSpec  # noqa: E402
+from torch_mpcrl.training import AgentSpec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # 3 agents (the paper's explorers, one seed), 6 batches of 20 steps; groups of 2: g000 = variance, param; g001 = action

@@ -17,7 +17,7 @@ from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
 from torch_mpcrl import mpc as mpc_module
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, QuadraticCost, SoftConstraints
-from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 DT = torch.float64
 

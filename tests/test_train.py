@@ -124,7 +124,7 @@ def test_sigma_sweep_marks_the_best_sigma(tmp_path):
 def test_cli_results_equal_a_directly_driven_trainer(lqr_run):
     """The refactor keeps the built-in results: train.py == LockstepQLearning driven by hand (to 1e-12)."""
     from torch_mpcrl.envs import make
-    from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+    from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
     run_dir, _ = lqr_run
     results = json.loads((run_dir / "results.json").read_text())
@@ -221,7 +221,7 @@ def test_the_example_trains_from_python_and_through_train_py(tmp_path):
 
 def test_cartpole_cli_results_equal_a_directly_driven_trainer(tmp_path):
     from torch_mpcrl.envs import make
-    from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
+    from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
     run_cli("--env", "cartpole", "--explore", "param", "--seeds", "2", "--batches", "2", "--p", "5",
             "--task-option", "episode_length=15", "--exploitation-steps", "10", "--logdir", str(tmp_path),
@@ -243,7 +243,7 @@ def test_cartpole_cli_results_equal_a_directly_driven_trainer(tmp_path):
 def test_a_users_task_interrupted_through_the_cli_resumes_exactly(tmp_path, monkeypatch, capsys):
     import signal
 
-    from torch_mpcrl.qlearning import LockstepQLearning
+    from torch_mpcrl.training import LockstepQLearning
 
     argv = ["--env", "examples.mass_spring:make_task", "--task-option", "episode_length=10", "--explore", "all",
             "--batches", "3", "--save-every", "1", "--no-progress"]

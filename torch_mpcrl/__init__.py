@@ -12,7 +12,8 @@ from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.mpc import MPC, Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
 from torch_mpcrl.qp import NativeQP, QPSolveError
 from torch_mpcrl.task import Task, TaskDefaults, check_task
-from torch_mpcrl.training import TrainResult, train
+from torch_mpcrl.training import (AgentSpec, Interrupted, LockstepQLearning, OptionsError, RunFolderError,
+                                  TrainingError, TrainOptions, TrainResult, train)
 from torch_mpcrl import envs  # noqa: E402  (torch_mpcrl.envs.make works after import torch_mpcrl)
 
 __all__ = [

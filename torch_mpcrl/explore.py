@@ -48,6 +48,7 @@ __all__ = [
     "saturate",
     "EXPLORERS",
     "make_explorer",
+    "gaussian_steps",
 ]
 
 
@@ -73,7 +74,7 @@ def _gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], lik
     return torch.stack(rows).to(like.device)
 
 
-def _gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator],
+def gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator],
                    like: torch.Tensor) -> torch.Tensor:
     """The rows of ``steps`` successive :func:`_gaussian` calls at once, (A, steps, *shape).
 
@@ -129,7 +130,7 @@ class ActionNoise(NoExploration):
 
     def act(self, action, generators, noise=None):
         """Greedy action (A, m) -> noisy action; ``noise`` (A, m): standard normals drawn ahead
-        (:func:`_gaussian_steps`), else drawn here from ``generators``."""
+        (:func:`gaussian_steps`), else drawn here from ``generators``."""
         noisy = action + self.sigma * (_gaussian(action.shape[1:], generators, action) if noise is None else noise)
         if self.low is not None:
             noisy = torch.maximum(noisy, self.low.to(noisy))

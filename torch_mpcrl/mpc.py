@@ -370,6 +370,11 @@ class MPC(torch.nn.Module):
         """pi_theta(s) = u_0 of (6), (B, m), differentiable through the solver."""
         return self._solve(state, None, theta, differentiable_action=True).action
 
+    @property
+    def structured(self) -> bool:
+        """True when (5) is solved by the structured reduction (theta only in the cost): :meth:`at` is available."""
+        return self._structured
+
     def at(self, theta: torch.Tensor) -> "FixedThetaMPC":
         """The MPC at fixed parameter rows (R, p), for many fast solves: :class:`FixedThetaMPC`."""
         return FixedThetaMPC(self, theta)
@@ -1352,7 +1357,7 @@ class _Program:
 
 
 @contextlib.contextmanager
-def _one_thread():
+def one_thread():
     """Run the solver's small kernels on one intra-op thread, then restore the caller's count.
 
     On a shared machine, torch's default thread pool made these small batched kernels
@@ -1543,3 +1548,6 @@ def _check_soft(soft: SoftConstraints, n: int, m: int) -> SoftConstraints:
     if np.any(psi_N < 0):
         raise ValueError("terminal penalties psi_N must be >= 0")
     return SoftConstraints(C, D, e, psi, C_N, e_N, psi_N)
+
+
+_one_thread = one_thread

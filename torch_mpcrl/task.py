@@ -27,6 +27,8 @@ from typing import Literal, Protocol, runtime_checkable
 
 import torch
 
+from torch_mpcrl.mpc import MPC
+
 __all__ = ["Task", "TaskDefaults", "check_task"]
 
 
@@ -87,7 +89,7 @@ class TaskDefaults:
 
 @runtime_checkable
 class Task(Protocol):
-    """A learning task for :class:`~torch_mpcrl.qlearning.LockstepQLearning` and :func:`torch_mpcrl.train`.
+    """A learning task for :class:`~torch_mpcrl.training.LockstepQLearning` and :func:`torch_mpcrl.train`.
 
     Attributes
     ----------
@@ -172,8 +174,6 @@ def check_task(task: object, probe: bool = True) -> None:
     ValueError
         Listing every value out of range or result of a wrong shape or dtype.
     """
-    from torch_mpcrl.mpc import MPC
-
     missing, typed = [], []
     for name, (types, what) in _ATTRIBUTES.items():
         if not hasattr(task, name):

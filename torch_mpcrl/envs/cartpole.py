@@ -91,8 +91,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds,
-                              quadratic_cost_type)
+from torch_mpcrl.envs._common import _check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds
+from torch_mpcrl.mpc import MPC, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["Config", "CartPole"]
@@ -537,7 +537,7 @@ class CartPole:
         theta_c = theta[:, 16:17]
         z_ref = torch.cat([theta_c, theta.new_zeros(b, 4)], dim=1)
         P = torch.tensor(self._P, dtype=theta.dtype, device=theta.device).expand(b, 4, 4)  # a copy: Ray may unpickle _P read-only
-        return quadratic_cost_type()(
+        return QuadraticCost(
             stage_weight=W,
             stage_ref=z_ref,
             terminal_weight=P,
@@ -548,8 +548,6 @@ class CartPole:
     @functools.cached_property
     def mpc(self):
         """The parametric MPC (40) as a ``torch_mpcrl.mpc.MPC`` (built once, cached)."""
-        from torch_mpcrl.mpc import MPC
-
         A, B = self.prediction_model()
         u_max = [self.config.action_max]
         return MPC(A, B, horizon=self.horizon, cost=self.cost, theta0=self.theta0,

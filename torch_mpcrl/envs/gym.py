@@ -70,6 +70,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from torch_mpcrl.envs.registry import make
+from torch_mpcrl.mpc import MPC
 from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["from_gymnasium", "GymnasiumTask", "TaskEnv", "LQREnv", "CartPendulumEnv", "GYM_IDS"]
@@ -164,6 +166,11 @@ class GymnasiumTask:
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""
         self._resets = int(sd["resets"])
+
+    def reset_run(self) -> None:
+        """Start over as a new task would (:func:`torch_mpcrl.train` calls it at the start of a new run, so the
+        same call on the same task object twice gives the same result): the reset counter back to 0."""
+        self._resets, self._obs, self._pending, self._t = 0, None, None, 0
 
     # ------------------------------------------------------------------ internals
     def _state(self, obs) -> torch.Tensor:
@@ -285,8 +292,6 @@ def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[
         For mismatched sizes (observation vs ``mpc.n_state``, action space vs ``mpc.n_action``,
         bounds), a ``VectorEnv`` that resets on the next step, or a bad option.
     """
-    from torch_mpcrl.mpc import MPC
-
     if not isinstance(mpc, MPC):
         raise TypeError(f"mpc must be a torch_mpcrl.MPC; got {type(mpc).__name__}")
     if isinstance(envs, gymnasium.Env):
@@ -350,8 +355,6 @@ class TaskEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, task: str | Any = "lqr", **config: Any) -> None:
-        from torch_mpcrl.envs import make
-
         self.task = make(task, **config) if isinstance(task, str) else task
         n, m = self.task.n_state, self.task.n_action
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)

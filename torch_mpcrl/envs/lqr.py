@@ -65,8 +65,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs import (_check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds,
-                              quadratic_cost_type)
+from torch_mpcrl.envs._common import _check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds
+from torch_mpcrl.mpc import MPC, LinearModel, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["Config", "LQR", "symmetric_matrix"]
@@ -429,7 +429,7 @@ class LQR:
             self._weights = (key, self.config.stage_cost_scale * torch.eye(4, **kw),
                              torch.tensor(self._P, **kw))  # a copy: Ray may unpickle _P read-only
         _, W, P = self._weights
-        return quadratic_cost_type()(
+        return QuadraticCost(
             stage_weight=W.expand(b, 4, 4),
             stage_ref=theta[:, :4],
             terminal_weight=P.expand(b, 2, 2),
@@ -440,8 +440,6 @@ class LQR:
     @functools.cached_property
     def mpc(self):
         """The parametric MPC (36) as a ``torch_mpcrl.mpc.MPC`` (built once, cached)."""
-        from torch_mpcrl.mpc import MPC
-
         A0, B0 = self.prediction_model()
         return MPC(A0, B0, horizon=self.horizon, cost=self.cost, theta0=self.theta0,
                    theta_names=self.theta_names, gamma=self.gamma, u_min=None, u_max=None, c=None,
@@ -456,8 +454,6 @@ class LQR:
         LinearModel
             ``A`` (B, 2, 2), ``B`` (B, 2, 2), ``c`` (B, 2), differentiable in ``theta``.
         """
-        from torch_mpcrl.mpc import LinearModel
-
         _check_batch(theta, 15, "theta")
         b = theta.shape[0]
         return LinearModel(theta[:, 5:9].reshape(b, 2, 2), theta[:, 9:13].reshape(b, 2, 2), theta[:, 13:15])

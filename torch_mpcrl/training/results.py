@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -11,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["PAPER_TABLES", "summarise", "format_table", "write_json", "read_json", "finished_results",
-           "trajectory_figure"]
+           "trajectory_figure", "TrainResult"]
 
 #: Tables I and II: explorer -> (sigma, exploration mean, std, exploitation mean, std).
 PAPER_TABLES: dict[str, dict[str, tuple[float, float, float, float, float]]] = {
@@ -163,3 +164,41 @@ def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_name
     axes[-1, 0].set_xlabel("time step")
     fig.tight_layout()
     return fig
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train` returns.
+
+    Attributes
+    ----------
+    records : list of dict
+        One per agent, as in ``results.json``: ``name``, ``explore``, ``seed``,
+        ``sigma``, ``exploration_cost``, ``exploitation_cost``, ``steps``,
+        ``exploitation_steps``, ``theta``.
+    run_dir : pathlib.Path
+        The run folder.
+    env : str
+        The task's name.
+    theta_names : list of str
+        Names of the entries of ``theta``.
+    settings : dict
+        The resolved settings (batch length, p, alpha, update, ...).
+    trainer : LockstepQLearning or None
+        The trainer after the run; None when ``resume`` named a run that had
+        already finished (nothing was run or written then).
+    already_finished : bool
+        ``resume`` named a finished run.
+    """
+
+    records: list[dict]
+    run_dir: Path
+    env: str
+    theta_names: list[str]
+    settings: dict
+    trainer: Any = None
+    already_finished: bool = False
+
+    def table(self) -> str:
+        """The Table I/II-style summary of :func:`torch_mpcrl.results.format_table`."""
+        return format_table(self.records, self.env)

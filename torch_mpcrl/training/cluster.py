@@ -52,11 +52,14 @@ from typing import Any
 
 import numpy as np
 
-from torch_mpcrl.qlearning import AgentSpec
-from torch_mpcrl.results import finished_results, read_json, trajectory_figure, write_json
+from torch_mpcrl.training.agents import agent_specs
+from torch_mpcrl.training.loop import run_context, run_local
+from torch_mpcrl.training.options import OptionsError, TrainOptions
+from torch_mpcrl.training.qlearning import AgentSpec, TrainingError
+from torch_mpcrl.training.results import TrainResult, finished_results, read_json, trajectory_figure, write_json
+from torch_mpcrl.training.run_folder import Interrupted, RunFolderError, new_run_dir, read_run_config
 
-__all__ = ["train_on_ray", "check_cluster_options", "split_groups", "is_cluster_run", "CLUSTER_FILE",
-           "GroupFailed"]
+__all__ = ["train_on_ray", "check_ray", "split_groups", "is_cluster_run", "CLUSTER_FILE", "GroupFailed"]
 
 CLUSTER_FILE = "cluster.json"
 _MAX_FAILURES = 3
@@ -71,21 +74,13 @@ def is_cluster_run(run_dir: str | os.PathLike | None) -> bool:
     return run_dir is not None and (Path(run_dir) / CLUSTER_FILE).is_file()
 
 
-def check_cluster_options(ray: str | None, agents_per_worker: Any, flag=lambda name: name) -> list[str]:
-    """Problems with the cluster options, one message each (empty when all is well); ``flag`` spells a name."""
-    out = []
-    if isinstance(agents_per_worker, bool) or not isinstance(agents_per_worker, int) or agents_per_worker < 1:
-        out.append(f"{flag('agents_per_worker')} must be an integer >= 1; got {agents_per_worker!r}")
-    if ray is not None:
-        if not isinstance(ray, str):
-            out.append(f"{flag('ray')} must be a string: '' (a local Ray), 'auto' or a cluster address; got {ray!r}")
-        else:
-            try:
-                import ray as _ray  # noqa: F401
-                from ray import tune as _unused  # noqa: F401
-            except ImportError:
-                out.append(f"{flag('ray')} needs Ray Tune: pip install -e \".[ray]\" (or pip install \"ray[tune]\")")
-    return out
+def check_ray() -> None:
+    """Raise :class:`OptionsError` (naming the ``ray`` option) if Ray Tune cannot be imported."""
+    try:
+        import ray as _ray  # noqa: F401
+        from ray import tune as _unused  # noqa: F401
+    except ImportError:
+        raise OptionsError(['{ray} needs Ray Tune: pip install -e ".[ray]" (or pip install "ray[tune]")']) from None
 
 
 def split_groups(agents: Sequence[AgentSpec], agents_per_worker: int) -> list[list[AgentSpec]]:
@@ -105,30 +100,26 @@ def split_groups(agents: Sequence[AgentSpec], agents_per_worker: int) -> list[li
 
 
 # ----------------------------------------------------------------------------- the driver
-def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str, Any], *,
-                 trainer_options: Mapping[str, Any] | None = None, address: str | None = "",
-                 agents_per_worker: int = 1, logdir: str | os.PathLike = "runs",
-                 resume: str | os.PathLike | None = None, progress: bool = True, on_batch=None,
-                 agents: Sequence[AgentSpec] | None = None, max_failures: int = _MAX_FAILURES):
+def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *,
+                 trainer_options: Mapping[str, Any] | None = None, resume: str | os.PathLike | None = None,
+                 on_batch=None, agents: Sequence[AgentSpec] | None = None, max_failures: int = _MAX_FAILURES):
     """Train the agents of a run as lockstep groups on Ray; what :func:`torch_mpcrl.train` calls for ``ray=``.
 
     Parameters
     ----------
     task : Task
         The task; each trial gets its own copy (pickled).
-    options : mapping
-        The checked training options of :func:`~torch_mpcrl.train` (``explore``, ``seeds``, ...).
+    options : TrainOptions
+        The checked options of the run; ``options.ray`` is the address (``""`` or None: a new
+        local Ray on this machine's CPUs; ``"auto"``: the cluster running here (``ray start
+        --head``); else a cluster's address; an already initialised Ray is used as it is),
+        ``options.agents_per_worker`` the agents per lockstep group (one trial, one CPU; a
+        resume keeps the run's groups), ``logdir`` and ``progress`` as for a local run.
     run_config : mapping
         What ``config.json`` records (JSON values), as for a local run.
     trainer_options : mapping, optional
         Passed to every group's trainer (callables must pickle, e.g. with cloudpickle).
-    address : str or None
-        ``""`` or None: a new local Ray on this machine's CPUs; ``"auto"``: the cluster
-        running here (``ray start --head``); else a cluster's address. An already
-        initialised Ray (``ray.init`` in this process) is used as it is.
-    agents_per_worker : int
-        Agents per lockstep group (one trial, one CPU). A resume keeps the run's groups.
-    logdir, resume, progress
+    resume
         As for :func:`~torch_mpcrl.train`; the progress line counts agents done,
         agent-steps per second over the cluster and the time left.
     max_failures : int
@@ -153,9 +144,6 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     Interrupted
         When the run was stopped (Ctrl-C) before every group finished.
     """
-    from torch_mpcrl.training import (Interrupted, RunFolderError, TrainResult, _new_run_dir, agent_specs,
-                                      read_run_config)
-
     if on_batch is not None:
         raise ValueError("on_batch is not available with ray (the batches run in the workers); read the "
                          "run's TensorBoard scalars instead")
@@ -164,12 +152,10 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     if getattr(task, "num_envs", None) is not None:
         raise ValueError("a task over a fixed number of envs (one per agent) cannot be split into Ray groups; "
                          "give from_gymnasium an env factory")
-    problems = check_cluster_options(address, agents_per_worker)
-    if problems:
-        raise ValueError("; ".join(problems))
+    check_ray()
+    address, agents_per_worker = options.ray, options.agents_per_worker
     run_config = dict(run_config)
-    all_agents = agent_specs(task, options["explore"], options["seeds"], options["seed"], options["sigma"],
-                             options.get("sweep"))
+    all_agents = agent_specs(task, options)
     names = [a.name for a in all_agents]
 
     # --- the run folder: a new one with its groups, or the one to resume
@@ -193,7 +179,7 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
                                done.get("settings", {}), None, already_finished=True)
     else:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        run_dir = _new_run_dir(Path(logdir), f"{task.name}-{options['explore']}-{stamp}")
+        run_dir = new_run_dir(Path(options.logdir), f"{task.name}-{options.explore}-{stamp}")
         groups = {f"g{k:03d}": g for k, g in enumerate(split_groups(all_agents, agents_per_worker))}
         for name, group in groups.items():
             gdir = run_dir / "groups" / name
@@ -209,8 +195,9 @@ def train_on_ray(task: Any, options: Mapping[str, Any], run_config: Mapping[str,
     todo = [n for n in groups if finished_results(run_dir / "groups" / n) is None]
     if todo:
         try:
-            outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address, progress,
-                           max_failures, total_batches=options["batches"] or task.defaults.total_batches,
+            outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address,
+                           options.progress, max_failures,
+                           total_batches=options.batches or task.defaults.total_batches,
                            batch_length=int(task.batch_length))
         except KeyboardInterrupt:  # e.g. a second Ctrl-C while Tune stops its trials
             raise Interrupted("interrupted: each group keeps its newest checkpoint", run_dir,
@@ -286,7 +273,7 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
         storage = run_dir / "ray"
         storage.mkdir(exist_ok=True)
         k = 1 + len([p for p in storage.iterdir() if p.name.startswith("tune-")])
-        plan = {"run_dir": str(run_dir), "options": dict(options), "run_config": dict(run_config),
+        plan = {"run_dir": str(run_dir), "options": options, "run_config": dict(run_config),
                 "agents": {n: [dataclasses.asdict(a) for a in groups[n]] for n in todo}}
         trainable = tune.with_resources(
             tune.with_parameters(_trial, task=task, plan=plan, trainer_options=dict(trainer_options or {})),
@@ -295,7 +282,7 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
         per_group = {n: total_batches * batch_length * len(groups[n]) for n in groups}
         done_before = {n: per_group[n] for n in groups if n not in todo}
         callback = _Progress(per_group, {n: len(groups[n]) for n in groups}, done_before, total_agents,
-                             f"{run_config.get('env', task.name)}/{options['explore']} on Ray", progress)
+                             f"{run_config.get('env', task.name)}/{options.explore} on Ray", progress)
         tuner = tune.Tuner(
             trainable, param_space={"group": tune.grid_search(list(todo))},
             tune_config=tune.TuneConfig(num_samples=1, reuse_actors=False),
@@ -395,11 +382,8 @@ def _exclusive(folder: Path):
 
 
 def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None) -> None:
-    """One Tune trial: ``torch_mpcrl.train`` on one group's agents, in (and resumed from) the group's folder."""
+    """One Tune trial: one group's agents trained as a local run, in (and resumed from) the group's folder."""
     import torch
-
-    from torch_mpcrl.qlearning import TrainingError
-    from torch_mpcrl.training import RunFolderError, train
 
     name = config["group"]
     agents = [AgentSpec(**a) for a in plan["agents"][name]]
@@ -412,16 +396,14 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
         report_to_tune({"group": name, "agent_steps": trainer.global_step * len(agents), "finished": False,
                      "batch_cost_mean": float(log.cost.mean())})
 
-    kwargs = {k: opts[k] for k in ("explore", "seeds", "seed", "sigma", "batches", "alpha", "p", "max_samples",
-                                   "update", "noise_scale", "weighting", "variance_states", "beta_a", "omega",
-                                   "saturation", "optimizer", "project_bounds", "gn_regularisation",
-                                   "exploitation_steps", "save_every")}
-    kwargs.update(dict(agents[0].choices))  # a sweep's combination: the group's own setting
+    # a sweep's combination is the group's own setting; the group trains here, in its folder
+    group_options = dataclasses.replace(opts, sweep=None, ray=None, logdir=str(gdir.parent), progress=False,
+                                        **dict(agents[0].choices))
     with _exclusive(gdir):
         try:
-            result = train(task, **kwargs, trainer_options=trainer_options, agents=agents, logdir=gdir.parent,
-                           resume=gdir, progress=False, run_config=_group_config(plan["run_config"], name, agents),
-                           on_batch=report)
+            with run_context(group_options.seed):
+                result = run_local(task, group_options, _group_config(plan["run_config"], name, agents),
+                                   trainer_options=trainer_options, resume=gdir, on_batch=report, agents=agents)
         except (TrainingError, RunFolderError, ValueError, TypeError) as err:  # would repeat: not retried
             repeats = isinstance(err, TrainingError) and err.__cause__ is None  # a non-finite update comes back
             report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}",
@@ -434,8 +416,6 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
 # ----------------------------------------------------------------------------- one run folder
 def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
     """The groups' folders into the run's: TensorBoard runs moved up, results.json, trajectories.npz, figures."""
-    from torch_mpcrl.training import TrainResult
-
     results = {n: finished_results(run_dir / "groups" / n) for n in groups}
     records, settings = [], None
     for name, res in results.items():

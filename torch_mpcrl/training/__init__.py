@@ -1,0 +1,31 @@
+"""Training: Q-learning (14) with the paper's explorers for agents in lockstep, run folders, TensorBoard, Ray.
+
+Floors, lowest first (each module imports only from those above it in this list):
+
+=================  ===================================================================
+``options``        :class:`TrainOptions`, the one list of a run's options (no torch)
+``qlearning``      TD error (12)/(14), p-step targets (26), Gauss-Newton step, records
+``agents``         the agents, their generators, explorers and IDW data sets
+``optim``          the optimiser of theta_tilde
+``steps``          the MPC solves of one step
+``lockstep``       :class:`LockstepQLearning`, Algorithm 1 for agents in lockstep
+``results``        tables, results.json, figures, :class:`TrainResult`
+``run_folder``     run folders, config.json, checkpoints, Ctrl-C
+``logs``           TensorBoard scalars and figures
+``loop``           one run in this process, top to bottom
+``cluster``        the agents as lockstep groups on Ray Tune
+``api``            :func:`train`
+``cli``            ``train.py``'s command line, derived from :class:`TrainOptions`
+=================  ===================================================================
+"""
+
+from torch_mpcrl.training.api import train
+from torch_mpcrl.training.cluster import GroupFailed
+from torch_mpcrl.training.lockstep import LockstepQLearning
+from torch_mpcrl.training.options import OptionsError, TrainOptions
+from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
+from torch_mpcrl.training.results import TrainResult
+from torch_mpcrl.training.run_folder import Interrupted, RunFolderError
+
+__all__ = ["train", "TrainOptions", "OptionsError", "TrainResult", "TrainingError", "RunFolderError", "Interrupted",
+           "GroupFailed", "LockstepQLearning", "AgentSpec", "BatchLog"]
