@@ -83,7 +83,7 @@ def test_bad_flags_in_a_subprocess_give_one_line_exit_2_and_no_run_folder(argv, 
     (["--alpha", "inf"], "--alpha must be a finite number"),
     (["--alpha", "0"], "--alpha must be a finite number > 0"),
     (["--gn-regularisation", "nan"], "--gn-regularisation must be a finite number"),
-    (["--stage-cost-scale", "inf"], "--stage-cost-scale must be a finite number"),
+    (["--task-option", "stage_cost_scale=Infinity"], "--env lqr: stage_cost_scale must be a finite number > 0"),
     (["--threads", "100000"], "--threads must be between 1 and"),
     (["--threads", "0"], "--threads must be between 1 and"),
     (["--max-samples", "1000000000000"], "GiB of memory"),
@@ -95,13 +95,13 @@ def test_bad_flags_in_a_subprocess_give_one_line_exit_2_and_no_run_folder(argv, 
     (["--save-every", "0"], "--save-every must be an integer >= 1"),
     (["--p", "0"], "--p must be an integer >= 1"),
     (["--explore", "boltzmann"], "argument --explore: invalid choice"),
-    (["--env", "cartpole", "--stage-cost-scale", "0.5"], "--stage-cost-scale applies to --env lqr only"),
+    (["--env", "cartpole", "--task-option", "stage_cost_scale=0.5"], "unknown cartpole Config field(s) ['stage_cost_scale']"),
     (["--task-option", "horizon=0"], "--env lqr: horizon must be a positive integer"),
     (["--task-option", "colour=1"], "--env lqr: unknown lqr Config field(s) ['colour']"),
     (["--task-option", "novalue"], "expected KEY=VALUE"),
     (["--env", "no_such_module_xyz:make"], "--env no_such_module_xyz:make: cannot import"),
     (["--env", "torch_mpcrl.envs:no_such_factory"], "has no function 'no_such_factory'"),
-    (["--env", "torch_mpcrl.envs:quadratic_cost_type"], "is not a torch_mpcrl.Task: missing"),
+    (["--env", "torch_mpcrl.training:TrainOptions"], "is not a torch_mpcrl.Task: missing"),
 ])
 def test_bad_flags_give_one_line_exit_2_and_no_run_folder(argv, message, tmp_path, capsys):
     logdir = tmp_path / "runs"
@@ -115,9 +115,10 @@ def test_bad_flags_give_one_line_exit_2_and_no_run_folder(argv, message, tmp_pat
 
 @pytest.mark.parametrize("suffix, text, message", [
     (".json", '{"seeds": 2, "colour": "red"}', "unknown setting 'colour'"),
-    (".json", '{"seeds": "two"}', "seeds = 'two' is not valid (expected an integer)"),
+    (".json", '{"seeds": "two"}', "--seeds must be an integer; got 'two'"),
     (".json", '{"alpha": 1e999}', "--alpha must be a finite number"),
-    (".json", '{"explore": "boltzmann"}', "explore = 'boltzmann' is not valid (expected one of"),
+    (".json", '{"explore": "boltzmann"}', "--explore must be one of 'none', 'action'"),
+    (".yaml", 'seeds: 2\n', "settings files are TOML (.toml) or JSON"),
     (".json", '{"seeds": 2,', "not valid JSON"),
     (".json", '[1, 2]', "must hold a table/object"),
     (".toml", 'seeds = 0\n', "--seeds must be an integer >= 1"),
@@ -144,14 +145,14 @@ def test_config_files_set_defaults_and_flags_win(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text('env = "lqr"\nseeds = 3\nsigma = [0.05, 0.2]\nalpha = 1\nmax-samples = 100\n'
                    '[task]\nstage_cost_scale = 0.5\n')
-    args = train.parse_args(["--config", str(cfg), "--seeds", "2", "--logdir", str(tmp_path / "r")])
-    assert (args.env, args.seeds, args.sigma, args.alpha, args.max_samples) == ("lqr", 2, "0.05,0.2", 1.0, 100)
-    assert args.task_options == {"stage_cost_scale": 0.5}
-    assert train.make_task(args).config.stage_cost_scale == 0.5
+    cli, args = train.parse_args(["--config", str(cfg), "--seeds", "2", "--logdir", str(tmp_path / "r")])
+    assert (cli.env, args.seeds, args.sigma, args.alpha, args.max_samples) == ("lqr", 2, (0.05, 0.2), 1.0, 100)
+    assert cli.task_options == {"stage_cost_scale": 0.5}
+    assert train.make_task(cli).config.stage_cost_scale == 0.5
     js = tmp_path / "s.json"
     js.write_text(json.dumps({"env": "lqr", "task": {"horizon": 5}, "explore": "all"}))
-    args = train.parse_args(["--config", str(js), "--task-option", "horizon=7"])
-    assert args.explore == "all" and args.task_options == {"horizon": 7}
+    cli, args = train.parse_args(["--config", str(js), "--task-option", "horizon=7"])
+    assert args.explore == "all" and cli.task_options == {"horizon": 7}
     assert not (tmp_path / "r").exists()
 
 
@@ -159,14 +160,14 @@ def test_a_config_sweep_table_merges_with_sweep_flags(tmp_path):
     pytest.importorskip("ray.tune")  # a sweep runs on Ray: --ray is checked for Ray Tune
     sw = tmp_path / "sweep.toml"  # a sweep table: option names with - or _, merged with --sweep flags
     sw.write_text('env = "lqr"\nray = ""\n[sweep]\nnoise-scale = ["absolute", "normalised"]\n')
-    args = train.parse_args(["--config", str(sw), "--sweep", "alpha=0.1,0.05"])
-    assert args.sweep == {"noise_scale": ["absolute", "normalised"], "alpha": [0.1, 0.05]}
+    _, args = train.parse_args(["--config", str(sw), "--sweep", "alpha=0.1,0.05"])
+    assert args.sweep == {"noise_scale": ("absolute", "normalised"), "alpha": (0.1, 0.05)}
 
 
 @pytest.mark.parametrize("edit, message", [
     (lambda c: c.update(colour="red"), "config.json has unknown key(s) ['colour']"),
     (lambda c: c.update(seeds=-3), "config.json: --seeds must be an integer >= 1; got -3"),
-    (lambda c: c.update(alpha="fast"), "config.json: alpha = 'fast' is not valid (expected a number or null)"),
+    (lambda c: c.update(alpha="fast"), "config.json: --alpha must be a number or null; got 'fast'"),
     (lambda c: c.update(sigma="nan"), "config.json: --sigma must be finite numbers >= 0"),
     (lambda c: c.pop("env"), "config.json has no 'env'"),
 ])

@@ -316,19 +316,21 @@ def test_an_affine_cost_reuses_the_batch_solver_with_the_same_results(monkeypatc
     assert reused.mpc.cost_affine and reused.mpc is not fresh.mpc
     solvers = []
     for _ in range(3):
-        fresh._reusable = None  # forces MPC.at every batch
+        fresh.solves.forget()  # forces MPC.at every batch
         reused.run_batch(), fresh.run_batch()
-        solvers.append(reused._prepared)
+        solvers.append(reused.solves.fixed)
         assert torch.equal(reused.theta_tilde, fresh.theta_tilde)
         assert torch.equal(reused.last_td, fresh.last_td) and torch.equal(reused.last_grad_q, fresh.last_grad_q)
-    assert solvers[0] is solvers[1] is solvers[2] and fresh._prepared is not solvers[0]
+    assert solvers[0] is solvers[1] is solvers[2] and fresh.solves.fixed is not solvers[0]
     from torch_mpcrl.envs.lqr import LQR
 
     real = LQR.stage_cost
     monkeypatch.setattr(LQR, "stage_cost", lambda self, s, a: real(self, s, a) * float("nan"))
     with pytest.raises(TrainingError, match="non-finite theta update"):
         reused.run_batch()
-    assert reused._reusable is None
+    monkeypatch.undo()
+    reused.run_batch()  # the failed batch handed nothing on: this one formed its own solver
+    assert reused.solves.fixed is not solvers[-1]
 
 
 def test_optimiser_settings_are_validated():

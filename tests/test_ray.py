@@ -21,7 +21,8 @@ ray = pytest.importorskip("ray")
 pytest.importorskip("ray.tune")
 
 import train  # noqa: E402
-from torch_mpcrl.cluster import check_cluster_options, split_groups  # noqa: E402
+from torch_mpcrl.training import OptionsError, TrainOptions  # noqa: E402
+from torch_mpcrl.training.cluster import split_groups  # noqa: E402
 from torch_mpcrl.training import AgentSpec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,12 +124,13 @@ def test_split_and_option_checks():
     agents = [AgentSpec("param", s, 0.1) for s in range(5)]
     assert [[a.seed for a in g] for g in split_groups(agents, 2)] == [[0, 1], [2, 3], [4]]
     assert split_groups(agents, 9) == [agents]
-    assert check_cluster_options("", 3) == [] and check_cluster_options(None, 1) == []
-    (msg,) = check_cluster_options("", 0, lambda n: "--" + n.replace("_", "-"))
-    assert "--agents-per-worker must be an integer >= 1; got 0" == msg
-    assert train.parse_args(["--env", "lqr", "--ray", "--agents-per-worker", "3"]).ray == ""
-    assert train.parse_args(["--env", "lqr", "--ray", "auto"]).ray == "auto"
-    assert train.parse_args(["--env", "lqr"]).ray is None
+    TrainOptions(ray="", agents_per_worker=3), TrainOptions(ray=None)
+    with pytest.raises(OptionsError) as err:
+        TrainOptions(ray="", agents_per_worker=0)
+    assert err.value.render(lambda n: "--" + n.replace("_", "-")) == "--agents-per-worker must be an integer >= 1; got 0"
+    assert train.parse_args(["--env", "lqr", "--ray", "--agents-per-worker", "3"])[1].ray == ""
+    assert train.parse_args(["--env", "lqr", "--ray", "auto"])[1].ray == "auto"
+    assert train.parse_args(["--env", "lqr"])[1].ray is None
 
 
 def test_ray_run_equals_the_local_run(address, reference, tmp_path, capsys):
@@ -231,7 +233,7 @@ def test_a_sweep_of_open_choices_equals_one_local_run_per_choice(address, tmp_pa
 
 def test_sweep_option_checks(capsys):
     assert train.parse_args(["--env", "lqr", "--ray", "--sweep", "saturation=norm,max", "--sweep", "alpha=0.1,0.05"]
-                            ).sweep == {"saturation": ["norm", "max"], "alpha": [0.1, 0.05]}
+                            )[1].sweep == {"saturation": ("norm", "max"), "alpha": (0.1, 0.05)}
     for argv, msg in ((["--sweep", "saturation=norm"], "add --ray"),
                       (["--ray", "--sweep", "sigma=0.1,0.2"], "'sigma' cannot be swept"),
                       (["--ray", "--sweep", "saturation=norm,norm"], "more than once"),

@@ -147,9 +147,12 @@ def test_docstring_examples():
 
 
 def test_p_must_fit_the_batch_when_training():
-    from torch_mpcrl.training import check_options
+    from torch_mpcrl.training import OptionsError, TrainOptions
 
     task = _UserTask()
     task.batch_length = 3  # defaults.p_step = 3 no longer fits; an explicit p does
-    assert check_options(task, {}) == ["p must satisfy 1 <= p < batch length 3; got 3"]
-    assert check_options(task, {"p": 2}) == []
+    with pytest.raises(OptionsError) as err:
+        TrainOptions().check(task)
+    assert err.value.problems == ["{p} must satisfy 1 <= p < batch length 3; got 3"]
+    assert str(err.value) == "p must satisfy 1 <= p < batch length 3; got 3"
+    TrainOptions(p=2).check(task)

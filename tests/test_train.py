@@ -25,10 +25,15 @@ def run_cli(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
 
 
 def test_registries_match_the_cli_choices():
-    hints = typing.get_type_hints(train.TrainArgs)
-    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | {"all", "all+nograd", "all+ablations"}
+    from torch_mpcrl.training import TrainOptions
+    from torch_mpcrl.training.cli import BUILTIN_ENVS, CommandLine
+    from torch_mpcrl.training.options import EXPLORE_GROUPS, EXPLORER_NAMES
+
+    hints = typing.get_type_hints(TrainOptions)
+    assert set(typing.get_args(hints["explore"])) == set(EXPLORERS) | set(EXPLORE_GROUPS)
+    assert set(EXPLORER_NAMES) == set(EXPLORERS) and set(BUILTIN_ENVS) == set(ENVS)
     for name in ENVS:
-        assert name in train.TrainArgs.__dataclass_fields__["env"].metadata["help"]
+        assert name in CommandLine.__dataclass_fields__["env"].metadata["help"]
 
 
 @pytest.fixture(scope="module")
@@ -101,10 +106,9 @@ def test_tensorboard_tags(lqr_run):
 def test_bad_arguments_exit_with_code_2(argv, message, tmp_path, capsys):
     """In-process (tests/test_cli_validation.py runs such cases through a subprocess too)."""
     (tmp_path / "file").write_text("not a folder")
-    with pytest.raises(SystemExit) as info:
-        train.main([*[a.format(file=tmp_path / "file") for a in argv], "--logdir", str(tmp_path / "runs")]
-                   if "--logdir" not in argv else [a.format(file=tmp_path / "file") for a in argv])
-    assert info.value.code == 2
+    code = train.main([*[a.format(file=tmp_path / "file") for a in argv], "--logdir", str(tmp_path / "runs")]
+                      if "--logdir" not in argv else [a.format(file=tmp_path / "file") for a in argv])
+    assert code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 

@@ -136,8 +136,8 @@ class Config:
                      "idw_max_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer; got {getattr(self, name)}")
-        if self.stage_cost_scale <= 0.0:
-            raise ValueError(f"stage_cost_scale must be positive; got {self.stage_cost_scale}")
+        if not (math.isfinite(self.stage_cost_scale) and self.stage_cost_scale > 0.0):
+            raise ValueError(f"stage_cost_scale must be a finite number > 0; got {self.stage_cost_scale}")
         if self.initial_state_noise < 0.0 or self.state_radius <= 0.0:
             raise ValueError("initial_state_noise must be >= 0 and state_radius > 0; "
                              f"got {self.initial_state_noise}, {self.state_radius}")

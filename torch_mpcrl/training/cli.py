@@ -355,6 +355,13 @@ def main(argv: list[str] | None = None, on_imported: Any = None) -> int:
     ``on_imported()``, if given, is called once the heavy imports are done (``train.py``
     restores Python's Ctrl-C handling there).
     """
+    try:
+        return _main(argv, on_imported)
+    except SystemExit as exit_:  # a bad flag or value: the one line is written
+        return exit_.code if isinstance(exit_.code, int) else 2
+
+
+def _main(argv: list[str] | None, on_imported: Any) -> int:
     given = _given(argv)
     saved = None
     if "resume" in given:

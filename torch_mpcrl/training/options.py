@@ -167,7 +167,7 @@ class TrainOptions:
     sweep: Mapping[str, tuple] | None = _option(
         None, "OPTION=V1,V2,... sweeps an open choice in one run (repeatable: every combination), e.g. "
         "saturation=componentwise,norm,max; needs ray; agents are named variance_saturation-norm_seed0")
-    logdir: str = _option("runs", "parent folder of the run folder", saved=False)
+    logdir: str | os.PathLike = _option("runs", "parent folder of the run folder", saved=False)
     progress: bool = _option(True, "show a progress bar", saved=False)
     ray: str | None = _option(
         None, "spread the agents over Ray (pip install -e '.[ray]'): '' starts a local Ray, 'auto' joins the "
@@ -182,6 +182,8 @@ class TrainOptions:
             v = getattr(self, f.name)
             if _is_real(v) and float in _parts(hints[f.name]) and not isinstance(v, float):
                 set_(f.name, float(v))  # 1 -> 1.0 where a number is expected
+        if isinstance(self.logdir, os.PathLike):
+            set_("logdir", os.fspath(self.logdir))
         if self.sigma is not None:
             set_("sigma", _sigmas(self.sigma))
         if self.sweep is not None and isinstance(self.sweep, Mapping):
