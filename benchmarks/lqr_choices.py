@@ -26,8 +26,8 @@ from torch_mpcrl.training.results import summarise  # noqa: E402
 CHOICES = {
     "literal": [],
     "update=batch": ["--update", "batch"],
-    "stage-cost-scale=0.5": ["--stage-cost-scale", "0.5"],
-    "batch + scale 0.5": ["--update", "batch", "--stage-cost-scale", "0.5"],
+    "stage-cost-scale=0.5": ["--task-option", "stage_cost_scale=0.5"],
+    "batch + scale 0.5": ["--update", "batch", "--task-option", "stage_cost_scale=0.5"],
     "variance-states=previous_batch": ["--variance-states", "previous_batch"],
 }
 

@@ -397,12 +397,3 @@ class CartPendulumEnv(TaskEnv):
 
     def __init__(self, **config: Any) -> None:
         super().__init__("cartpole", **config)
-
-
-def _register() -> None:
-    for env_id, cls in (("torch_mpcrl/LQR-v0", "LQREnv"), ("torch_mpcrl/CartPendulum-v0", "CartPendulumEnv")):
-        if env_id not in gymnasium.registry:  # the episode length is the env's own (Config.episode_length)
-            gymnasium.register(id=env_id, entry_point=f"torch_mpcrl.envs.gym:{cls}")
-
-
-_register()

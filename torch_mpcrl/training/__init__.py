@@ -19,13 +19,36 @@ Floors, lowest first (each module imports only from those above it in this list)
 =================  ===================================================================
 """
 
-from torch_mpcrl.training.api import train
-from torch_mpcrl.training.cluster import GroupFailed
-from torch_mpcrl.training.lockstep import LockstepQLearning
-from torch_mpcrl.training.options import OptionsError, TrainOptions
-from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
-from torch_mpcrl.training.results import TrainResult
-from torch_mpcrl.training.run_folder import Interrupted, RunFolderError
+from __future__ import annotations
 
-__all__ = ["train", "TrainOptions", "OptionsError", "TrainResult", "TrainingError", "RunFolderError", "Interrupted",
-           "GroupFailed", "LockstepQLearning", "AgentSpec", "BatchLog"]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+#: public name -> the module that defines it (imported on first use: ``cli`` and ``options`` need no torch)
+_EXPORTS = {"train": "api", "TrainOptions": "options", "OptionsError": "options", "TrainResult": "results",
+            "TrainingError": "qlearning", "RunFolderError": "run_folder", "Interrupted": "run_folder",
+            "GroupFailed": "cluster", "LockstepQLearning": "lockstep", "AgentSpec": "qlearning",
+            "BatchLog": "qlearning"}
+
+__all__ = list(_EXPORTS)
+
+if TYPE_CHECKING:
+    from torch_mpcrl.training.api import train
+    from torch_mpcrl.training.cluster import GroupFailed
+    from torch_mpcrl.training.lockstep import LockstepQLearning
+    from torch_mpcrl.training.options import OptionsError, TrainOptions
+    from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
+    from torch_mpcrl.training.results import TrainResult
+    from torch_mpcrl.training.run_folder import Interrupted, RunFolderError
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'torch_mpcrl.training' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"torch_mpcrl.training.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
