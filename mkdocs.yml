@@ -11,6 +11,7 @@ exclude_docs: |
 
 theme:
   name: material
+  font: false            # no Google Fonts: the site makes no request outside itself
   features:
     - content.code.copy
     - navigation.sections

@@ -83,8 +83,9 @@ class Group:
 
     @property
     def label(self) -> str:
-        return self.explore + (f", {self.saturation}" if self.saturation and self.explore in
-                               ("variance", "variance-randdir") else "")
+        return (self.explore + (f", {self.saturation}" if self.saturation and self.explore in
+                                ("variance", "variance-randdir") else "")
+                + (f" (sigma {self.sigma:g})" if self.sigma is not None else ""))
 
 
 def run(prefix: str) -> str:
