@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torch_mpcrl.explore import EXPLORERS, VarianceExploration, _gaussian, gaussian_steps, make_explorer, saturate
+from torch_mpcrl.explore import EXPLORERS, VarianceExploration, gaussian, gaussian_steps, make_explorer, saturate
 from torch_mpcrl.idw import IDWVariance
 
 DT = torch.float64
@@ -122,12 +122,12 @@ def test_bad_explorer_settings_are_refused():
 @pytest.mark.parametrize("shape", [(1,), (2,), (4,), (16,), (3, 7)])
 def test_normals_drawn_for_a_batch_equal_the_step_by_step_draws(shape):
     """The trainer draws a batch's action noise at its first step (gaussian_steps); the numbers,
-    and where each generator is left, must be those of one _gaussian call per step."""
+    and where each generator is left, must be those of one gaussian call per step."""
     steps, like = 37, torch.zeros(1, dtype=DT)
     ahead = [torch.Generator().manual_seed(s) for s in (1, 2)]
     stepwise = [torch.Generator().manual_seed(s) for s in (1, 2)]
     drawn = gaussian_steps(steps, shape, ahead, like)
-    one_by_one = torch.stack([_gaussian(shape, stepwise, like) for _ in range(steps)], 1)
+    one_by_one = torch.stack([gaussian(shape, stepwise, like) for _ in range(steps)], 1)
     assert drawn.shape == (2, steps, *shape)
     assert torch.equal(drawn, one_by_one)
-    assert torch.equal(_gaussian(shape, ahead, like), _gaussian(shape, stepwise, like))  # same state after
+    assert torch.equal(gaussian(shape, ahead, like), gaussian(shape, stepwise, like))  # same state after

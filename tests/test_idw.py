@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torch_mpcrl.idw as idw_module
-from torch_mpcrl.idw import IDWVariance, _augment, _sq_dist, _rule_27, _sums_27
+from torch_mpcrl.idw import IDWVariance, augment, squared_distances, rule_27, sums_27
 
 WEIGHTINGS = ["exp", "inverse"]
 
@@ -16,7 +16,7 @@ WEIGHTINGS = ["exp", "inverse"]
 def evaluation_path(request, monkeypatch):
     """Every test on both paths: without autograd on the CPU IDWVariance evaluates in blocks
     through NumPy + Numba (``_sums_host``); with autograd, or switched off, through torch."""
-    monkeypatch.setattr(idw_module, "_HOST_PATH", request.param == "host")
+    monkeypatch.setattr(idw_module, "HOST_PATH", request.param == "host")
     return request.param
 
 
@@ -125,7 +125,7 @@ def test_sq_dist_accurate_near_points():
     b = t(0.99 + 0.01 * rng.random((20, 30)))  # |b|^2 ~ 30
     offset = 1e-7 * t(rng.normal(size=(20, 30)))
     a = b + offset
-    d2, nearest = _sq_dist(a, _augment(b))
+    d2, nearest = squared_distances(a, augment(b))
     exact = ((a - b) ** 2).sum(-1)  # ~3e-13, difference form
     np.testing.assert_allclose(torch.diagonal(d2).numpy(), exact.numpy(), rtol=1e-12)
     assert (nearest[:, 0] == torch.arange(20)).all()
@@ -457,7 +457,7 @@ def _rule27_full_passes(pts, new):
     sigma, tau = np.zeros(q), 0.0
     for i in range(M):  # in the kernel's order
         sigma, tau = sigma + pts[:q, i], tau + pts[q, i]
-    k = _sums_27(pts, sigma, tau, S)
+    k = sums_27(pts, sigma, tau, S)
     for r, y in enumerate(new):
         y_sq = dot = 0.0
         for c in range(q):  # in the kernel's order
@@ -467,7 +467,7 @@ def _rule27_full_passes(pts, new):
         sigma, tau = sigma + (y - pts[:q, k]), tau + (y_sq - pts[q, k])
         pts[:q, k], pts[q, k], pts[q + 1, k] = y, y_sq, 1.0
         slot_of[r] = k
-        k = _sums_27(pts, sigma, tau, S)
+        k = sums_27(pts, sigma, tau, S)
     return S, slot_of
 
 
@@ -485,7 +485,7 @@ def test_rule27_candidate_search_equals_full_passes(spread):
     pts = np.vstack([b.T, (b * b).sum(1), np.ones(M)])
     pts_ref = pts.copy()
     S, slot_of = np.empty(M), np.full(600, -1, dtype=np.int64)
-    n_rep = _rule_27(pts, new, S, slot_of)
+    n_rep = rule_27(pts, new, S, slot_of)
     S_ref, slot_ref = _rule27_full_passes(pts_ref, new)
     assert n_rep == int((slot_ref >= 0).sum()) > 0
     np.testing.assert_array_equal(slot_of, slot_ref)

@@ -48,6 +48,7 @@ __all__ = [
     "saturate",
     "EXPLORERS",
     "make_explorer",
+    "gaussian",
     "gaussian_steps",
 ]
 
@@ -68,7 +69,7 @@ class Explorer(Protocol):
         ...
 
 
-def _gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], like: torch.Tensor) -> torch.Tensor:
+def gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], like: torch.Tensor) -> torch.Tensor:
     """One standard-normal row per agent, each from the agent's own generator."""
     rows = [torch.randn(shape, generator=g, dtype=like.dtype, device=g.device) for g in generators]
     return torch.stack(rows).to(like.device)
@@ -76,7 +77,7 @@ def _gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], lik
 
 def gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator],
                    like: torch.Tensor) -> torch.Tensor:
-    """The rows of ``steps`` successive :func:`_gaussian` calls at once, (A, steps, *shape).
+    """The rows of ``steps`` successive :func:`gaussian` calls at once, (A, steps, *shape).
 
     Equal to the bit to drawing them step by step: torch draws fewer than 16 normals
     from a CPU generator one after another, so chunks of fewer than 16 numbers give
@@ -131,7 +132,7 @@ class ActionNoise(NoExploration):
     def act(self, action, generators, noise=None):
         """Greedy action (A, m) -> noisy action; ``noise`` (A, m): standard normals drawn ahead
         (:func:`gaussian_steps`), else drawn here from ``generators``."""
-        noisy = action + self.sigma * (_gaussian(action.shape[1:], generators, action) if noise is None else noise)
+        noisy = action + self.sigma * (gaussian(action.shape[1:], generators, action) if noise is None else noise)
         if self.low is not None:
             noisy = torch.maximum(noisy, self.low.to(noisy))
         if self.high is not None:
@@ -164,7 +165,7 @@ class ParameterNoise(NoExploration):
         self.scale = scale
 
     def _noise(self, theta, generators) -> torch.Tensor:
-        zeta = self.sigma * _gaussian(theta.shape[1:], generators, theta)
+        zeta = self.sigma * gaussian(theta.shape[1:], generators, theta)
         return zeta if self.scale is None else zeta * self.scale.to(theta)
 
     def perturb(self, theta, state, generators, step):  # noqa: D102
@@ -310,7 +311,7 @@ class VarianceExploration(ParameterNoise):
         if self.direction == "gradient":
             return grad
         length = (grad if scale is None else grad / scale).norm(dim=1, keepdim=True)
-        z = _gaussian(theta.shape[1:], generators, theta)
+        z = gaussian(theta.shape[1:], generators, theta)
         unit = z / z.norm(dim=1, keepdim=True)  # uniform on the sphere
         return length * (unit if scale is None else unit * scale)
 

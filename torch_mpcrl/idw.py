@@ -45,25 +45,26 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["IDWVariance", "D2_FLOOR"]
+__all__ = ["IDWVariance", "D2_FLOOR", "HOST_PATH", "augment", "expanded_rows", "squared_distances", "sums_27", "rule_27"]
 
 D2_FLOOR = 1e-30
 """Floor on the scaled squared distance d^2 (see module docstring, Numerics)."""
 
 ArrayLike = Union[Tensor, np.ndarray, list, tuple, float]
 
-_HOST_PATH = True
-"""Evaluate without autograd on the CPU through :meth:`IDWVariance._sums_host` (tests switch it off)."""
+HOST_PATH = True
+"""Evaluate IDW statistics without autograd on the CPU through compiled kernels (``IDWVariance._sums_host``, equal
+to the torch path to ~1e-15); set to False to use the torch path everywhere (the tests and benchmarks compare them)."""
 _HOST_BLOCK = 16
 """Query rows per block of the host path: two (16, M_max = 5000) float64 arrays fit a 2 MB L2 cache."""
 
 
-def _augment(b: Tensor) -> Tensor:
+def augment(b: Tensor) -> Tensor:
     """Columns ``[b_i; |b_i|^2; 1]``, shape (q + 2, M): ``[-2a, 1, |a|^2] @ aug(b) = d^2`` (19)."""
     return torch.cat([b, b.square().sum(-1, keepdim=True), torch.ones_like(b[:, :1])], -1).mT
 
 
-def _expanded_rows(a: Tensor, b_aug: Tensor) -> tuple[Tensor, Tensor]:
+def expanded_rows(a: Tensor, b_aug: Tensor) -> tuple[Tensor, Tensor]:
     """Rows ``[-2a, 1, |a|^2]`` (P, q + 2), whose product with ``b_aug`` is (19) in expanded form,
     and the bound (P, 1) of its cancellation zone: entries above it are accurate and > D2_FLOOR."""
     a_sq = a.square().sum(-1, keepdim=True)
@@ -71,7 +72,7 @@ def _expanded_rows(a: Tensor, b_aug: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat([-2.0 * a, torch.ones_like(a_sq), a_sq], -1), thr
 
 
-def _sq_dist(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Tensor]:
+def squared_distances(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Tensor]:
     """Pairwise scaled squared distances, eq. (19), ``d^2[p, i] = |a_p - b_i|^2``.
 
     Parameters
@@ -79,7 +80,7 @@ def _sq_dist(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Ten
     a : Tensor, shape (P, q)
         Scaled query points ``phi(eta)`` (may require grad).
     b_aug : Tensor, shape (q + 2, M), M >= 1
-        ``_augment(phi(eta_i))`` of the stored points.
+        ``augment(phi(eta_i))`` of the stored points.
     refine : bool, default True
         Recompute near-zero entries in difference form.  ``False`` (the sums of
         rule (27), which need absolute accuracy only) skips it and ``nearest``.
@@ -93,7 +94,7 @@ def _sq_dist(a: Tensor, b_aug: Tensor, refine: bool = True) -> tuple[Tensor, Ten
         ``argmin_i d^2[p, i]`` (long).
     """
     q = a.shape[-1]
-    a_rows, thr = _expanded_rows(a, b_aug)
+    a_rows, thr = expanded_rows(a, b_aug)
     d2 = a_rows @ b_aug
     if not refine:
         return d2.clamp_min_(0.0), torch.empty(0, dtype=torch.long, device=a.device)
@@ -176,7 +177,7 @@ class IDWVariance(torch.nn.Module):
         self.register_buffer("v_data", torch.zeros(m, **kw))
         self.register_buffer("count", torch.zeros((), dtype=torch.long, device=lo.device))
         self.register_buffer("sum_d2", torch.zeros(m, **kw))
-        # derived caches (not in state_dict, rebuilt by load_state_dict): _augment(phi(eta_i))
+        # derived caches (not in state_dict, rebuilt by load_state_dict): augment(phi(eta_i))
         # (q + 2, M_max, relative to _origin), [1, t, t^2] with t = V_t - mean(V_t), and (18)
         self.register_buffer("_phi_aug", torch.zeros(q + 2, m, **kw), persistent=False)
         self.register_buffer("_t_pow", torch.zeros(m, 3, **kw), persistent=False)
@@ -218,7 +219,7 @@ class IDWVariance(torch.nn.Module):
         self._centre, self._gain = 0.5 * (self.eta_max + self.eta_min), 2.0 / (self.eta_max - self.eta_min)
         phi = self.scale(self.eta_data[:n])
         self._origin = phi.mean(0) if n else torch.zeros_like(self._centre)
-        self._phi_aug[:, :n] = _augment(phi - self._origin)
+        self._phi_aug[:, :n] = augment(phi - self._origin)
         self._t_mean.fill_(self.v_data[:n].mean() if n else 0.0)
         t = self.v_data[:n] - self._t_mean
         self._t_pow[:n] = torch.stack([torch.ones_like(t), t, t * t], -1)
@@ -266,10 +267,10 @@ class IDWVariance(torch.nn.Module):
         n_add = min(x.shape[0], self.max_samples - n)
         for c in range(0, n_add, 1024):  # append in chunks (memory: chunk x M)
             k = min(1024, n_add - c)
-            new, new_aug = phi[c : c + k], _augment(phi[c : c + k])
-            d_new_old = _sq_dist(new, self._phi_aug[:, :n], refine=False)[0] if n else new[:, :0]
+            new, new_aug = phi[c : c + k], augment(phi[c : c + k])
+            d_new_old = squared_distances(new, self._phi_aug[:, :n], refine=False)[0] if n else new[:, :0]
             self.sum_d2[:n] += d_new_old.sum(0)
-            self.sum_d2[n : n + k] = d_new_old.sum(1) + _sq_dist(new, new_aug, refine=False)[0].sum(1)
+            self.sum_d2[n : n + k] = d_new_old.sum(1) + squared_distances(new, new_aug, refine=False)[0].sum(1)
             self.eta_data[n : n + k], self._phi_aug[:, n : n + k] = x[c : c + k], new_aug
             self.v_data[n : n + k] = v[c : c + k]
             n += k
@@ -289,7 +290,7 @@ class IDWVariance(torch.nn.Module):
         ``S_i = M |b_i|^2 - 2 b_i . sigma + tau`` and, for a candidate ``y``,
         ``S(y) = M |y|^2 - 2 y . sigma + tau``.  Each candidate in turn replaces
         ``argmin_i S_i`` if ``S(y) > min_i S_i``.  The loop is sequential, so it is
-        compiled (:func:`_rule_27`, Numba; after a replacement it evaluates only the
+        compiled (:func:`rule_27`, Numba; after a replacement it evaluates only the
         slots that can hold the new minimum) and runs on the host (views of the
         buffers on CPU, a round trip from another device).
         """
@@ -298,7 +299,7 @@ class IDWVariance(torch.nn.Module):
         pts = (self._phi_aug if on_host else self._phi_aug.cpu()).numpy()[:, :M]
         S = np.empty(M)
         slot_of = np.full(len(new), -1, dtype=np.int64)  # candidate -> the slot it took (-1: dropped)
-        n_rep = _rule_27(pts, np.ascontiguousarray(new.cpu().numpy()), S, slot_of)
+        n_rep = rule_27(pts, np.ascontiguousarray(new.cpu().numpy()), S, slot_of)
         if not on_host:
             self._phi_aug[:, :M] = torch.from_numpy(pts).to(self._phi_aug.device)
         self.sum_d2.copy_(torch.from_numpy(S))
@@ -333,7 +334,7 @@ class IDWVariance(torch.nn.Module):
         """
         a = self.scale(eta) - self._origin  # (18)
         pts = self._phi_aug[:, : self.n_points]
-        d2, k = _sq_dist(a, pts)  # (19)
+        d2, k = squared_distances(a, pts)  # (19)
         d2_k = (a - pts[: self.dim, k[:, 0]].mT).square().sum(-1, keepdim=True).clamp_min(D2_FLOOR)
         with torch.no_grad():  # drop k from the sums: r_k = 0 (no gradient flows through
             d2.scatter_(-1, k, torch.inf)  # an inf entry: every path is multiplied by r_k or 1/inf)
@@ -354,7 +355,7 @@ class IDWVariance(torch.nn.Module):
         """
         t_pow = self._t_pow[: self.n_points]  # [1, t_i, t_i^2]
         needs_grad = torch.is_grad_enabled() and (eta.requires_grad or (v_hat is not None and v_hat.requires_grad))
-        if _HOST_PATH and not needs_grad and eta.device.type == "cpu":
+        if HOST_PATH and not needs_grad and eta.device.type == "cpu":
             sums, k = self._sums_host(eta.detach())
             s0, s1, s2 = sums.unbind(-1)
             return s0, s1, s2, t_pow[k, 1]
@@ -377,7 +378,7 @@ class IDWVariance(torch.nn.Module):
         n, q, P = self.n_points, self.dim, eta.shape[0]
         a = self.scale(eta) - self._origin  # (18)
         pts, t_pow = self._phi_aug[:, :n], self._t_pow[:n]
-        a_rows, thr = _expanded_rows(a, pts)
+        a_rows, thr = expanded_rows(a, pts)
         a_np, thr_np = a.numpy(), thr.numpy()[:, 0]
         b_np = np.ascontiguousarray(pts[:q].numpy().T)  # (M, q): a point per row for the difference form
         rows = max(min(_HOST_BLOCK, P), 1)
@@ -476,7 +477,7 @@ class IDWVariance(torch.nn.Module):
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
 def _refine(d2, zone, a, b) -> None:  # pragma: no cover
     """The entries ``zone`` (flat indices) of d2 (R, M), (19) in expanded form, recomputed as
-    ``|a_p - b_i|^2`` (a (R, q), b (M, q)) and floored at D2_FLOOR, as :func:`_sq_dist` does
+    ``|a_p - b_i|^2`` (a (R, q), b (M, q)) and floored at D2_FLOOR, as :func:`squared_distances` does
     in its cancellation zone."""
     M = d2.shape[1]
     for f in zone:
@@ -513,7 +514,7 @@ def _difference_form(a, b, p, i):  # pragma: no cover
 
 
 @numba.njit(cache=True, nogil=True)
-def _sums_27(pts: np.ndarray, sigma: np.ndarray, tau: float, S: np.ndarray) -> int:  # pragma: no cover
+def sums_27(pts: np.ndarray, sigma: np.ndarray, tau: float, S: np.ndarray) -> int:  # pragma: no cover
     """S_i = M |b_i|^2 - 2 b_i . sigma + tau into S (M,); returns the first argmin."""
     q, M = pts.shape[0] - 2, pts.shape[1]
     for i0 in range(0, M, 256):  # blocks of S stay in cache while the rows of pts pass
@@ -533,7 +534,7 @@ def _sums_27(pts: np.ndarray, sigma: np.ndarray, tau: float, S: np.ndarray) -> i
 
 @numba.njit(cache=True, nogil=True)
 def _sum_27(rows: np.ndarray, M: int, sigma: np.ndarray, tau: float, i: int) -> float:  # pragma: no cover
-    """One S_i from ``rows`` (M, q + 2) = pts', the operations of :func:`_sums_27` in the same
+    """One S_i from ``rows`` (M, q + 2) = pts', the operations of :func:`sums_27` in the same
     order (the same number)."""
     q = rows.shape[1] - 2
     s = M * rows[i, q] + tau
@@ -543,7 +544,7 @@ def _sum_27(rows: np.ndarray, M: int, sigma: np.ndarray, tau: float, i: int) -> 
 
 
 @numba.njit(cache=True, nogil=True)
-def _rule_27(pts: np.ndarray, new: np.ndarray, S: np.ndarray, slot_of: np.ndarray) -> int:  # pragma: no cover
+def rule_27(pts: np.ndarray, new: np.ndarray, S: np.ndarray, slot_of: np.ndarray) -> int:  # pragma: no cover
     """Rule (27), compiled: the candidates ``new`` (K, q) into the stored points ``pts``.
 
     ``pts`` (q + 2, M) holds the columns ``[b_i; |b_i|^2; 1]`` and is updated in place;
@@ -565,7 +566,7 @@ def _rule_27(pts: np.ndarray, new: np.ndarray, S: np.ndarray, slot_of: np.ndarra
         for c in range(q):
             sigma[c] += pts[c, i]
         tau += pts[q, i]
-    k = _sums_27(pts, sigma, tau, S)
+    k = sums_27(pts, sigma, tau, S)
     S_k, n_rep = S[k], 0
     order = np.argsort(S, kind="mergesort")  # the reference: sums, centroid, replaced slots
     S0 = S.copy()
@@ -610,7 +611,7 @@ def _rule_27(pts: np.ndarray, new: np.ndarray, S: np.ndarray, slot_of: np.ndarra
             while n < M and S0[order[n]] <= limit:
                 n += 1
         if 8 * n > M or 8 * n_dirty > M:  # the centroid moved far: a new reference (a full pass)
-            k = _sums_27(pts, sigma, tau, S)
+            k = sums_27(pts, sigma, tau, S)
             S_k = S[k]
             order = np.argsort(S, kind="mergesort")
             S0[:] = S
@@ -629,5 +630,5 @@ def _rule_27(pts: np.ndarray, new: np.ndarray, S: np.ndarray, slot_of: np.ndarra
             s = _sum_27(rows, M, sigma, tau, i)
             if s < S_k or (s == S_k and i < k):
                 k, S_k = i, s
-    _sums_27(pts, sigma, tau, S)
+    sums_27(pts, sigma, tau, S)
     return n_rep
