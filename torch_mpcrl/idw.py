@@ -38,7 +38,7 @@ Numerics
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Union
+from typing import Any, Literal, Optional, Union
 
 import numba
 import numpy as np
@@ -135,6 +135,20 @@ class IDWVariance(torch.nn.Module):
     NaN or inf raise ``ValueError``.
     """
 
+    # buffers (registered in __init__; declared for type checkers)
+    eta_min: Tensor
+    eta_max: Tensor
+    eta_data: Tensor
+    v_data: Tensor
+    count: Tensor
+    sum_d2: Tensor
+    _phi_aug: Tensor
+    _t_pow: Tensor
+    _t_mean: Tensor
+    _centre: Tensor
+    _gain: Tensor
+    _origin: Tensor
+
     def __init__(
         self,
         eta_min: ArrayLike,
@@ -170,7 +184,7 @@ class IDWVariance(torch.nn.Module):
         self.weighting = weighting
         self.max_samples = int(max_samples)
         q, m = lo.numel(), self.max_samples
-        kw = dict(dtype=dtype, device=lo.device)
+        kw: dict[str, Any] = dict(dtype=dtype, device=lo.device)
         self.register_buffer("eta_min", lo)
         self.register_buffer("eta_max", hi)
         self.register_buffer("eta_data", torch.zeros(m, q, **kw))
@@ -226,7 +240,7 @@ class IDWVariance(torch.nn.Module):
 
     def _as_tensor(self, x: ArrayLike) -> Tensor:
         """``x`` on the buffers' dtype/device, keeping any autograd graph."""
-        kw = dict(dtype=self.eta_data.dtype, device=self.eta_data.device)
+        kw: dict[str, Any] = dict(dtype=self.eta_data.dtype, device=self.eta_data.device)
         return x.to(**kw) if isinstance(x, Tensor) else torch.as_tensor(x, **kw)
 
     @torch.no_grad()
