@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from typing import Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
 
@@ -154,7 +154,7 @@ _ATTRIBUTES = {  # name -> (accepted types, description)
 _METHODS = ("initial_state", "step", "stage_cost", "theta_bounds", "state_bounds")
 
 
-def check_task(task: object, probe: bool = True) -> None:
+def check_task(task: Any, probe: bool = True) -> None:
     """Check that ``task`` implements :class:`Task`, with one error naming every problem.
 
     Parameters

@@ -399,7 +399,7 @@ class CartPole:
             coefs, ode, h6 = self._rk4_scalars(x.dtype)
             for i in range(4):
                 phi = y[i][:, 2]
-                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, coefs[i], *ode, k[i], y[(i + 1) % 4])
+                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, coefs[i], *ode, k[i], y[(i + 1) % 4])  # type: ignore[call-arg]  # numba
             return torch.from_numpy(_rk4_combine(x, k, h6))
         k1 = self._ode(state, u)
         k2 = self._ode(state + 0.5 * h * k1, u)

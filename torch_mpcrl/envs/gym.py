@@ -98,7 +98,7 @@ class GymnasiumTask:
         self.seed = int(seed)
         self.action_low, self.action_high = action_low, action_high
         self._make = envs if callable(envs) and not isinstance(envs, gymnasium.Env) else None
-        self._envs = [] if self._make is not None else envs
+        self._envs: Any = [] if self._make is not None else envs
         self._vector = isinstance(envs, gymnasium.vector.VectorEnv)
         self._cost = cost
         self._theta_bounds = theta_bounds
@@ -218,7 +218,7 @@ class GymnasiumTask:
         return self._pending
 
     def _set_state(self, state: torch.Tensor) -> None:
-        envs = [] if self._vector else [getattr(e.unwrapped, "set_state", None) for e in self._envs]
+        envs: list[Any] = [] if self._vector else [getattr(e.unwrapped, "set_state", None) for e in self._envs]
         if not envs or not all(callable(f) for f in envs):
             raise ValueError("step(state, action): state is not the gymnasium envs' last observation, and the "
                              "envs have no set_state(state) method to move them there (a continuing gymnasium "

@@ -60,6 +60,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -235,7 +236,7 @@ class LQR:
         self._P = cfg.stage_cost_scale * scipy.linalg.solve_discrete_are(
             self._A0, self._B0, np.eye(2), np.eye(2))
 
-        theta0 = [s_ref, u_ref0, [0.0]]
+        theta0: list[Any] = [s_ref, u_ref0, [0.0]]
         self.theta_names = ["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]
         if cfg.learn_model:
             theta0 += [self._A0.reshape(-1), self._B0.reshape(-1), np.zeros(2)]
@@ -425,7 +426,7 @@ class LQR:
         b = theta.shape[0]
         key = (theta.dtype, theta.device)
         if getattr(self, "_weights", (None,))[0] != key:  # made once per dtype and device
-            kw = dict(dtype=theta.dtype, device=theta.device)
+            kw: dict[str, Any] = dict(dtype=theta.dtype, device=theta.device)
             self._weights = (key, self.config.stage_cost_scale * torch.eye(4, **kw),
                              torch.tensor(self._P, **kw))  # a copy: Ray may unpickle _P read-only
         _, W, P = self._weights

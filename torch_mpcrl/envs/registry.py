@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 from torch_mpcrl.envs.cartpole import CartPole
 from torch_mpcrl.envs.lqr import LQR
 
 __all__ = ["ENVS", "make"]
 
-ENVS: dict[str, type] = {"lqr": LQR, "cartpole": CartPole}
+ENVS: dict[str, Any] = {"lqr": LQR, "cartpole": CartPole}
 """Task name -> task class; each class has ``config_class``, its ``Config`` dataclass."""
 
 
