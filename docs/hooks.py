@@ -29,3 +29,32 @@ def on_post_build(config, **kwargs) -> None:
     if dest.exists():
         shutil.rmtree(dest)
     shutil.copytree(_mathjax_dir(), dest, ignore=shutil.ignore_patterns("*.map"))
+
+
+_OPTIONS_MARKER = "<!-- options-table -->"
+
+
+def _options_table() -> str:
+    """Every option of :class:`torch_mpcrl.TrainOptions` and of the command line, from the dataclasses
+    themselves (name, flag, default, help), so that the table cannot drift from the code."""
+    import dataclasses
+
+    from torch_mpcrl.training.cli import CommandLine
+    from torch_mpcrl.training.options import TrainOptions
+
+    rows = ["| `train()` keyword | `train.py` flag | default | in config.json | what |", "|---|---|---|---|---|"]
+    for cls in (TrainOptions, CommandLine):
+        for f in dataclasses.fields(cls):
+            flag = {"task_options": "--task-option", "sweep": "--sweep"}.get(f.name, "--" + f.name.replace("_", "-"))
+            keyword = f"`{f.name}`" if cls is TrainOptions else "(CLI only)"
+            default = "the task's" if f.default is None and f.name not in ("ray", "config", "resume") else f.default
+            saved = "yes" if f.metadata["saved"] else "no"
+            what = f.metadata["help"].replace("|", "\\|")
+            rows.append(f"| {keyword} | `{flag}` | `{default!r}` | {saved} | {what} |" if default != "the task's"
+                        else f"| {keyword} | `{flag}` | the task's | {saved} | {what} |")
+    return "\n".join(rows)
+
+
+def on_page_markdown(markdown: str, page, config, files) -> str:
+    """Replace the marker ``<!-- options-table -->`` by the table of every option."""
+    return markdown.replace(_OPTIONS_MARKER, _options_table()) if _OPTIONS_MARKER in markdown else markdown
