@@ -16,7 +16,7 @@ import timeit
 
 import torch
 
-from torch_mpcrl import mpc as mpc_module
+from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.envs import make
 
 
@@ -26,7 +26,7 @@ def main() -> None:
     mpc = task.mpc
     print(f"load average {os.getloadavg()[0]:.2f}; FixedThetaMPC.solve with dQ/dtheta, us per call")
     print(f"{'rows':>5} {'host':>9} {'torch':>9} {'torch/host':>10} {'max |dV|':>9} {'max |dgrad|':>11}")
-    limit = mpc_module._HOST_ROWS
+    limit = fixed_module.HOST_ROWS
     try:
         for R in (3, 27, 60, 120, 240, 480):
             theta = task.theta0.expand(R, -1).clone()
@@ -36,7 +36,7 @@ def main() -> None:
             fixed = torch.arange(R) >= 2 * R // 3
             at, out = {}, {}
             for host in (True, False):
-                mpc_module._HOST_ROWS = 10**9 if host else 0
+                fixed_module.HOST_ROWS = 10**9 if host else 0
                 at[host] = mpc.at(theta)
                 out[host] = at[host].solve(s, a, fixed, theta_gradient=True, validate=False)
             us = {True: [], False: []}
@@ -49,7 +49,7 @@ def main() -> None:
             dg = float((out[True][2] - out[False][2]).abs().max())
             print(f"{R:>5} {h:>9.0f} {t:>9.0f} {t / h:>9.1f}x {dv:>9.1e} {dg:>11.1e}")
     finally:
-        mpc_module._HOST_ROWS = limit
+        fixed_module.HOST_ROWS = limit
 
 
 if __name__ == "__main__":

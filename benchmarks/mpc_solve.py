@@ -44,6 +44,7 @@ from cvxpylayers.torch import CvxpyLayer
 
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError
+from torch_mpcrl.mpc.layer import cvxpy_layer
 
 BATCHES = (1, 27, 64)
 ROUNDS, CALLS_A, ROUNDS_C = 9, 3, 4  # per round: CALLS_A calls of (a), one of (b), one of (c) in the first ROUNDS_C
@@ -198,7 +199,7 @@ def main() -> None:
 
     # where the native solver spends its time: closed form vs interior point
     print("\nnative backend at B = 27: rows that need interior-point iterations (an input bound active at k >= 1)")
-    solver = mpc_a._layer(True)[0].ctx.solver
+    solver = cvxpy_layer(mpc_a, True)[0].ctx.solver
     for label, every in (("mixed (every 5th falling)", 5), ("near-upright only", None), ("falling only", 1)):
         s, a, th = make_batch(task, mpc_a, 27, gen, every)
         with torch.no_grad():

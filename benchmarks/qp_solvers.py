@@ -16,7 +16,7 @@ problem the layer solves.
 Solvers, each called as a core would be: torch tensors (H, g, h) of a batch in, torch
 (w, duals) out, the conversion included in the time:
 
-  torch IPM        ``torch_mpcrl.qp._solve_reduced`` (batched, the current core; rows with
+  torch IPM        ``torch_mpcrl.qp.solve_reduced`` (batched, the current core; rows with
                    no active bound are solved in closed form)
   daqp.solve       DAQP's one-shot function, cold
   daqp.Model       one ``daqp.Model`` set up once, ``update(H, f, bupper, blower, sense=0)``
@@ -67,7 +67,8 @@ import torch
 from mpc_solve import make_batch  # this script's folder is on sys.path when run as a script
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError
-from torch_mpcrl.qp import _solve_reduced
+from torch_mpcrl.mpc.layer import cvxpy_layer
+from torch_mpcrl.qp import solve_reduced
 
 U_MAX = 7.0
 N_ROWS = 64
@@ -88,7 +89,7 @@ class ReducedQP:
 
     def __init__(self, mpc) -> None:
         self.mpc = mpc
-        layer, _ = mpc._layer(True)
+        layer, _ = cvxpy_layer(mpc, True)
         self.solver = layer.ctx.solver
         for attr in ("_structure", "_reduce", "solve_torch_batch"):
             if not hasattr(self.solver, attr):
@@ -176,7 +177,8 @@ class TorchIPM(Solver):
     name = "torch IPM (current)"
 
     def solve(self, H, g, h):
-        w, z, s, ok, it = _solve_reduced(H, g, self.qp.G, h, TOL_IPM, ITER_IPM)
+        w, z, s, code, it = solve_reduced(H, g, self.qp.G, h, TOL_IPM, ITER_IPM)
+        ok = code == 0  # STATUS[0] == "solved"
         if not bool(ok.all()):
             raise RuntimeError("torch IPM did not converge")
         return w, np.full(H.shape[0], it), float("nan")

@@ -25,11 +25,11 @@ BACKENDS = ["native", "native-layer"]  # the whole suite runs against both nativ
 def _with_backend(task, backend):
     """The task with its MPC rebuilt on ``backend`` (same model, cost, bounds)."""
     if backend != "native":
-        m = task.mpc
         A, B = task.prediction_model()
+        lo, hi = task.action_low, task.action_high  # the bounds the task's own MPC has (None: unbounded)
+        bounds = {} if lo is None else dict(u_min=lo.numpy(), u_max=hi.numpy())
         task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
-                                   theta_names=task.theta_names, gamma=task.gamma,
-                                   u_min=m._u_bounds[0], u_max=m._u_bounds[1], backend=backend)
+                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
     return task
 
 
@@ -399,16 +399,17 @@ def test_mpc_inside_a_model_trains_end_to_end_with_adam(lqr):
 
 def test_lean_native_call_equals_the_cvxpylayer_forward(cartpole):
     """MPC's native fast path gives what CvxpyLayer.forward gives, values and gradients."""
-    from torch_mpcrl.mpc import _native_layer_call
+    from torch_mpcrl.mpc.layer import cvxpy_layer
+    from torch_mpcrl.qp import native_layer_call
 
     mpc = cartpole.mpc
     states = torch.cat([FALLING, cartpole_states(2, np.random.default_rng(9), 0.02)])
     mpc(states)
-    layer, _ = mpc._layer(False)
+    layer, _ = cvxpy_layer(mpc, False)
     theta = cartpole.theta0.expand(5, -1).clone().requires_grad_(True)
     W, z_ref, P, x_ref, _ = cartpole.cost(theta)
     params = [W, P, -2 * torch.einsum("bij,bj->bi", W, z_ref), -2 * torch.einsum("bij,bj->bi", P, x_ref), states]
-    lean, ref = _native_layer_call(layer, params, {}), layer(*params)
+    lean, ref = native_layer_call(layer, params, {}), layer(*params)
     for a, b in zip(lean, ref):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     g_lean = torch.autograd.grad(lean[1].sum(), theta, retain_graph=True)[0]

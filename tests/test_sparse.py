@@ -48,7 +48,7 @@ def bounds(th):
 
 def make_mpc(**kw):
     return MPC(A0, B0, horizon=N, cost=cost, theta0=THETA, gamma=GAMMA, u_min=[-1.0], u_max=[1.0], soft=SOFT,
-               model=model, bounds=bounds, **kw)
+               **{"model": model, "bounds": bounds, **kw})
 
 
 def cvxpy_reference(th, s, a=None):
@@ -162,14 +162,15 @@ def test_mixed_value_and_q_rows_equal_separate_calls():
 def test_constant_model_function_equals_the_structured_path_on_cartpole():
     task = make("cartpole")
     ref = task.mpc
-    A, Bm = ref._A, ref._B
+    A, Bm = (torch.as_tensor(x, dtype=DT) for x in task.prediction_model())  # the model of task.mpc (c = 0)
+    u_max = task.action_high.to(DT)
 
     def const_model(th):
         Bn = th.shape[0]
-        return LinearModel(A.expand(Bn, *A.shape), Bm.expand(Bn, *Bm.shape), ref._c.expand(Bn, -1))
+        return LinearModel(A.expand(Bn, *A.shape), Bm.expand(Bn, *Bm.shape), torch.zeros(Bn, A.shape[0], dtype=DT))
 
     mpc = MPC(A.numpy(), Bm.numpy(), horizon=ref.horizon, cost=ref.cost, theta0=ref.theta.detach(),
-              gamma=ref.gamma, u_min=ref._u_min.numpy(), u_max=ref._u_max.numpy(), model=const_model)
+              gamma=ref.gamma, u_min=task.action_low.numpy(), u_max=u_max.numpy(), model=const_model)
     assert mpc.backend == "sparse" and ref.backend == "native"
     gen = torch.Generator().manual_seed(3)
     s = task.initial_state(6).to(DT) + 0.1 * torch.randn(6, 4, generator=gen, dtype=DT)
@@ -183,23 +184,20 @@ def test_constant_model_function_equals_the_structured_path_on_cartpole():
         np.testing.assert_allclose(y2.detach().numpy(), y1.detach().numpy(), rtol=1e-9, atol=1e-9)
         (g1,), (g2,) = torch.autograd.grad(y1.sum(), t1), torch.autograd.grad(y2.sum(), t2)
         np.testing.assert_allclose(g2.numpy(), g1.numpy(), rtol=1e-7, atol=1e-8)
-    assert bool((ref.policy(s, th).abs() > ref._u_max - 1e-9).any())  # the input bound binds
+    assert bool((ref.policy(s, th).abs() > u_max - 1e-9).any())  # the input bound binds
 
 
 def test_bad_model_and_bounds_give_clear_errors():
     th = torch.as_tensor(THETA, dtype=DT)
     s = torch.as_tensor(STATES, dtype=DT)
-    wrong_shape = make_mpc()
-    wrong_shape._model_fn = lambda t: LinearModel(torch.zeros(t.shape[0], 3, 3, dtype=DT), *model(t)[1:])
+    wrong_shape = make_mpc(model=lambda t: LinearModel(torch.zeros(t.shape[0], 3, 3, dtype=DT), *model(t)[1:]))
     with pytest.raises(ValueError, match=r"model\(theta\).A must be"):
         wrong_shape.value(s, th)
-    lost_bound = make_mpc()
-    lost_bound._bounds_fn = lambda t: Bounds(u_min=torch.full((t.shape[0], 1), -np.inf, dtype=DT))
+    lost_bound = make_mpc(bounds=lambda t: Bounds(u_min=torch.full((t.shape[0], 1), -np.inf, dtype=DT)))
     with pytest.raises(ValueError, match="finite exactly where"):
         lost_bound.value(s, th)
-    crossed = make_mpc()
-    crossed._bounds_fn = lambda t: Bounds(u_min=torch.full((t.shape[0], 1), 0.5, dtype=DT),
-                                          u_max=torch.full((t.shape[0], 1), 0.2, dtype=DT))
+    crossed = make_mpc(bounds=lambda t: Bounds(u_min=torch.full((t.shape[0], 1), 0.5, dtype=DT),
+                                               u_max=torch.full((t.shape[0], 1), 0.2, dtype=DT)))
     with pytest.raises(ValueError, match="u_min > u_max"):
         crossed.value(s, th)
     with pytest.raises(ValueError, match="outside the input bounds"):

@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
-from torch_mpcrl import mpc as mpc_module
+from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, QuadraticCost, SoftConstraints
+from torch_mpcrl.mpc.structured import program, set_warm_start
 from torch_mpcrl.qlearning import AgentSpec, LockstepQLearning
 
 DT = torch.float64
@@ -25,7 +26,7 @@ DT = torch.float64
 @pytest.fixture(params=["host", "torch"], autouse=True)
 def solve_path(request, monkeypatch):
     """Every test here on both paths of FixedThetaMPC.solve for few CPU rows: NumPy and torch."""
-    monkeypatch.setattr(mpc_module, "_HOST_ROWS", 64 if request.param == "host" else 0)
+    monkeypatch.setattr(fixed_module, "HOST_ROWS", 64 if request.param == "host" else 0)
     return request.param
 
 
@@ -93,14 +94,14 @@ def test_host_and_torch_paths_agree_along_changing_active_sets(cartpole, solve_p
     fixed = torch.tensor([False, True, False, True, False, True])
     paths, active = {}, set()
     for rows in (64, 0):
-        monkeypatch.setattr(mpc_module, "_HOST_ROWS", rows)
+        monkeypatch.setattr(fixed_module, "HOST_ROWS", rows)
         at, out = cartpole.mpc.at(thetas), []
-        assert at._host == (rows > 0)
+        assert at.on_host == (rows > 0)
         for factor in (1.0, 1.2, 0.5, 1.1, 1.2):  # pole angle and rate scaled: the input saturates or not
             s = states.clone()
             s[:, 2:] *= factor
             out.append(at.solve(s, actions, fixed, theta_gradient=True))
-            active.add(tuple(cartpole.mpc._warm[(6, torch.device("cpu"))].sum(1).tolist()))
+            active.add(tuple(at.active_set.sum(1).tolist()))
         paths[rows] = out
     assert len(active) >= 3  # the calls met several active sets
     for (v1, u1, g1), (v2, u2, g2) in zip(paths[64], paths[0]):
@@ -154,12 +155,13 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
     states, actions, thetas = _rows(lqr, 4, 9)
     at = lqr.mpc.at(thetas)
     at.solve(states, actions, theta_gradient=True)
-    J = at._J
+    J = at.cost_jacobian
+    assert J is not None
     new = thetas + 0.2 * torch.randn(thetas.shape, generator=torch.Generator().manual_seed(1), dtype=DT)
     at.update(new)
-    assert at._J is J and not at.theta.requires_grad  # no autograd through cost after the update
+    assert at.cost_jacobian is J and not at.theta.requires_grad  # no autograd through cost after the update
     # the weights do not depend on theta: update() maps theta to [z_ref, x_ref, V0] without the cost
-    assert at._affine_refs is not None and at.qc is None
+    assert at.maps_references and at.qc is None
     qc = lqr.cost(new)
     assert torch.equal(at.z_ref, qc.stage_ref) and torch.equal(at.x_ref, qc.terminal_ref)
     assert torch.equal(at.V0, qc.constant)  # J selects entries of theta: equal to the bit
@@ -184,7 +186,7 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
                  cost_affine=True)
     at = scaled.at(thetas)
     at.update(new)
-    assert at._affine_refs is None
+    assert not at.maps_references
     v1, _, g1 = at.solve(states, actions, theta_gradient=True)
     v2, _, g2 = scaled.at(new).solve(states, actions, theta_gradient=True)
     torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-11)
@@ -209,9 +211,9 @@ def test_wrong_warm_start_and_the_cold_fallbacks_give_the_optimum(cartpole, fall
               theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
               solver_options={"active_set_iterations": 0, "fallback": fallback})
     refs = [reference(cartpole, states[i].numpy(), thetas[i], u_min=[-7.0], u_max=[7.0])[0] for i in range(6)]
-    k = mpc._program(DT, torch.device("cpu")).k
+    k = program(mpc, DT, torch.device("cpu")).k
     for warm in (torch.ones(6, k, dtype=torch.bool), torch.zeros(6, k, dtype=torch.bool)):
-        mpc._warm[(6, torch.device("cpu"))] = warm
+        set_warm_start(mpc, warm)
         value, _, _ = mpc.at(thetas).solve(states)
         np.testing.assert_allclose(value.numpy(), refs, rtol=1e-7)
     assert mpc.solver_stats["failures"] == 0

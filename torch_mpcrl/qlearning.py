@@ -37,7 +37,7 @@ import torch
 
 from torch_mpcrl.explore import SATURATIONS, _gaussian_steps, make_explorer
 from torch_mpcrl.idw import IDWVariance
-from torch_mpcrl.mpc import MPCSolveError, _one_thread
+from torch_mpcrl.mpc import MPCSolveError, one_thread
 
 __all__ = ["AgentSpec", "BatchLog", "LockstepQLearning", "TrainingError", "td_error", "p_step_targets",
            "gauss_newton_step", "UPDATES", "OPTIMIZERS"]
@@ -430,7 +430,7 @@ class LockstepQLearning:
         optim = self._optim_state()
         rng = [g.get_state() for g in self.generators]
         try:
-            with _one_thread():  # small kernels: torch's thread pool only costs here (benchmarks/README.md)
+            with one_thread():  # small kernels: torch's thread pool only costs here (benchmarks/README.md)
                 return self._run_batch()
         except TrainingError:
             for k, v in snapshot.items():
@@ -456,7 +456,7 @@ class LockstepQLearning:
         greedy, v_bar = sol.action, sol.value
         prepared, self._reusable = self._reusable, None  # from the last batch that ran to its end
         self._prepared = None
-        if mpc._structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
+        if mpc.structured:  # theta_bar is fixed for the batch (and theta_tilde too unless update == "step")
             rows = torch.cat([self.theta_bar, self.theta_tilde, self.theta_tilde])
             if mpc.cost_affine and prepared is not None:
                 # the same MPC and 3A rows; an affine cost: the last batch's Jacobian holds, its
@@ -631,7 +631,7 @@ class LockstepQLearning:
         theta = self.theta_tilde
         states, actions = [s], []
         cost = torch.zeros(A, dtype=s.dtype, device=s.device)
-        with torch.no_grad(), _one_thread():
+        with torch.no_grad(), one_thread():
             for _ in range(steps):
                 a = self.mpc(s, theta=theta).action
                 cost += self.task.stage_cost(s, a)

@@ -3,7 +3,7 @@
 When a task's parameters enter the prediction model ``x+ = A(theta) x + B(theta) u +
 c(theta)`` (5b), the input bounds (5d) or the right-hand sides of the soft
 constraints (5c), the equality constraints of (5) differ from row to row, so the
-null-space reduction that :class:`torch_mpcrl.mpc.MPC`'s structured path computes
+null-space reduction that :class:`~torch_mpcrl.mpc.MPC`'s structured path (:mod:`torch_mpcrl.mpc.structured`) computes
 once does not apply. This path keeps the sparse form of (5) in the variables
 ``xi = [x_0 .. x_N, u_0 .. u_{N-1}, sigma_0 .. sigma_{N-1}, sigma_N]``,
 
@@ -13,7 +13,7 @@ once does not apply. This path keeps the sparse form of (5) in the variables
 orthonormal basis of the null space of F (a complete QR of F'), which stays well
 conditioned for unstable A and long horizons, unlike eliminating the states by
 powers of A. The reduced QPs of the batch are solved by the torch interior point of
-:mod:`torch_mpcrl.qp`. Then, with the detached optimum (xi, z) and the equality
+:func:`torch_mpcrl.qp.interior_point`. Then, with the detached optimum (xi, z) and the equality
 multipliers nu from stationarity (``F' nu = -(H xi + g + G' z)``):
 
 * the value is the Lagrangian ``1/2 xi'H xi + g'xi + const + z'(G xi - h) +
@@ -27,39 +27,116 @@ multipliers nu from stationarity (``F' nu = -(H xi + g + G' z)``):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import _bmv, _interior_point
+from torch_mpcrl.mpc.problem import Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, _check_finite
+from torch_mpcrl.qp import bmv, interior_point
 
-__all__ = ["LinearModel", "Bounds"]
+if TYPE_CHECKING:  # annotations only
+    from torch_mpcrl.mpc.module import MPC
 
-
-class LinearModel(NamedTuple):
-    """Batched prediction model (5b), ``x+ = A x + B u + c``; a leading batch dimension B."""
-
-    A: torch.Tensor  #: (B, n, n)
-    B: torch.Tensor  #: (B, n, m)
-    c: torch.Tensor  #: (B, n)
+__all__: list[str] = []
 
 
-class Bounds(NamedTuple):
-    """Batched bounds of (5c)-(5d); entries left None keep the MPC's constant ones.
+def _model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bounds]:
+    """model(theta) and bounds(theta) (or the constant ones), checked: shapes, finiteness, order."""
+    n, m, B = mpc.n_state, mpc.n_action, theta.shape[0]
+    if mpc._model_fn is None:
+        model = LinearModel(mpc._A.expand(B, n, n), mpc._B.expand(B, n, m), mpc._c.expand(B, n))
+    else:
+        model = LinearModel(*mpc._model_fn(theta))
+        for name, shape in (("A", (B, n, n)), ("B", (B, n, m)), ("c", (B, n))):
+            t = getattr(model, name)
+            if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != theta.dtype:
+                got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+                raise ValueError(f"model(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
+            if not bool(torch.isfinite(t.detach()).all()):
+                raise ValueError(f"model(theta).{name} is not finite")
+    given = Bounds(*mpc._bounds_fn(theta)) if mpc._bounds_fn is not None else Bounds()
+    soft = mpc._soft
+    shapes = {"u_min": (B, m), "u_max": (B, m), "e": (B, 0 if soft is None else soft.C.shape[0]),
+              "e_N": (B, 0 if soft is None or soft.C_N is None else soft.C_N.shape[0])}
+    for name, shape in shapes.items():
+        t = getattr(given, name)
+        if t is None:
+            continue
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != theta.dtype:
+            got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
+            raise ValueError(f"bounds(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
+        if name in ("e", "e_N") and (soft is None or shape[1] == 0):
+            raise ValueError(f"bounds(theta).{name} needs soft constraints with that right-hand side")
+        const = {"u_min": mpc._u_min, "u_max": mpc._u_max}.get(name)
+        finite = torch.isfinite(t.detach())
+        if const is None and not bool(finite.all()):
+            raise ValueError(f"bounds(theta).{name} is not finite")
+        if const is not None and not bool((finite == torch.isfinite(const)).all()):
+            raise ValueError(f"bounds(theta).{name} must be finite exactly where the MPC's {name} is "
+                             f"({torch.isfinite(const).tolist()})")
+    u_min = mpc._u_min.expand(B, m) if given.u_min is None else given.u_min
+    u_max = mpc._u_max.expand(B, m) if given.u_max is None else given.u_max
+    if bool((u_min.detach() > u_max.detach()).any()):
+        rows = torch.nonzero((u_min.detach() > u_max.detach()).any(1)).flatten().tolist()
+        raise ValueError(f"bounds(theta) give u_min > u_max in batch rows {rows}")
+    return model, Bounds(u_min, u_max, given.e, given.e_N)
 
-    ``u_min``/``u_max`` must be finite exactly where the MPC's constant input bounds
-    are (which bounds exist is part of the problem's structure); ``e`` and ``e_N``
-    are the right-hand sides of the soft constraints ``C x_k + D u_k <= e + sigma_k``
-    and ``C_N x_N <= e_N + sigma_N``.
-    """
 
-    u_min: torch.Tensor | None = None  #: (B, m)
-    u_max: torch.Tensor | None = None  #: (B, m)
-    e: torch.Tensor | None = None  #: (B, n_c)
-    e_N: torch.Tensor | None = None  #: (B, n_cN)
+def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torch.Tensor | None,
+                 fixed: torch.Tensor | None, qc: QuadraticCost, differentiable_action: bool) -> MPCSolution:
+    """V (5) and Q (7) rows with theta in the model or bounds: (5) per row in sparse form (module docstring)."""
+    n, m, N = mpc.n_state, mpc.n_action, mpc.horizon
+    B = state.shape[0]
+    model, bounds = _model_and_bounds(mpc, theta)
+    if action is not None:
+        outside = ((action < bounds.u_min.detach() - 1e-9) | (action > bounds.u_max.detach() + 1e-9)).any(1)
+        outside = outside if fixed is None else outside & fixed
+        if bool(outside.any()):
+            rows = torch.nonzero(outside).flatten().tolist()
+            raise ValueError(f"action outside the input bounds in batch rows {rows}")
+    everything = torch.arange(B, device=state.device)
+    if action is None or fixed is None or bool(fixed.all()):
+        groups = [(everything, action is not None)]
+    else:  # V rows and Q rows have different equalities: one solve each
+        groups = [(torch.nonzero(~fixed).flatten(), False), (torch.nonzero(fixed).flatten(), True)]
+    opts = mpc.solver_options
+    tol, max_iter = float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60))
+    finite_min, finite_max = torch.isfinite(mpc._u_min), torch.isfinite(mpc._u_max)
+    value, xi_all = state.new_zeros(B), None
+    for rows, with_action in groups:
+        if rows.numel() == 0:
+            continue
+        pick = lambda t: None if t is None else t[rows]  # noqa: E731
+        qp = _sparse_qp(LinearModel(*map(pick, model)), QuadraticCost(*map(pick, qc)),
+                               Bounds(*map(pick, bounds)), mpc._soft, mpc._discount, state[rows],
+                               action[rows] if with_action else None, finite_min, finite_max)
+        xi, z, s, nu, ok, retried = _solve_qp(qp, tol, max_iter)
+        mpc.solver_stats["retries"] += int(retried)
+        with torch.no_grad():  # the solution's own check: finite, equalities and inequalities hold
+            scale = 1.0 + qp.f.detach().abs().amax(1, keepdim=True)
+            ok &= torch.isfinite(xi).all(1)
+            ok &= ((bmv(qp.F.detach(), xi) - qp.f.detach()).abs() <= 1e-6 * scale).all(1)
+            ok &= (xi @ qp.G.T - qp.h.detach() <= 1e-6 * (1.0 + qp.h.detach().abs())).all(1)
+        if not bool(ok.all()):
+            mpc.solver_stats["failures"] += 1
+            bad = rows[~ok].tolist()
+            raise MPCSolveError(bad, ["not_solved"] * len(bad), f"MPC solve failed in batch rows {bad}")
+        obj, lagr = _lagrangian(qp, xi, z, nu)
+        value = value.index_put((rows,), obj.detach() + (lagr - lagr.detach()))  # envelope gradients
+        needs = any(t.requires_grad for t in (qp.H, qp.g, qp.F, qp.f, qp.h))
+        if not with_action and differentiable_action and torch.is_grad_enabled() and needs:
+            xi = _kkt_solution(qp, z, s)  # u_0's exact derivative on the active set
+        xi_all = xi.new_zeros(B, xi.shape[1]) if xi_all is None else xi_all
+        xi_all = xi_all.index_put((rows,), xi)
+    x = xi_all[:, : n * (N + 1)].reshape(B, N + 1, n)
+    u = xi_all[:, n * (N + 1): n * (N + 1) + N * m].reshape(B, N, m)
+    if mpc.storage is not None:
+        value = value - mpc.storage(theta, state)
+    _check_finite(value)
+    return MPCSolution(value, u[:, 0], x, u)
 
 
-class SparseQP(NamedTuple):
+class _SparseQP(NamedTuple):
     """(5)/(7) of a batch in the variables xi; every field differentiable in theta, s, a."""
 
     H: torch.Tensor  #: (B, D, D)
@@ -71,8 +148,8 @@ class SparseQP(NamedTuple):
     h: torch.Tensor  #: (B, k)
 
 
-def sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.Tensor,
-              state: torch.Tensor, action: torch.Tensor | None, finite_min, finite_max) -> SparseQP:
+def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.Tensor,
+              state: torch.Tensor, action: torch.Tensor | None, finite_min, finite_max) -> _SparseQP:
     """The QP (5) (or (7) with ``action``) of each row in the variables xi.
 
     ``cost`` is a batched :class:`~torch_mpcrl.mpc.QuadraticCost`; ``bounds`` has
@@ -101,12 +178,12 @@ def sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.Te
     H = torch.zeros(Bsz, D * D, **like).index_add(
         1, flat, torch.cat([blocks.permute(1, 0, 2, 3).reshape(Bsz, -1), (2.0 * discount[N] * P).reshape(Bsz, -1)], 1)
     ).reshape(Bsz, D, D)
-    Wz = -2.0 * _bmv(W, z_ref)
+    Wz = -2.0 * bmv(W, z_ref)
     g = torch.zeros(Bsz, D, **like).index_add(
         1, torch.cat([zk.reshape(-1), xN]),
         torch.cat([(discount[:N, None, None] * Wz[None]).permute(1, 0, 2).reshape(Bsz, -1),
-                   -2.0 * discount[N] * _bmv(P, x_ref)], 1))
-    const = V0 + discount[:N].sum() * (z_ref * _bmv(W, z_ref)).sum(1) + discount[N] * (x_ref * _bmv(P, x_ref)).sum(1)
+                   -2.0 * discount[N] * bmv(P, x_ref)], 1))
+    const = V0 + discount[:N].sum() * (z_ref * bmv(W, z_ref)).sum(1) + discount[N] * (x_ref * bmv(P, x_ref)).sum(1)
     # equalities: x_0 = s, x_{k+1} - A x_k - B u_k = c, (7) u_0 = a
     n_eq = nx + (0 if action is None else m)
     F = torch.zeros(Bsz, n_eq, D, **like)
@@ -156,11 +233,11 @@ def sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.Te
             h_rows.append(-bounds.u_min[:, finite_min])
     G = torch.cat(G_rows, 0) if G_rows else torch.zeros(0, D, **like)
     h = torch.cat(h_rows, 1) if h_rows else torch.zeros(Bsz, 0, **like)
-    return SparseQP(H, g, const, F, f, G, h)
+    return _SparseQP(H, g, const, F, f, G, h)
 
 
 @torch.no_grad()
-def solve(qp: SparseQP, tol: float, max_iter: int):
+def _solve_qp(qp: _SparseQP, tol: float, max_iter: int):
     """Optimum of each row: (xi, z, s, nu, converged, retried), all detached.
 
     The equalities are eliminated on an orthonormal null-space basis Z of F (from a
@@ -172,36 +249,36 @@ def solve(qp: SparseQP, tol: float, max_iter: int):
     n_eq = F.shape[1]
     Q, R = torch.linalg.qr(F.mT, mode="complete")
     Y, Z, R1 = Q[:, :, :n_eq], Q[:, :, n_eq:], R[:, :n_eq, :]
-    xi_p = _bmv(Y, torch.linalg.solve_triangular(R1.mT, f.unsqueeze(-1), upper=False).squeeze(-1))
+    xi_p = bmv(Y, torch.linalg.solve_triangular(R1.mT, f.unsqueeze(-1), upper=False).squeeze(-1))
     Hr = Z.mT @ H @ Z
     Hr = 0.5 * (Hr + Hr.mT)
-    gr = _bmv(Z.mT, _bmv(H, xi_p) + g)
+    gr = bmv(Z.mT, bmv(H, xi_p) + g)
     Gr = G @ Z  # (B, k, d)
     hr = h - xi_p @ G.T
     if G.shape[0] == 0:  # no inequalities: the interior point takes a shared (0, d) G
         Gr = G.new_zeros(0, Z.shape[2])
-    w, z, s, (ok, _) = _interior_point(Hr, gr, Gr, hr, tol, max_iter)
+    w, z, s, (ok, _) = interior_point(Hr, gr, Gr, hr, tol, max_iter)
     retried = not bool(ok.all())
     if retried:
         rows = torch.nonzero(~ok).flatten()
-        w2, z2, s2, (ok2, _) = _interior_point(Hr[rows], gr[rows], Gr[rows] if Gr.dim() == 3 else Gr, hr[rows],
+        w2, z2, s2, (ok2, _) = interior_point(Hr[rows], gr[rows], Gr[rows] if Gr.dim() == 3 else Gr, hr[rows],
                                                tol, 4 * max_iter)
         w, z, s = w.index_copy(0, rows, w2), z.index_copy(0, rows, z2), s.index_copy(0, rows, s2)
         ok = ok.index_copy(0, rows, ok2)
-    xi = xi_p + _bmv(Z, w)
-    r = _bmv(H, xi) + g + z @ G
-    nu = -torch.linalg.solve_triangular(R1, _bmv(Y.mT, r).unsqueeze(-1), upper=True).squeeze(-1)
+    xi = xi_p + bmv(Z, w)
+    r = bmv(H, xi) + g + z @ G
+    nu = -torch.linalg.solve_triangular(R1, bmv(Y.mT, r).unsqueeze(-1), upper=True).squeeze(-1)
     return xi, z, s, nu, ok, retried
 
 
-def lagrangian(qp: SparseQP, xi, z, nu) -> tuple[torch.Tensor, torch.Tensor]:
+def _lagrangian(qp: _SparseQP, xi, z, nu) -> tuple[torch.Tensor, torch.Tensor]:
     """(objective at xi, Lagrangian at (xi, z, nu)), differentiable in the QP data."""
-    obj = 0.5 * (xi * _bmv(qp.H, xi)).sum(1) + (qp.g * xi).sum(1) + qp.const
-    lagr = obj + (z * (xi @ qp.G.T - qp.h)).sum(1) + (nu * (_bmv(qp.F, xi) - qp.f)).sum(1)
+    obj = 0.5 * (xi * bmv(qp.H, xi)).sum(1) + (qp.g * xi).sum(1) + qp.const
+    lagr = obj + (z * (xi @ qp.G.T - qp.h)).sum(1) + (nu * (bmv(qp.F, xi) - qp.f)).sum(1)
     return obj, lagr
 
 
-def kkt_solution(qp: SparseQP, z, s) -> torch.Tensor:
+def _kkt_solution(qp: _SparseQP, z, s) -> torch.Tensor:
     """xi of the KKT system on the active set {z > s}, with autograd (exact dxi/d data).
 
     ``[[H, F', G'], [F, 0, 0], [M G, 0, -(I - M)]] [xi; nu; z] = [-g; f; M h]``,

@@ -1,11 +1,11 @@
 """Compiled kernels of FixedThetaMPC's host path (few rows on the CPU; Numba).
 
 The host path solves the reduced QP of each row on its warm-started active set in
-NumPy (:meth:`torch_mpcrl.mpc.FixedThetaMPC._solve`); these kernels do the parts
+NumPy (:meth:`torch_mpcrl.mpc.fixed._solve_rows`); these kernels do the parts
 whose NumPy form costs more in per-call overhead and temporaries than in arithmetic:
 the envelope statistics of the solution with the value and d value / d theta, and
 the batched matrix-vector products of the active-set correction. They compute what
-:func:`torch_mpcrl.mpc._envelope_statistics` and ``torch.bmm`` compute (to rounding;
+:func:`torch_mpcrl.mpc.sensitivity._envelope_statistics` and ``torch.bmm`` compute (to rounding;
 tests/test_structured.py compares the host and torch paths at 1e-12).
 """
 
@@ -23,7 +23,7 @@ def statistics(xi, W, z_ref, P, x_ref, cw, disc_N, disc_last, n, m, nx, J, stats
     (R, O, p) has rows, d value / d theta = statistics . J (R, p), written into the outputs.
 
     The statistics are d (5a) / d (W, z_ref, P, x_ref, V0) at xi, flattened as in
-    :func:`torch_mpcrl.mpc._envelope_statistics`: sum_k gamma^k z~_k z~_k' (z~_k =
+    :func:`torch_mpcrl.mpc.sensitivity._envelope_statistics`: sum_k gamma^k z~_k z~_k' (z~_k =
     z_k - z_ref), -2 W sum_k gamma^k z~_k, gamma^N e e' (e = x_N - x_ref), -2 P gamma^N e, 1.
     """
     R, N, nz = xi.shape[0], disc_N.shape[0], n + m
