@@ -25,7 +25,8 @@ import torch
 
 from torch_mpcrl.mpc.problem import MPCSolution, MPCSolveError, QuadraticCost, _check_finite
 from torch_mpcrl.mpc.sensitivity import _cost_vector, _envelope_statistics, _EnvelopeValue
-from torch_mpcrl.qp import QPSolveError, daqp_active_set, interior_point, solve_active_set, solve_on_active_set
+from torch_mpcrl.qp import (QPSolveError, daqp_active_set, interior_point, null_space, solve_active_set,
+                            solve_on_active_set)
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
@@ -228,12 +229,9 @@ class _Program:
             A_eq[np.ix_(r, ix(k + 1))] = np.eye(n)
             A_eq[np.ix_(r, ix(k))] = -A
             A_eq[np.ix_(r, iu(k))] = -B
-        U, S, Vt = np.linalg.svd(A_eq)
-        rank = int((S > S[0] * max(A_eq.shape) * np.finfo(float).eps).sum())
+        Z, Y, rank = null_space(A_eq)  # Z (n_xi, d), Y = pinv(A_eq)
         if rank < A_eq.shape[0]:
             raise ValueError("the prediction model's equalities are rank deficient")
-        Z = Vt[rank:].T  # (n_xi, d)
-        Y = Vt[:rank].T @ np.diag(1.0 / S[:rank]) @ U[:, :rank].T  # pinv(A_eq)
         Y_s = Y[:, :n]  # xi_p = Y_s s + xi_c
         xi_c = Y[:, n:] @ np.tile(c, N)
         d = Z.shape[1]
@@ -276,9 +274,9 @@ class _Program:
         self.ix_N, self.nx, self.nu = torch.as_tensor(ix(N), device=device), nx, nu_
         self.z_index = torch.as_tensor(np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)]),
                                        device=device)
-        Uf, Sf, Vft = np.linalg.svd(Z[iu(0)])
-        self.F_null = t(Vft[m:].T)  # (d, d - m): w = F_pinv f + F_null v on Q rows
-        self.F_pinv = t(Vft[:m].T @ np.diag(1.0 / Sf) @ Uf.T)  # (d, m)
+        F_null, F_pinv, _ = null_space(Z[iu(0)])  # u_0 = F w has full row rank m (u_0 is free)
+        self.F_null = t(F_null)  # (d, d - m): w = F_pinv f + F_null v on Q rows
+        self.F_pinv = t(F_pinv)  # (d, m)
         # for MPC.at: g = s @ Kg(W, P) + kg(W, z_ref, P, x_ref); all constraint rows C = [G; F]
         zi = np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)])
         self.Ys_z, self.Ys_N = t(Y_s[zi]), t(Y_s[ix(N)])  # (N, n+m, n), (n, n)

@@ -16,7 +16,8 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
   :func:`daqp_active_set` (the compiled cold solve) and :func:`active_order`.
 * :mod:`~torch_mpcrl.qp._cvxpylayers`: the one module that imports cvxpylayers' private
   names (:data:`SUPPORTED` says which release), with :func:`native_layer_call`.
-* :mod:`~torch_mpcrl.qp.base`: :class:`QPSolveError`, :data:`STATUS`, :func:`bmv`.
+* :mod:`~torch_mpcrl.qp.base`: :class:`QPSolveError`, :data:`STATUS`, :func:`bmv` and
+  :func:`null_space` (the one equality elimination of the constant QPs, NativeQP's and the MPC's).
 
 The names below are this package's public seam, for :mod:`torch_mpcrl.mpc`, the tests
 and the benchmarks.
@@ -24,10 +25,10 @@ and the benchmarks.
 
 from torch_mpcrl.qp._cvxpylayers import SUPPORTED, CvxpyLayer, native_layer_call
 from torch_mpcrl.qp.active_set import active_order, daqp_active_set, solve_active_set, solve_on_active_set
-from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv
+from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
 
-__all__ = ["NativeQP", "QPSolveError", "STATUS", "SUPPORTED", "CvxpyLayer", "native_layer_call", "bmv",
+__all__ = ["NativeQP", "QPSolveError", "STATUS", "SUPPORTED", "CvxpyLayer", "native_layer_call", "bmv", "null_space",
            "solve_reduced", "interior_point", "solve_active_set", "solve_on_active_set", "daqp_active_set",
            "active_order"]

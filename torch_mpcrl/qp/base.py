@@ -10,9 +10,10 @@ by the batch unless said otherwise).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-__all__ = ["QPSolveError", "STATUS", "bmv"]
+__all__ = ["QPSolveError", "STATUS", "bmv", "null_space"]
 
 
 class QPSolveError(RuntimeError):
@@ -57,3 +58,35 @@ STATUS = ("solved", "max_iter", "infeasible", "unbounded", "non_finite")
 def bmv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Batched matrix-vector product ``M v`` for M (..., r, c) and v (..., c), shape (..., r)."""
     return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def null_space(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Orthonormal null-space basis and pseudo-inverse of a constant equality matrix, from one SVD.
+
+    The equality elimination of every constant QP here: ``A x = b`` holds exactly for
+    ``x = Y b + Z w`` (b in the range of A), with Z (n, n - rank) an orthonormal basis of
+    null(A) and Y (n, m) the pseudo-inverse of A. Used by :class:`~torch_mpcrl.qp.NativeQP`
+    (the zero cone of the cone program) and by the MPC's structured reduction of (5b)
+    (:mod:`torch_mpcrl.mpc.structured`, also for u_0 = a of (7)). An orthonormal basis,
+    not condensing in input coordinates: that is ill-conditioned for unstable models.
+
+    Parameters
+    ----------
+    A : numpy.ndarray
+        (m, n) with m >= 1.
+
+    Returns
+    -------
+    Z : numpy.ndarray
+        (n, n - rank).
+    Y : numpy.ndarray
+        (n, m), the pseudo-inverse on the numerical range (singular values above
+        ``max(m, n) * eps * S[0]``).
+    rank : int
+        The numerical rank.
+    """
+    U, S, Vt = np.linalg.svd(A)
+    rank = int((S > S[0] * max(A.shape) * np.finfo(float).eps).sum()) if S.size else 0
+    Z = Vt[rank:].T
+    Y = Vt[:rank].T @ np.diag(1.0 / S[:rank]) @ U[:, :rank].T
+    return Z, Y, rank

@@ -169,6 +169,27 @@ def _is_ray(H, g, G, ray, tol):
             & (curv <= _CERT_RTOL * c) & (climb <= _CERT_RTOL * G.abs().amax().clamp(min=1.0)))
 
 
+def _active_kkt(H, G, act):
+    """The bordered KKT matrix of the active set ``act`` (B, k) (0/1, Sigma its diagonal):
+
+        [ H          G' Sigma   ]
+        [ Sigma G   -(I - Sigma)]
+
+    active rows held with equality, inactive multipliers zero. The one KKT system of the
+    interior-point module: :func:`_polish` solves it for the primal correction,
+    :meth:`ReducedKKT.backward` for the adjoint (the Schur solves of
+    :mod:`torch_mpcrl.qp.active_set` need a positive definite H; here H may be singular).
+    """
+    B, d = H.shape[0], H.shape[-1]
+    k = G.shape[0]
+    K = H.new_zeros(B, d + k, d + k)
+    K[:, :d, :d] = H
+    K[:, :d, d:] = G.T * act.unsqueeze(1)
+    K[:, d:, :d] = G * act.unsqueeze(2)
+    K[:, d:, d:] = torch.diag_embed(act - 1.0)
+    return K
+
+
 def _polish(H, g, G, h, w, z, s, tol):
     """Exact KKT point on the active set of an approximate solution (w, z, s), and where it holds.
 
@@ -185,11 +206,7 @@ def _polish(H, g, G, h, w, z, s, tol):
     B, d = w.shape
     k = G.shape[0]
     act = (z > s).to(w.dtype)
-    K = w.new_zeros(B, d + k, d + k)
-    K[:, :d, :d] = H
-    K[:, :d, d:] = G.T * act.unsqueeze(1)
-    K[:, d:, :d] = G * act.unsqueeze(2)
-    K[:, d:, d:] = torch.diag_embed(act - 1.0)
+    K = _active_kkt(H, G, act)
     rhs = torch.cat([-(bmv(H, w) + g), act * (h - w @ G.T)], dim=1)
     fine = torch.isfinite(K).all(2).all(1) & torch.isfinite(rhs).all(1)
     K = torch.where(fine[:, None, None], K, torch.eye(d + k, dtype=K.dtype, device=K.device))
@@ -504,11 +521,7 @@ class ReducedKKT(torch.autograd.Function):
         B, d = w.shape
         k = G.shape[0]
         act = (z > s).to(H.dtype)  # (B, k)
-        K = H.new_zeros(B, d + k, d + k)
-        K[:, :d, :d] = H
-        K[:, :d, d:] = G.T * act.unsqueeze(1)
-        K[:, d:, :d] = G * act.unsqueeze(2)
-        K[:, d:, d:] = torch.diag_embed(act - 1.0)
+        K = _active_kkt(H, G, act)
         rhs = torch.cat([gw, act * gz], dim=1).unsqueeze(-1)
         sol, info = torch.linalg.solve_ex(K, rhs)
         bad = torch.nonzero((info != 0) | ~torch.isfinite(sol).all(2).all(1)).flatten()

@@ -41,7 +41,7 @@ import scipy.sparse
 import torch
 
 from torch_mpcrl.qp._cvxpylayers import SolverInterface
-from torch_mpcrl.qp.base import STATUS, QPSolveError
+from torch_mpcrl.qp.base import STATUS, QPSolveError, null_space
 from torch_mpcrl.qp.interior import ReducedKKT, solve_reduced
 
 __all__ = ["NativeQP"]
@@ -220,10 +220,7 @@ class NativeQP(SolverInterface):
         A_eq, A_in = A[:m_eq], A[m_eq:]
         rank = m_eq
         if m_eq:
-            U, S, Vt = np.linalg.svd(A_eq)
-            rank = int((S > S[0] * max(m_eq, n) * np.finfo(float).eps).sum()) if S.size else 0
-            Z = Vt[rank:].T
-            Y = Vt[:rank].T @ np.diag(1.0 / S[:rank]) @ U[:, :rank].T
+            Z, Y, rank = null_space(A_eq)
         else:
             Z, Y = np.eye(n), np.zeros((n, 0))
         p_idx, p_ptr, _ = ctx.reduced_P.problem_data_index if ctx.reduced_P.reduced_mat is not None else (
