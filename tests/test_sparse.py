@@ -218,3 +218,35 @@ def test_training_with_a_learnable_model_moves_the_model_entries(tmp_path):
         theta = np.array(r["theta"])
         assert np.isfinite(theta).all() and np.isfinite(r["exploitation_cost"])
         assert np.abs(theta[5:] - theta0[5:]).max() > 1e-4  # A, B, c learn
+
+
+def test_a_requested_backend_is_used_or_refused_never_swapped():
+    """backend=None chooses (and says what); an explicit backend runs as asked or raises why."""
+    s = torch.as_tensor(STATES, dtype=DT)
+    th = torch.as_tensor(THETA, dtype=DT)
+    assert make_mpc().backend == "sparse" and not make_mpc().structured  # None: theta in model and bounds
+    for backend in ("native", "native-layer", "diffcp"):
+        with pytest.raises(ValueError, match=r"needs constraints that do not depend on theta.*model and the bounds"
+                                             r".*backend='sparse'"):
+            make_mpc(backend=backend)
+        with pytest.raises(ValueError, match=r"theta enters the bounds \(bounds=\)"):
+            make_mpc(backend=backend, model=None)
+    plain = dict(horizon=N, cost=cost, theta0=THETA, gamma=GAMMA, u_min=[-1.0], u_max=[1.0])
+    soft = MPC(A0, B0, soft=SOFT, **plain)
+    assert soft.backend == "native-layer" and not soft.structured
+    with pytest.raises(ValueError, match=r"backend 'native'.*cannot solve soft constraints.*'native-layer'"):
+        MPC(A0, B0, soft=SOFT, backend="native", **plain)
+    with pytest.raises(ValueError, match=r"MPC.at needs the structured native backend.*'native-layer'"):
+        soft.at(th[None])
+    with pytest.raises(ValueError, match="backend must be"):
+        MPC(A0, B0, backend="osqp", **plain)
+    hard = MPC(A0, B0, **plain)
+    assert hard.backend == "native" and hard.structured
+    for backend in ("native", "native-layer", "diffcp", "sparse"):  # each runs what was asked
+        mpc = MPC(A0, B0, backend=backend, **plain)
+        assert mpc.backend == backend and mpc.structured == (backend == "native")
+        np.testing.assert_allclose(mpc.value(s, th).detach().numpy(), hard.value(s, th).detach().numpy(),
+                                   rtol=1e-7, atol=1e-8)
+    sparse_soft = MPC(A0, B0, soft=SOFT, backend="sparse", **plain)
+    np.testing.assert_allclose(sparse_soft.value(s, th).detach().numpy(), soft.value(s, th).detach().numpy(),
+                               rtol=1e-7, atol=1e-8)
