@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, _evaluate_cost, one_thread
+from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, one_thread
 from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics
 from torch_mpcrl.mpc.structured import _fallback, program, warm_start
 from torch_mpcrl.qp import active_order, solve_active_set
@@ -34,6 +34,7 @@ if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
 
 __all__ = ["FixedThetaMPC"]
+
 
 class FixedThetaMPC:
     """The MPC at fixed parameter rows: everything that depends on theta alone, once.

@@ -250,17 +250,28 @@ class MPC(torch.nn.Module):
         return self._solve(state, action, theta, differentiable_action=True, fixed=fixed)
 
     def value(self, state: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-        """V_theta(s) of (5a), (B,); exact gradient via the envelope theorem."""
+        """V_theta(s) of (5a), (B,), with exact gradients in theta and s (envelope theorem).
+
+        ``state`` and ``theta`` as in :meth:`forward`; the action is not differentiated
+        (cheaper than ``forward(state).value``). Raises as :meth:`forward`.
+        """
         return self._solve(state, None, theta, differentiable_action=False).value
 
     def q_value(
         self, state: torch.Tensor, action: torch.Tensor, theta: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Q_theta(s, a) of (7), (B,); exact gradient via the envelope theorem."""
+        """Q_theta(s, a) of (7), (B,), with exact gradients in theta, s and a (envelope theorem).
+
+        ``state``, ``action`` and ``theta`` as in :meth:`forward`. Raises as :meth:`forward`.
+        """
         return self._solve(state, action, theta, differentiable_action=False).value
 
     def policy(self, state: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
-        """pi_theta(s) = u_0 of (6), (B, m), differentiable through the solver."""
+        """pi_theta(s) = u_0 of (6), (B, m), differentiable through the solver (the exact
+        solve on the optimum's active set).
+
+        ``state`` and ``theta`` as in :meth:`forward`. Raises as :meth:`forward`.
+        """
         return self._solve(state, None, theta, differentiable_action=True).action
 
     def at(self, theta: torch.Tensor) -> FixedThetaMPC:

@@ -80,7 +80,6 @@ class MPCSolveError(RuntimeError):
         super().__init__(message)
 
 
-
 class LinearModel(NamedTuple):
     """Batched prediction model (5b), ``x+ = A x + B u + c``; a leading batch dimension B."""
 
@@ -102,7 +101,6 @@ class Bounds(NamedTuple):
     u_max: torch.Tensor | None = None  #: (B, m)
     e: torch.Tensor | None = None  #: (B, n_c)
     e_N: torch.Tensor | None = None  #: (B, n_cN)
-
 
 
 CostFn = Callable[[torch.Tensor], QuadraticCost]
@@ -146,7 +144,6 @@ def _check_finite(value: torch.Tensor) -> None:
         rows = torch.nonzero(bad).flatten().tolist()
         raise MPCSolveError(rows, ["non_finite"] * len(rows),
                             f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
-
 
 
 def _discounts(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:

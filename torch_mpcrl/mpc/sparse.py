@@ -23,6 +23,13 @@ multipliers nu from stationarity (``F' nu = -(H xi + g + G' z)``):
 * the action u_0 is the solution of the KKT system on the optimum's active set,
   solved with autograd: the exact derivative du_0/dtheta where the active set is
   locally constant (strict complementarity).
+
+Why this path keeps its own reduction and KKT solve: here F changes row by row with
+theta, so the elimination is a batched QR per row (differentiable, with the triangular
+factor that gives nu), where :func:`torch_mpcrl.qp.null_space` serves the constant
+equalities once; and the KKT system holds the equalities F too (a dense solve with
+autograd), where :func:`torch_mpcrl.qp.solve_on_active_set` works on the already reduced
+QP with a shared G.
 """
 
 from __future__ import annotations

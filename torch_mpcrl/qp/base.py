@@ -49,14 +49,14 @@ class QPSolveError(RuntimeError):
         super().__init__(f"QP not solved in batch rows {shown}{more}. {detail}".strip())
 
 
-
 _SOLVED, _MAX_ITER, _INFEASIBLE, _UNBOUNDED, _NON_FINITE = range(5)
 STATUS = ("solved", "max_iter", "infeasible", "unbounded", "non_finite")
 """The status names, indexed by the codes that :func:`torch_mpcrl.qp.solve_reduced` returns."""
 
 
 def bmv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Batched matrix-vector product ``M v`` for M (..., r, c) and v (..., c), shape (..., r)."""
+    """Batched matrix-vector product ``M v`` for M (..., r, c) and v (..., c), shape (..., r): the
+    products of the reduced QPs' KKT residuals (and of the sparse path's reduction of (5))."""
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 

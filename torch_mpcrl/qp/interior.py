@@ -519,7 +519,6 @@ class ReducedKKT(torch.autograd.Function):
     def backward(ctx, gw, gz):  # noqa: D102
         H, G, w, z, s = ctx.saved_tensors
         B, d = w.shape
-        k = G.shape[0]
         act = (z > s).to(H.dtype)  # (B, k)
         K = _active_kkt(H, G, act)
         rhs = torch.cat([gw, act * gz], dim=1).unsqueeze(-1)
