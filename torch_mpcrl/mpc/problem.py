@@ -245,10 +245,6 @@ def _check_problem(A, B, horizon, gamma, c, u_min, u_max, theta0, theta_names, s
         raise ValueError(f"horizon must be an integer >= 1; got {horizon}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"gamma must lie in (0, 1]; got {gamma}")
-    return (A, B) + _check_rest(n, m, c, u_min, u_max, theta0, theta_names, soft, dtype)
-
-
-def _check_rest(n, m, c, u_min, u_max, theta0, theta_names, soft, dtype):
     c = np.zeros(n) if c is None else np.asarray(c, dtype=float).reshape(-1)
     if c.shape != (n,):
         raise ValueError(f"c must have shape ({n},); got {c.shape}")
@@ -266,7 +262,7 @@ def _check_rest(n, m, c, u_min, u_max, theta0, theta_names, soft, dtype):
         raise ValueError(f"theta_names must have {theta0_t.numel()} entries; got {len(names)}")
     if soft is not None:
         soft = _check_soft(soft, n, m)
-    return c, u_min, u_max, theta0_t, names, soft
+    return A, B, c, u_min, u_max, theta0_t, names, soft
 
 
 def _check_solver_options(options: dict) -> None:
