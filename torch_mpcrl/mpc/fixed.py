@@ -12,10 +12,11 @@ with its matrices formed in advance. Rows whose KKT check fails go to
 The solve is torch only. It had a NumPy + Numba twin for at most 512 CPU rows (the same
 arithmetic over a second array namespace, commit 3f2b407); that twin was removed because it did
 not pay 1.5x end to end: ``python train.py --env cartpole --explore variance --batches 30
---no-progress``, host and torch forms interleaved, six pairs on the same 2-core machine (load
-2.3-7.2, 2026-12-16), took a median 7.2 s CPU with the twin and 10.2 s without (1.35x per
-pair, median; wall 1.3-1.55x). The two forms agreed to rounding (1e-14 relative in theta
-after 30 batches).
+--no-progress``, host and torch forms interleaved run by run, nine pairs on the same 2-core
+machine shared with other sessions (load 2.1-7.2, 2026-12-16), CPU time of the training
+1.36x faster with the twin (median of the pair ratios, 1.23-1.55x; wall 1.2-1.6x per pair).
+The two forms agreed to rounding (1e-14 relative in theta after 30 batches);
+benchmarks/README.md has the table.
 """
 
 from __future__ import annotations
