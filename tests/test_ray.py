@@ -1,4 +1,4 @@
-"""Ray runs (torch_mpcrl.cluster): equal to the local run, a killed worker, a resumed run.
+"""Ray runs (torch_mpcrl.training.cluster): equal to the local run, a killed worker, a resumed run.
 
 One local Ray with 2 CPUs for the module; the drivers run in this process or as
 ``train.py`` subprocesses that join it (``--ray ADDRESS``). Every wait is bounded.

@@ -200,5 +200,5 @@ class TrainResult:
     already_finished: bool = False
 
     def table(self) -> str:
-        """The Table I/II-style summary of :func:`torch_mpcrl.results.format_table`."""
+        """The Table I/II-style summary of :func:`torch_mpcrl.training.results.format_table`."""
         return format_table(self.records, self.env)
