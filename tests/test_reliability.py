@@ -137,7 +137,7 @@ def test_bad_resume_folders_exit_with_code_2(case, reference_run, tmp_path):
             (run_dir / "config.json").write_text(json.dumps(cfg))
         else:
             argv += ["--sigma", "0.3"]
-            message = "do not pass --sigma"
+            message = "continues that run with its own configuration: --sigma 0.3 differs from the run's"
     proc = finish(*argv, "--no-progress")
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
