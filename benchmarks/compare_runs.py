@@ -4,7 +4,7 @@
     python benchmarks/compare_runs.py OLD NEW --rtol 1e-12
 
 Folders are matched in sorted order (one run per protocol on each side); agents by name. Prints, per run,
-the number of agents, how many are equal to the bit, and the largest relative difference of theta and of the
+the number of agents (matched in order, by name), how many are equal to the bit, and the largest relative difference of theta and of the
 exploration / exploitation costs; exits 1 if a difference exceeds ``--rtol`` (0: equal to the bit).
 """
 
@@ -23,12 +23,10 @@ def _rel(a: float, b: float) -> float:
 def compare(old: Path, new: Path) -> tuple[int, int, float]:
     """(agents, agents equal to the bit, largest relative difference) of two results.json files."""
     a, b = json.loads(old.read_text()), json.loads(new.read_text())
-    by_name = {r["name"]: r for r in b["agents"]}
-    if sorted(by_name) != sorted(r["name"] for r in a["agents"]):
+    if [r["name"] for r in a["agents"]] != [r["name"] for r in b["agents"]]:
         raise SystemExit(f"{old} and {new} hold other agents")
     equal, worst = 0, 0.0
-    for r in a["agents"]:
-        s = by_name[r["name"]]
+    for r, s in zip(a["agents"], b["agents"]):  # in order (a readings run names an agent once per reading)
         diffs = [_rel(x, y) for x, y in zip(r["theta"], s["theta"])]
         diffs += [_rel(r[k], s[k]) for k in ("exploration_cost", "exploitation_cost") if r[k] is not None]
         equal += max(diffs) == 0.0
