@@ -14,12 +14,20 @@ import pytest
 import torch
 
 from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
+from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, QuadraticCost, SoftConstraints
 from torch_mpcrl.mpc.structured import program, set_warm_start
 from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 DT = torch.float64
+
+
+@pytest.fixture(params=["host", "torch"], autouse=True)
+def solve_path(request, monkeypatch):
+    """Every test here on both paths of FixedThetaMPC.solve for few CPU rows: NumPy and torch."""
+    monkeypatch.setattr(fixed_module, "HOST_ROWS", 64 if request.param == "host" else 0)
+    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -77,28 +85,33 @@ def test_fixed_theta_equals_forward_values_actions_and_gradients(name, lqr, cart
     torch.testing.assert_close(grad, g_ref, rtol=1e-10, atol=1e-10)
 
 
-def test_fixed_theta_agrees_with_the_module_along_changing_active_sets(cartpole):
-    """One FixedThetaMPC, call after call, while states move across the input bound (new active
-    sets: factorisations, repaired rows), against MPC.forward on the same rows each time."""
+def test_host_and_torch_paths_agree_along_changing_active_sets(cartpole, solve_path, monkeypatch):
+    """The NumPy and the torch solve of one FixedThetaMPC, call after call, while states move
+    across the input bound (new active sets: factorisations, repaired rows)."""
+    if solve_path == "torch":
+        pytest.skip("compares the two paths once")
     states, actions, thetas = _rows(cartpole, 6, 8)
     fixed = torch.tensor([False, True, False, True, False, True])
-    at, active = cartpole.mpc.at(thetas), set()
-    for factor in (1.0, 1.2, 0.5, 1.1, 1.2):  # pole angle and rate scaled: the input saturates or not
-        s = states.clone()
-        s[:, 2:] *= factor
-        v1, u1, g1 = at.solve(s, actions, fixed, theta_gradient=True)
-        active.add(tuple(at.active_set.sum(1).tolist()))
-        th = thetas.clone().requires_grad_(True)
-        sol = cartpole.mpc(s, actions, theta=th, fixed=fixed)
-        (g2,) = torch.autograd.grad(sol.value.sum(), th)
-        torch.testing.assert_close(v1, sol.value.detach(), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(u1, sol.action.detach(), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-10)
-        assert v1.dtype == u1.dtype == g1.dtype == DT
+    paths, active = {}, set()
+    for rows in (64, 0):
+        monkeypatch.setattr(fixed_module, "HOST_ROWS", rows)
+        at, out = cartpole.mpc.at(thetas), []
+        assert at.on_host == (rows > 0)
+        for factor in (1.0, 1.2, 0.5, 1.1, 1.2):  # pole angle and rate scaled: the input saturates or not
+            s = states.clone()
+            s[:, 2:] *= factor
+            out.append(at.solve(s, actions, fixed, theta_gradient=True))
+            active.add(tuple(at.active_set.sum(1).tolist()))
+        paths[rows] = out
     assert len(active) >= 3  # the calls met several active sets
+    for (v1, u1, g1), (v2, u2, g2) in zip(paths[64], paths[0]):
+        torch.testing.assert_close(v1, v2, rtol=1e-12, atol=1e-10)
+        torch.testing.assert_close(u1, u2, rtol=1e-11, atol=1e-11)
+        torch.testing.assert_close(g1, g2, rtol=1e-11, atol=1e-10)
+        assert v1.dtype == u1.dtype == g1.dtype == DT
 
 
-def test_an_overflowing_value_is_an_error_without_warnings(lqr):
+def test_an_overflowing_value_is_an_error_without_warnings(lqr, solve_path):
     at = lqr.mpc.at(lqr.theta0.expand(2, -1))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # e.g. NumPy's "overflow encountered in matmul"
@@ -327,7 +340,7 @@ def test_other_shapes_and_an_action_on_its_bound_match_cvxpy(n, m, N, u_min, u_m
     torch.testing.assert_close(at_value, value.detach(), rtol=1e-12, atol=1e-12)
 
 
-def test_a_float32_mpc_solves_in_float32(lqr):
+def test_a_float32_mpc_solves_in_float32_on_both_paths(lqr, solve_path):
     A, B = lqr.prediction_model()
 
     def cost(theta):

@@ -7,7 +7,8 @@ Modules, from the top:
 * :mod:`~torch_mpcrl.mpc.structured`: backend "native", (5) reduced once to its free
   directions, warm-started active set with a DAQP / interior-point fallback.
 * :mod:`~torch_mpcrl.mpc.fixed`: :class:`FixedThetaMPC` (``MPC.at``), the structured
-  path with everything that depends on theta formed once.
+  path with everything that depends on theta formed once; its host (NumPy) form runs
+  the kernels of :mod:`~torch_mpcrl.mpc._host` (Numba).
 * :mod:`~torch_mpcrl.mpc.layer`: backends "native-layer" and "diffcp", the cvxpy
   program (5) in a ``CvxpyLayer``.
 * :mod:`~torch_mpcrl.mpc.sparse`: backend "sparse", theta in the model (5b) or the

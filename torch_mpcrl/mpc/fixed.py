@@ -9,24 +9,27 @@ batched products per call: the Schur solve of :func:`torch_mpcrl.qp.solve_on_act
 with its matrices formed in advance. Rows whose KKT check fails go to
 :func:`_repair` (the active-set iteration and the fallback of the structured path).
 
-The solve is torch only. It had a NumPy + Numba twin for at most 512 CPU rows (the same
-arithmetic over a second array namespace, commit 3f2b407); that twin was removed because it did
-not pay 1.5x end to end: ``python train.py --env cartpole --explore variance --batches 30
---no-progress``, host and torch forms interleaved run by run, nine pairs on the same 2-core
-machine shared with other sessions (load 2.1-7.2, 2026-12-16), CPU time of the training
-1.36x faster with the twin (median of the pair ratios, 1.23-1.55x; wall 1.2-1.6x per pair).
-The two forms agreed to rounding (1e-14 relative in theta after 30 batches);
-benchmarks/README.md has the table.
+One implementation over two array namespaces: ``_TORCH_OPS`` (torch) and, for at most
+``HOST_ROWS`` rows on the CPU, ``_HOST_OPS`` (NumPy views of the same tensors, with the
+kernels of :mod:`torch_mpcrl.mpc._host`): a small torch op costs ~5 us, a NumPy one ~1 us.
+The host path pays end to end (benchmarks/README.md, interleaved on the same machine): an LQR
+agent-step (``python benchmarks/vs_mpcrl.py``) takes 0.39 ms with it and 0.66-0.73 ms without
+(1.7-1.9x, at one agent and at Table I's 15 agents in lockstep); the main job
+(``python train.py --env cartpole --explore variance``, 30 batches) 1.36x CPU time. The two
+paths agree to rounding (tests/test_structured.py, 1e-12).
 """
 
 from __future__ import annotations
 
+import contextlib
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 
-from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, one_thread
+from torch_mpcrl.mpc import _host
+from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, _evaluate_cost, one_thread
 from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics
 from torch_mpcrl.mpc.structured import _fallback, program, warm_start
 from torch_mpcrl.qp import active_order, solve_active_set
@@ -35,6 +38,18 @@ if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
 
 __all__ = ["FixedThetaMPC"]
+
+HOST_ROWS = 512
+"""FixedThetaMPC solves at most this many rows on the CPU in NumPy (benchmarks/README.md); 0 switches
+the host form off (the tests and benchmarks/host_path.py compare the two forms this way)."""
+
+_identity = lambda t: t  # noqa: E731
+_TORCH_OPS = SimpleNamespace(xp=torch, array=_identity, tensor=_identity, baddbmm=torch.baddbmm,
+                             take=lambda x, i: torch.gather(x, 1, i), equal=torch.equal,
+                             quiet=contextlib.nullcontext)
+_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(), tensor=lambda a: None if a is None else torch.from_numpy(a),
+                            baddbmm=lambda c, a, b: c + a @ b, take=lambda x, i: x[np.arange(len(x))[:, None], i],
+                            equal=np.array_equal, quiet=lambda: np.errstate(over="ignore", invalid="ignore"))
 
 
 class FixedThetaMPC:
@@ -80,6 +95,9 @@ class FixedThetaMPC:
         prog = self.prog = program(mpc, theta.dtype, theta.device)
         self._arange = torch.arange(R, device=theta.device)
         self._masks: tuple | None = None  # (fixed, free rows, active equality rows)
+        # few rows on the CPU: the per-call solve in NumPy (a small op costs ~1 us there, ~5 us in torch)
+        self._host = theta.device.type == "cpu" and R <= HOST_ROWS
+        self._ops = _HOST_OPS if self._host else _TORCH_OPS
         k = prog.k
         self._tol = float(mpc.solver_options.get("tol", 1e-10))
         # |h| <= h0max + |s|max * gsmax bounds the scale of the bound residuals
@@ -109,10 +127,10 @@ class FixedThetaMPC:
         mpc, prog, R = self.mpc, self.prog, self.rows
         if getattr(self, "_affine_refs", None) is not None:  # only z_ref, x_ref, V0 move, affinely in theta
             self.theta = theta.detach()
-            J, c = self._affine_refs
-            refs = c + (J @ self.theta[:, :, None])[:, :, 0]  # [z_ref, x_ref, V0] per row
+            ops, (J, c) = self._ops, self._affine_refs
+            refs = c + (J @ ops.array(self.theta)[:, :, None])[:, :, 0]  # [z_ref, x_ref, V0] per row
             nz = self.z_ref.shape[1]
-            self.z_ref, self.x_ref, self.V0 = refs[:, :nz], refs[:, nz:-1], refs[:, -1]
+            self.z_ref, self.x_ref, self.V0 = (ops.tensor(a) for a in (refs[:, :nz], refs[:, nz:-1], refs[:, -1]))
             self.qc, self._vjp = None, False  # the cost is not evaluated: dV/dtheta uses the Jacobian
             self._set_offsets(refs)
             return
@@ -124,7 +142,7 @@ class FixedThetaMPC:
             self.theta = theta.detach().requires_grad_(True)
             with torch.enable_grad():  # the cost kept with its graph for dV/dtheta
                 self.qc = mpc._cost(self.theta, R, check_weights=False, check_finite=check)
-            self._J = None
+            self._J = self._J_arr = None
         W, z_ref, P, x_ref, V0 = (t.detach() for t in self.qc)
         self.z_ref, self.x_ref, self.V0 = z_ref, x_ref, V0
         self._vjp = False
@@ -168,7 +186,7 @@ class FixedThetaMPC:
 
         kg, and so w_free, the free trajectory and the residuals, are affine in
         ref = [z_ref, x_ref] for fixed weights; the maps are formed with the weights.
-        ``refs``: [z_ref, x_ref, V0] per row, if at hand.
+        ``refs``: [z_ref, x_ref, V0] per row in the solve's array type, if at hand.
         """
         prog = self.prog
         if getattr(self, "_ref_maps", None) is None:
@@ -182,18 +200,27 @@ class FixedThetaMPC:
                 (prog.xi_c + kw_c @ prog.Z.T).unsqueeze(1), Hi_ref @ prog.Z.T,  # x0 = x0_c + ref @ X_ref
                 (kw_c @ prog.C.T - const).unsqueeze(1), Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
                 _cost_vector(self.W, self.z_ref, self.P, self.x_ref, torch.zeros_like(self.V0)))
-        x0_c, X_ref, t0_c, T_ref, cw = self._ref_maps
-        z_ref, x_ref = self.z_ref, self.x_ref
+            # the solve's form of the maps (NumPy views on the host path; X and T C-ordered, copied once per H)
+            host = self._ref_maps + (self.X, self.T) if self._host else ()
+            self._maps = tuple(np.ascontiguousarray(t.numpy()) for t in host) or self._ref_maps + (self.X, self.T)
+            self._weights = (self._ops.array(self.W), self._ops.array(self.P))
+        x0_c, X_ref, t0_c, T_ref, cw, X, T = self._maps
+        ops = self._ops
+        z_ref, x_ref = ops.array(self.z_ref), ops.array(self.x_ref)
         if refs is None:
-            V0, ref = self.V0, torch.cat([z_ref, x_ref], 1)[:, None]
+            V0, ref = ops.array(self.V0), ops.xp.concatenate([z_ref, x_ref], 1)[:, None]
         else:  # [z_ref, x_ref] side by side already
             V0, ref = refs[:, -1], refs[:, None, :-1]
-        x0 = torch.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
-        t0 = torch.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
+        x0 = ops.baddbmm(x0_c, ref, X_ref)  # (R, 1, n_xi)
+        t0 = ops.baddbmm(t0_c, ref, T_ref)  # (R, 1, k + m)
         # value = (statistics of the solution) . (the cost data): [W, z_ref, P, x_ref, V0] weights
-        cw = cw.index_copy(1, self._v0_col, V0[:, None])
-        self._data = SimpleNamespace(x0=x0, X=self.X, t0=t0, T=self.T, W=self.W, z_ref=z_ref, P=self.P,
-                                     x_ref=x_ref, cw=cw)
+        if self._host:
+            cw = cw.copy()
+            cw[:, int(self._v0_col)] = V0
+        else:
+            cw = cw.index_copy(1, self._v0_col, V0[:, None])
+        W, P = self._weights
+        self._data = SimpleNamespace(x0=x0, X=X, t0=t0, T=T, W=W, z_ref=z_ref, P=P, x_ref=x_ref, cw=cw)
 
     def update(self, theta: torch.Tensor, validate: bool = True) -> None:
         """Move to new parameter rows (R, p), reusing the factorisations when the weights
@@ -210,6 +237,11 @@ class FixedThetaMPC:
         with one_thread():
             self._set_theta(theta, check=validate)
         self._vjp = not self.mpc.cost_affine
+
+    @property
+    def on_host(self) -> bool:
+        """True when :meth:`solve` runs in NumPy with the Numba kernels (CPU, at most ``HOST_ROWS`` rows)."""
+        return self._host
 
     @property
     def cost_jacobian(self) -> torch.Tensor | None:
@@ -288,9 +320,10 @@ class FixedThetaMPC:
                     raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
+        ops = self._ops
         J = self._jacobian() if theta_gradient and not self._vjp else None
-        with torch.no_grad(), one_thread():
-            value, u0, stats, grad = _solve_rows(self, s, a, fixed, J)
+        with torch.no_grad(), one_thread(), ops.quiet():  # quiet: overflow is reported as MPCSolveError
+            value, u0, stats, grad = map(ops.tensor, _solve_rows(self, s, a, fixed, J))
         if theta_gradient and self._vjp:
             flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
             grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
@@ -309,7 +342,7 @@ class FixedThetaMPC:
 def _reference_map(at: FixedThetaMPC) -> tuple | None:
     """cost_affine with weights W, P that do not depend on theta (a zero Jacobian there, e.g.
     theta holding references and V0): the map ``[z_ref, x_ref, V0] = c + J theta`` per row,
-    (J (R, n + m + n + 1, p), c (R, n + m + n + 1)), which lets
+    (J (R, n + m + n + 1, p), c (R, n + m + n + 1)) in the solve's array type, which lets
     :meth:`update` skip the cost function, its checks and the comparison of the weights
     (equal to evaluating the cost to rounding; exactly, where J selects entries of theta)."""
     J, qc = at._jacobian(), at.qc
@@ -321,7 +354,7 @@ def _reference_map(at: FixedThetaMPC) -> tuple | None:
     Jr = J[:, cols].contiguous()
     flat = torch.cat([t.detach().reshape(R, -1) for t in qc], 1)[:, cols]
     c = flat - (Jr @ at.theta.detach()[:, :, None])[:, :, 0]
-    return Jr, c
+    return (np.ascontiguousarray(Jr.numpy()), np.ascontiguousarray(c.numpy())) if at._host else (Jr, c)
 
 
 def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple:
@@ -334,53 +367,77 @@ def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple:
     M_S = torch.gather(at.M, 2, order[:, None, :].expand(-1, at.M.shape[1], -1))
     ZHiC_S = torch.gather(at.ZHiC, 2, order[:, None, :].expand(-1, at.ZHiC.shape[1], -1))
     dual = (order < at.prog.k) & (valid > 0)  # inequality multipliers, which must be >= 0
-    return act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0
+    parts = (act, order, dual, Minv * valid[:, :, None], M_S, ZHiC_S, info != 0)
+    return tuple(np.ascontiguousarray(t.numpy()) for t in parts) if at._host else parts
 
 
 def _solve_rows(at: FixedThetaMPC, s, a, fixed, J=None):
     """(value, u_0, envelope statistics, d value / d theta = statistics . J or None) for
-    validated, detached inputs: the Schur solve on the warm-started active set with the
-    matrices formed for theta, the KKT check, :func:`_repair` for the rows that fail it."""
-    mpc, prog, R, d = at.mpc, at.prog, at.rows, at._data
+    validated, detached inputs.
+
+    The same arithmetic on torch tensors or, on the host path, NumPy views of them
+    (``at._ops``) with the statistics and the correction's products compiled
+    (:mod:`torch_mpcrl._host`); the results are in that form. The rare steps (a new
+    active set's factorisation, the repair of rows failing the KKT check) run in torch.
+    """
+    mpc, prog, R, ops, d = at.mpc, at.prog, at.rows, at._ops, at._data
     k, m = prog.k, prog.m
     key = (R, s.device)
-    xi = torch.baddbmm(d.x0, s[:, None], d.X)[:, 0]  # free trajectory
-    res = torch.baddbmm(d.t0, torch.cat([s, a], 1)[:, None], d.T)[:, 0]  # C w_free - rhs
+    xp, s, a = ops.xp, ops.array(s), ops.array(a)
+    xi = ops.baddbmm(d.x0, s[:, None], d.X)[:, 0]  # free trajectory
+    res = ops.baddbmm(d.t0, xp.concatenate([s, a], 1)[:, None], d.T)[:, 0]  # C w_free - rhs
     warm = mpc._warm.get(key)
     if warm is None or warm.shape != (R, k):
         warm = torch.zeros(R, k, dtype=torch.bool, device=key[1])
     if at._masks is None or at._masks[0] is not fixed:
-        at._masks = (fixed, ~(fixed[:, None] & prog.u0_rows), fixed[:, None].expand(R, m))
+        at._masks = (fixed, ops.array(~(fixed[:, None] & prog.u0_rows)), ops.array(fixed[:, None].expand(R, m)))
     _, free, eq = at._masks
-    act = torch.cat([warm & free, eq], 1)
+    act = xp.concatenate([ops.array(warm) & free, eq], 1)
     tol = at._tol
     f = at._factor
-    if f is None or not torch.equal(f[0], act):
-        f = at._factor = _factorise(at, act) if bool(act.any()) else (act, None)
+    if f is None or not ops.equal(f[0], act):
+        f = at._factor = _factorise(at, ops.tensor(act)) if bool(act.any()) else (act, None)
     if f[1] is not None:
         _, order, dual, Minv, M_S, ZHiC_S, singular = f
-        mu = Minv @ torch.gather(res, 1, order)[:, :, None]  # (R, K, 1)
-        xi = xi - (ZHiC_S @ mu)[:, :, 0]
-        res = res - (M_S @ mu)[:, :, 0]
+        mu = Minv @ ops.take(res, order)[:, :, None]  # (R, K, 1)
+        if at._host:
+            _host.subtract_bmv(xi, ZHiC_S, mu[:, :, 0])
+            _host.subtract_bmv(res, M_S, mu[:, :, 0])
+        else:
+            xi = xi - (ZHiC_S @ mu)[:, :, 0]
+            res = res - (M_S @ mu)[:, :, 0]
         neg = ((mu[:, :, 0] < -tol) & dual).any(1) | singular
     else:
-        neg = torch.zeros(R, dtype=torch.bool, device=key[1])
+        neg = ops.array(torch.zeros(R, dtype=torch.bool, device=key[1]))
     if k:
-        tol_p = (tol * (1.0 + at._h0max)) + (tol * at._gsmax) * torch.amax(torch.abs(s), axis=1, keepdims=True)
+        tol_p = (tol * (1.0 + at._h0max)) + (tol * at._gsmax) * xp.amax(xp.abs(s), axis=1, keepdims=True)
         viol = ((res[:, :k] > tol_p) & free & ~act[:, :k]).any(1) | neg
     else:
         viol = neg
     ok = ~viol
     act_G = act[:, :k]
     if not bool(ok.all()):
-        xi, act_G = _repair(at, s, a, fixed, ok, xi, act_G, free, tol)
-    mpc._warm[key] = act_G
+        t = ops.tensor
+        xi, act_G = map(ops.array, _repair(at, t(s), t(a), fixed, t(ok), t(xi), t(act_G), t(free), tol))
+    mpc._warm[key] = ops.tensor(act_G)
     # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
-    stats = _envelope_statistics(prog, xi, d.W, d.z_ref, d.P, d.x_ref)
-    value = (stats * d.cw).sum(1)
-    grad = None if J is None else torch.bmm(stats.unsqueeze(1), J).squeeze(1)
-    if not bool(torch.isfinite(value).all()):  # NaN anywhere in xi reaches the value
-        rows = torch.nonzero(~torch.isfinite(value)).flatten().tolist()
+    if at._host:
+        if J is not None and at._J_arr is None:
+            at._J_arr = np.ascontiguousarray(J.numpy())
+        dt = d.cw.dtype  # the MPC's dtype
+        Jh = at._J_arr if J is not None else np.empty((0, 0, 0), dtype=dt)
+        stats, value = np.empty(d.cw.shape, dtype=dt), np.empty(R, dtype=dt)
+        grad = np.empty((R, Jh.shape[2]), dtype=dt) if J is not None else np.empty((0, 0), dtype=dt)
+        h = prog.host
+        _host.statistics(xi, d.W, d.z_ref, d.P, d.x_ref, d.cw, h.disc_N, h.disc_last, h.n, h.m, h.nx,
+                         Jh, stats, value, grad)
+        grad = grad if J is not None else None
+    else:
+        stats = _envelope_statistics(prog, xi, d.W, d.z_ref, d.P, d.x_ref)
+        value = (stats * d.cw).sum(1)
+        grad = None if J is None else torch.bmm(stats.unsqueeze(1), J).squeeze(1)
+    if not bool(xp.isfinite(value).all()):  # NaN anywhere in xi reaches the value
+        rows = torch.nonzero(~torch.isfinite(ops.tensor(value))).flatten().tolist()
         raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
     return value, xi[:, prog.nx: prog.nx + m], stats, grad
 

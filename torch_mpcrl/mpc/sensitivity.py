@@ -9,7 +9,8 @@ with the solution held fixed. At a fixed solution (5a) is linear in the cost dat
 exact without differentiating the solver (:func:`_envelope_statistics`,
 :func:`_cost_vector`, :func:`_cost_jacobian`); dV/ds is minus the multiplier of x_0 = s and
 dQ/da minus that of u_0 = a. :class:`_EnvelopeValue` attaches these derivatives to the
-value for autograd. Used by the structured path and by :class:`FixedThetaMPC`.
+value for autograd. Used by the structured path and by :class:`FixedThetaMPC` (whose host
+path computes the same statistics in :func:`torch_mpcrl.mpc._host.statistics`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tens
 
     The objective is linear in these cost data at a fixed solution, so the value is
     ``statistics . cost data`` and, by the envelope theorem, d value / d theta is
-    ``statistics . d (cost data) / d theta``.
+    ``statistics . d (cost data) / d theta``. (FixedThetaMPC's host path computes the
+    same in :func:`torch_mpcrl.mpc._host.statistics`.)
     """
     R, N, n = xi.shape[0], prog.N, prog.n
     x = xi[:, : prog.nx].reshape(R, N + 1, n)  # xi = [x_0..x_N, u_0..u_{N-1}]

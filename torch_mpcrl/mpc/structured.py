@@ -18,6 +18,7 @@ interior-point fallback drop u_0 = a by the constant basis ``F_null`` formed her
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -283,6 +284,8 @@ class _Program:
         self.xic_z, self.xic_N = t(xi_c[zi]), t(xi_c[ix(N)])
         self.C = torch.cat([self.G, self.F])  # (k + m, d)
         self.k = self.G.shape[0]
+        # the constants of the statistics for FixedThetaMPC's host path (torch_mpcrl._host.statistics)
+        self.host = SimpleNamespace(n=n, m=m, nx=nx, disc_N=self.disc_N.cpu().numpy(), disc_last=self.disc_last)
 
     def hessian(self, W: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
         """H = Z' P_xi Z (B, d, d), linear in the stage and terminal weights."""
