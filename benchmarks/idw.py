@@ -8,7 +8,7 @@ Then the statistics of a training batch, (24) without gradient at the batch's 30
 against a full data set of 5000 points of a run (q = 21, points on trajectories: thousands of
 query-point pairs in the cancellation zone of the expanded distance), on the host path
 (NumPy + Numba in blocks of rows, what ``torch.no_grad`` on the CPU uses) and on the torch
-path (``torch_mpcrl.idw.HOST_PATH = False``), interleaved.
+path (``IDWVariance.host_path = False``), interleaved.
 
 Run:  PYTHONPATH=. python benchmarks/idw.py
 """
@@ -21,7 +21,6 @@ from typing import Callable
 
 import torch
 
-import torch_mpcrl.idw as idw_module
 from torch_mpcrl.idw import IDWVariance, expanded_rows
 
 Q, M, DIM, TARGET_MS = 27, 5000, 30, 2.0
@@ -111,12 +110,12 @@ def batch_statistics(gen: torch.Generator) -> None:
     values = {}
     for _ in range(30):  # interleaved
         for host in (True, False):
-            idw_module.HOST_PATH = host
+            IDWVariance.host_path = host
             with torch.no_grad():
                 t0 = time.process_time()
                 values[host] = idw(eta, v_hat)
                 times[host].append(1e3 * (time.process_time() - t0))
-    idw_module.HOST_PATH = True
+    IDWVariance.host_path = True
     diff = float(((values[True] - values[False]).abs() / values[False].abs().clamp_min(1e-300)).max())
     h, t = statistics.median(times[True]), statistics.median(times[False])
     print(f"\nbatch statistics, (24) without gradient: {queries} queries x {M} points, q = {q}, "

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-import torch_mpcrl.idw as idw_module
 from torch_mpcrl.idw import IDWVariance, augment, squared_distances, rule_27, sums_27
 
 WEIGHTINGS = ["exp", "inverse"]
@@ -16,7 +15,7 @@ WEIGHTINGS = ["exp", "inverse"]
 def evaluation_path(request, monkeypatch):
     """Every test on both paths: without autograd on the CPU IDWVariance evaluates in blocks
     through NumPy + Numba (``_sums_host``); with autograd, or switched off, through torch."""
-    monkeypatch.setattr(idw_module, "HOST_PATH", request.param == "host")
+    monkeypatch.setattr(IDWVariance, "host_path", request.param == "host")
     return request.param
 
 
