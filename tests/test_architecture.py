@@ -27,9 +27,8 @@ SOLVER = ("torch_mpcrl/qp/", "torch_mpcrl/mpc/")
 FLOORS = {"qp": {"qp"}, "mpc": {"mpc", "qp"}}  # unit -> the units it may import
 
 # known offenders (an allow-list may only shrink; the restructuring of issue 21 emptied them)
-KNOWN_LONG_FILES: set[str] = {"torch_mpcrl/envs/cartpole.py"}
-KNOWN_LONG_CLASSES: set[str] = {"torch_mpcrl/envs/cartpole.py::CartPole",
-                                "torch_mpcrl/training/lockstep.py::LockstepQLearning"}
+KNOWN_LONG_FILES: set[str] = set()
+KNOWN_LONG_CLASSES: set[str] = {"torch_mpcrl/training/lockstep.py::LockstepQLearning"}
 KNOWN_PRIVATE_IMPORTS: set[str] = set()
 KNOWN_CYCLES: set[frozenset[str]] = set()
 KNOWN_FUNCTION_IMPORTS: set[str] = set()

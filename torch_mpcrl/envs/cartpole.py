@@ -86,11 +86,11 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import scipy.linalg
 import torch
 
+from torch_mpcrl.envs._cartpole_dynamics import continuous_linearisation, ode, rk4_step, stage_cost
 from torch_mpcrl.envs._common import _check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds
 from torch_mpcrl.mpc import MPC, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
@@ -246,7 +246,7 @@ class CartPole:
         self._d = cfg.pole_mass * cfg.pole_length ** 2 / 3.0
         self._g = cfg.gravity
 
-        self._Ac, self._Bc = self._continuous_linearisation()
+        self._Ac, self._Bc = continuous_linearisation(self._a, self._b, self._d, self._g)
         aug = np.zeros((5, 5))
         aug[:4, :4] = self._Ac
         aug[:4, 4:] = self._Bc
@@ -273,20 +273,6 @@ class CartPole:
         return _task_defaults(self.config)
 
     # ------------------------------------------------------------------ true system
-    def _continuous_linearisation(self) -> tuple[np.ndarray, np.ndarray]:
-        a, b, d, g = self._a, self._b, self._d, self._g
-        Hinv = np.linalg.inv(np.array([[a, b], [b, d]]))
-        # linearised (37) at phi = 0: H [z_dd, phi_dd] = [u, b g phi]
-        A = np.zeros((4, 4))
-        A[0, 1] = 1.0
-        A[2, 3] = 1.0
-        A[1, 2] = Hinv[0, 1] * b * g
-        A[3, 2] = Hinv[1, 1] * b * g
-        B = np.zeros((4, 1))
-        B[1, 0] = Hinv[0, 0]
-        B[3, 0] = Hinv[1, 0]
-        return A, B
-
     def continuous_linearisation(self) -> tuple[np.ndarray, np.ndarray]:
         """Jacobians of the (corrected) dynamics (37) at the upright equilibrium.
 
@@ -317,30 +303,7 @@ class CartPole:
             [z_dot, z_dd, phi_dot, phi_dd].
         """
         _check_pair(state, action, 4, 1)
-        return self._ode(state, action[:, 0].to(state.dtype))
-
-    def _ode(self, x, u):
-        """(37) for torch tensors (its CPU form without autograd: :func:`_rk4_stage`)."""
-        a, b, d, g = self._a, self._b, self._d, self._g
-        z_d, phi, phi_d = x[:, 1], x[:, 2], x[:, 3]
-        c, s = torch.cos(phi), torch.sin(phi)
-        bc = b * c
-        det = a * d - bc * bc
-        r1 = b * phi_d * phi_d * s + u
-        r2 = b * g * s
-        z_dd = (d * r1 - bc * r2) / det
-        phi_dd = (a * r2 - bc * r1) / det
-        return torch.stack([z_d, z_dd, phi_d, phi_dd], -1)
-
-    def _rk4_scalars(self, dtype: np.dtype) -> tuple:
-        """The Python scalars of RK4 and of _ode in ``dtype``, as NumPy takes them for arrays of it:
-        the stage coefficients (h/2, h/2, h, 0), (b, d, a, a d, b g) and h / 6 (made once per dtype)."""
-        cache = self.__dict__.setdefault("_rk4_cache", {})
-        if dtype not in cache:
-            f, h, a, b, d, g = dtype.type, self.dt, self._a, self._b, self._d, self._g
-            cache[dtype] = (tuple(f(c) for c in (0.5 * h, 0.5 * h, h, 0.0)),
-                            tuple(f(c) for c in (b, d, a, a * d, b * g)), f(h / 6.0))
-        return cache[dtype]
+        return ode(state, action[:, 0].to(state.dtype), self._a, self._b, self._d, self._g)
 
     def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
                       device: torch.device | str | None = None) -> torch.Tensor:
@@ -388,24 +351,7 @@ class CartPole:
             If a shape is wrong or the batch sizes differ.
         """
         _check_pair(state, action, 4, 1)
-        u = action[:, 0].to(state.dtype)
-        h = self.dt
-        if state.device.type == "cpu" and not (state.requires_grad or u.requires_grad):
-            # the same RK4 compiled (the arithmetic of _ode, operation by operation), with NumPy's
-            # cos and sin: 13 calls instead of ~90 NumPy operations on small batches
-            x, un = state.numpy(), u.numpy()
-            k, y = np.empty((4,) + x.shape, dtype=x.dtype), np.empty((4,) + x.shape, dtype=x.dtype)
-            y[0] = x
-            coefs, ode, h6 = self._rk4_scalars(x.dtype)
-            for i in range(4):
-                phi = y[i][:, 2]
-                _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, coefs[i], *ode, k[i], y[(i + 1) % 4])  # type: ignore[call-arg]  # numba
-            return torch.from_numpy(_rk4_combine(x, k, h6))
-        k1 = self._ode(state, u)
-        k2 = self._ode(state + 0.5 * h * k1, u)
-        k3 = self._ode(state + 0.5 * h * k2, u)
-        k4 = self._ode(state + h * k3, u)
-        return state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return rk4_step(state, action[:, 0].to(state.dtype), self.dt, self._a, self._b, self._d, self._g)
 
     def stage_cost(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """RL stage cost L of (39).
@@ -432,14 +378,7 @@ class CartPole:
             self._cost_data = (key, torch.tensor(self.config.state_ref, dtype=state.dtype, device=state.device),
                                torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device))
         _, s_ref, q = self._cost_data
-        if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
-            # compiled (NumPy for mixed dtypes): the same arithmetic, equal to the bit, without
-            # torch's per-operation overhead
-            x, u, r, w = state.numpy(), action.numpy(), s_ref.numpy(), q.numpy()
-            if x.dtype == u.dtype:
-                return torch.from_numpy(_stage_cost(x, u, r, w, x.dtype.type(self.config.action_weight)))
-            return torch.from_numpy(((x - r) ** 2 * w).sum(-1) + self.config.action_weight * (u[:, 0] ** 2))
-        return ((state - s_ref) ** 2 * q).sum(-1) + self.config.action_weight * (action[:, 0] ** 2)
+        return stage_cost(state, action, s_ref, q, self.config.action_weight)
 
     @property
     def state_ref(self) -> torch.Tensor:
@@ -556,47 +495,3 @@ class CartPole:
 
     def __repr__(self) -> str:
         return f"CartPole({self.config!r})"
-
-
-@numba.njit(cache=True, nogil=True)
-def _rk4_stage(x, y, c, s, u, coef, b, d, a, ad, bg, k, y_next):  # pragma: no cover
-    """One RK4 stage: k = (37) at the states y (rows; c, s the cos and sin of their angle, u the
-    input), in the operations of :meth:`CartPole._ode` (ad = a d, bg = b g), and ``y_next = x +
-    coef k``."""
-    for r in range(x.shape[0]):
-        bc = b * c[r]
-        det = ad - bc * bc
-        r1 = b * y[r, 3] * y[r, 3] * s[r] + u[r]
-        r2 = bg * s[r]
-        k[r, 0] = y[r, 1]
-        k[r, 1] = (d * r1 - bc * r2) / det
-        k[r, 2] = y[r, 3]
-        k[r, 3] = (a * r2 - bc * r1) / det
-        for i in range(4):
-            y_next[r, i] = x[r, i] + coef * k[r, i]
-
-
-@numba.njit(cache=True, nogil=True)
-def _rk4_combine(x, k, h6):  # pragma: no cover
-    """``x + h6 (k1 + 2 k2 + 2 k3 + k4)``, summed in that order (2 k as k + k: exact, in x's dtype)."""
-    out = np.empty_like(x)
-    for r in range(x.shape[0]):
-        for i in range(x.shape[1]):
-            two_k2, two_k3 = k[1, r, i] + k[1, r, i], k[2, r, i] + k[2, r, i]
-            out[r, i] = x[r, i] + h6 * (k[0, r, i] + two_k2 + two_k3 + k[3, r, i])
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _stage_cost(x, u, r, w, rho):  # pragma: no cover
-    """(39) per row, ``sum_i (x_i - r_i)^2 w_i + rho u_0^2`` in x's dtype, the sum from the first
-    entry on as NumPy's ``sum(-1)`` takes it over four entries."""
-    out = np.empty(x.shape[0], dtype=x.dtype)
-    for b in range(x.shape[0]):
-        e = x[b, 0] - r[0]
-        acc = e * e * w[0]
-        for i in range(1, x.shape[1]):
-            e = x[b, i] - r[i]
-            acc += e * e * w[i]
-        out[b] = acc + rho * (u[b, 0] * u[b, 0])
-    return out
