@@ -274,34 +274,14 @@ class CartPole:
 
     # ------------------------------------------------------------------ true system
     def continuous_linearisation(self) -> tuple[np.ndarray, np.ndarray]:
-        """Jacobians of the (corrected) dynamics (37) at the upright equilibrium.
-
-        Returns
-        -------
-        A_c : numpy.ndarray, shape (4, 4)
-            A_c[1, 2] = -0.688596 and A_c[3, 2] = 43.744151 at Table III.
-        B_c : numpy.ndarray, shape (4, 1)
-            [0, 0.406918, 0, -1.69549] at Table III.
-        """
+        """Jacobians (A_c (4, 4), B_c (4, 1)) of the (corrected) dynamics (37) at the upright equilibrium:
+        A_c[1, 2] = -0.688596, A_c[3, 2] = 43.744151 and B_c = [0, 0.406918, 0, -1.69549] at Table III."""
         return self._Ac.copy(), self._Bc.copy()
 
     def ode(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Continuous-time right-hand side ds/dt of (37), sign of (37b) corrected.
-
-        (37) is solved for (z_dd, phi_dd) in closed form: with a = M + m,
-        b = m l / 2, d = m l^2 / 3, c = cos(phi), the mass matrix
-        [[a, b c], [b c, d]] has determinant a d - b^2 c^2 > 0.
-
-        Parameters
-        ----------
-        state : torch.Tensor, shape (B, 4)
-        action : torch.Tensor, shape (B, 1)
-
-        Returns
-        -------
-        torch.Tensor, shape (B, 4)
-            [z_dot, z_dd, phi_dot, phi_dd].
-        """
+        """Continuous-time right-hand side ds/dt of (37), sign of (37b) corrected: (B, 4) states and (B, 1)
+        actions give (B, 4) [z_dot, z_dd, phi_dot, phi_dd] (closed form:
+        :func:`torch_mpcrl.envs._cartpole_dynamics.ode`)."""
         _check_pair(state, action, 4, 1)
         return ode(state, action[:, 0].to(state.dtype), self._a, self._b, self._d, self._g)
 
