@@ -190,8 +190,8 @@ def lqr_configs() -> list[tuple[str, int, str]]:
             ("literal", 20, run("lqr-all+nograd-20261212-072744")),
             ("`--update batch`", 5, run("lqr-all+nograd-20261212-072208")),
             ("`--update batch`", 20, run("lqr-all+nograd-20261212-073036")),
-            ("`--stage-cost-scale 0.5`", 5, run("lqr-all+nograd-20261212-072350")),
-            ("`--stage-cost-scale 0.5`", 20, run("lqr-all+nograd-20261212-073308")),
+            ("`--task-option stage_cost_scale=0.5`", 5, run("lqr-all+nograd-20261212-072350")),
+            ("`--task-option stage_cost_scale=0.5`", 20, run("lqr-all+nograd-20261212-073308")),
             ("both", 5, run("lqr-all+nograd-20261212-072536")),
             ("`--variance-states previous_batch`", 5, run("lqr-all+nograd-20261212-072758"))]
 
