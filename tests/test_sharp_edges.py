@@ -1,0 +1,77 @@
+"""Sharp edges of the training side: resume with flags, a reused task, figures' x-axis, messages and exit codes,
+the GLIE decay, and faults (damaged checkpoints, two processes in one run folder, bad task outputs)."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import torch_mpcrl
+
+ROOT = Path(torch_mpcrl.__file__).resolve().parents[1]  # the repository of the torch_mpcrl under test
+TINY = ["--env", "lqr", "--explore", "param", "--batches", "1", "--no-progress"]
+
+
+def run_cli(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
+    """The process exited with ``code`` and said one line on stderr, no traceback; that line."""
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == code, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """A finished 1-batch LQR run (checkpoints at steps 0 and 200)."""
+    logdir = tmp_path_factory.mktemp("finished")
+    proc = run_cli(*TINY, "--logdir", str(logdir))
+    assert proc.returncode == 0, proc.stderr
+    (run_dir,) = logdir.iterdir()
+    return run_dir
+
+
+def unfinished(finished_run: Path, tmp_path: Path) -> Path:
+    """A copy of the finished run without its results: a run to be continued from its checkpoints."""
+    run_dir = tmp_path / finished_run.name
+    shutil.copytree(finished_run, run_dir)
+    (run_dir / "results.json").unlink()
+    return run_dir
+
+
+def thetas(run_dir: Path) -> list:
+    return [a["theta"] for a in json.loads((run_dir / "results.json").read_text())["agents"]]
+
+
+# ----------------------------------------------------------------------------- 1. --resume with flags
+@pytest.mark.parametrize("finished", [False, True])
+def test_resume_refuses_a_conflicting_env_in_one_line(finished, finished_run, tmp_path):
+    run_dir = finished_run if finished else unfinished(finished_run, tmp_path)
+    line = one_line_error(run_cli("--resume", str(run_dir), "--env", "cartpole", "--explore", "variance"))
+    assert line.startswith("train.py: error: ") and "--env cartpole" in line and "'lqr'" in line, line
+    if not finished:
+        assert not (run_dir / "results.json").exists()
+
+
+def test_resume_accepts_flags_equal_to_the_runs_and_how_to_run_flags(finished_run, tmp_path):
+    proc = run_cli("--resume", str(finished_run), "--env", "lqr", "--explore", "param", "--progress",
+                   "--threads", "1")
+    assert proc.returncode == 0 and "already finished" in proc.stderr, proc.stderr
+    run_dir = unfinished(finished_run, tmp_path)
+    proc = run_cli("--resume", str(run_dir), "--env", "lqr", "--no-progress", "--threads", "1")
+    assert proc.returncode == 0, proc.stderr
+    assert thetas(run_dir) == thetas(finished_run)
