@@ -75,3 +75,19 @@ def test_resume_accepts_flags_equal_to_the_runs_and_how_to_run_flags(finished_ru
     proc = run_cli("--resume", str(run_dir), "--env", "lqr", "--no-progress", "--threads", "1")
     assert proc.returncode == 0, proc.stderr
     assert thetas(run_dir) == thetas(finished_run)
+
+
+# ----------------------------------------------------------------------------- 2. a reused task
+def test_training_twice_on_one_gymnasium_task_object_gives_the_same_theta(tmp_path):
+    from test_gym import _ends_task
+
+    task = _ends_task(n=2, batch_length=8, defaults=torch_mpcrl.TaskDefaults(
+        total_batches=2, exploitation_steps=4, p_step=3, alpha=0.05))
+    first = torch_mpcrl.train(task, explore="param", seeds=2, logdir=tmp_path / "a", progress=False)
+    second = torch_mpcrl.train(task, explore="param", seeds=2, logdir=tmp_path / "b", progress=False)
+    assert [r["theta"] for r in first.records] == [r["theta"] for r in second.records]
+    assert [r["exploration_cost"] for r in first.records] == [r["exploration_cost"] for r in second.records]
+
+
+def test_the_task_protocol_documents_reset_run():
+    assert "reset_run()" in torch_mpcrl.Task.__doc__
