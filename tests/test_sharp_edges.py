@@ -91,3 +91,53 @@ def test_training_twice_on_one_gymnasium_task_object_gives_the_same_theta(tmp_pa
 
 def test_the_task_protocol_documents_reset_run():
     assert "reset_run()" in torch_mpcrl.Task.__doc__
+
+
+# ----------------------------------------------------------------------------- 4. figures' x-axis
+class _Writer:
+    def add_figure(self, *args, **kwargs):
+        pass
+
+
+def _captured(monkeypatch, module):
+    figs = {}
+    real = module.trajectory_figure
+
+    def capture(groups, title, *args, **kwargs):
+        fig = real(groups, title, *args, **kwargs)
+        figs[title.split(": ")[1].split(" ")[0]] = fig
+        return fig
+
+    monkeypatch.setattr(module, "trajectory_figure", capture)
+    return figs
+
+
+def _last_x(fig) -> float:
+    return max(float(line.get_xdata()[-1]) for ax in fig.axes for line in ax.get_lines())
+
+
+def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monkeypatch):
+    """A 300,000-step run is thinned for the figure; its x-axis still ends near step 300,000."""
+    from types import SimpleNamespace
+
+    from torch_mpcrl.training import cluster, logs
+
+    T, n, m = 300_000, 2, 1
+    explo_s, explo_a = torch.zeros(2, T, n), torch.zeros(2, T, m)
+    ex_s, ex_a = torch.zeros(2, 21, n), torch.zeros(2, 20, m)
+    trainer = SimpleNamespace(mpc=SimpleNamespace(n_state=n, n_action=m), global_step=T,
+                              groups={("variance", 0.1): (None, torch.tensor([0, 1]))},
+                              agents=[SimpleNamespace(name="variance_seed0")])
+    task = SimpleNamespace(name="demo")
+    figs = _captured(monkeypatch, logs)
+    logs.figures(tmp_path, {"variance_seed0": _Writer()}, trainer, task, explo_s, explo_a, ex_s, ex_a)
+    assert T * 0.99 <= _last_x(figs["exploration"]) < T
+    assert _last_x(figs["exploitation"]) == 20  # not thinned: one point per step
+
+    figs = _captured(monkeypatch, cluster)
+    records = [dict(explore="variance", sigma=0.1), dict(explore="variance", sigma=0.1)]
+    cluster._figures(tmp_path, task, records, dict(exploration_states=explo_s.numpy(),
+                                                   exploration_actions=explo_a.numpy(),
+                                                   exploitation_states=ex_s.numpy(),
+                                                   exploitation_actions=ex_a.numpy()))
+    assert T * 0.99 <= _last_x(figs["exploration"]) < T

@@ -464,5 +464,6 @@ def _figures(run_dir: Path, task, records: Sequence[dict], traj: Mapping[str, np
         groups_explo[label] = (explo_s[rows, ::stride], explo_a[rows, ::stride])
         groups_exploit[label] = (traj["exploitation_states"][rows], traj["exploitation_actions"][rows])
     for tag, grouped in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(grouped, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names)
+        fig = trajectory_figure(grouped, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names,
+                                stride=stride if tag == "exploration" else 1)
         fig.savefig(run_dir / f"{tag}.png", dpi=90)

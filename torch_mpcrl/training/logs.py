@@ -65,6 +65,7 @@ def figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_act
         groups_exploit[label] = (ex_states[r].numpy(), ex_actions[r].numpy())
     first = writers[trainer.agents[0].name]
     for tag, groups in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(groups, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names)
+        fig = trajectory_figure(groups, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names,
+                                stride=stride if tag == "exploration" else 1)
         fig.savefig(run_dir / f"{tag}.png", dpi=90)
         first.add_figure(f"figures/{tag}", fig, trainer.global_step)

@@ -126,7 +126,7 @@ def finished_results(run_dir: str | os.PathLike) -> dict | None:
 
 
 def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_names: Sequence[str],
-                      action_names: Sequence[str]):
+                      action_names: Sequence[str], stride: int = 1):
     """States and actions, mean +- 2 std over seeds for each explorer (as Figs. 3 and 5).
 
     Parameters
@@ -137,6 +137,9 @@ def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_name
         Figure title.
     state_names, action_names : sequence of str
         Axis labels.
+    stride : int
+        Steps between two samples of the arrays (a long run is thinned): the x-axis is the
+        time step, sample k at step k * stride.
 
     Returns
     -------
@@ -152,7 +155,7 @@ def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_name
         for j, (data, names, offset) in enumerate(((states, state_names, 0), (actions, action_names, n))):
             data = np.asarray(data, dtype=float)
             mean, std = data.mean(0), data.std(0)
-            t = np.arange(data.shape[1])
+            t = np.arange(data.shape[1]) * stride
             for i in range(len(names)):
                 ax = axes[offset + i, 0]
                 (line,) = ax.plot(t, mean[:, i], lw=0.8, label=explore)
