@@ -261,6 +261,7 @@ def test_train_on_a_gymnasium_task_and_resume_exactly(tmp_path):
     ckpt = torch.load(ckpt_path, weights_only=False)
     ckpt["args"] = cfg
     torch.save(ckpt, ckpt_path)
+    ckpt_path.with_name(ckpt_path.name + ".sha256").unlink()  # edited by hand: its checksum no longer holds
     resumed = torch_mpcrl.train(task(), explore="param", seeds=2, logdir=tmp_path / "b", progress=False,
                                 save_every=1, resume=part.run_dir)
     for a, b in zip(full.records, resumed.records):

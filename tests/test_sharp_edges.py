@@ -141,3 +141,72 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
                                                    exploitation_states=ex_s.numpy(),
                                                    exploitation_actions=ex_a.numpy()))
     assert T * 0.99 <= _last_x(figs["exploration"]) < T
+
+
+# ----------------------------------------------------------------------------- 5. messages and exit codes
+def test_a_logdir_that_cannot_be_made_exits_2_naming_logdir():
+    line = one_line_error(run_cli(*TINY, "--logdir", "/proc/forbidden"))
+    assert line.startswith("train.py: error: --logdir /proc/forbidden"), line
+
+
+# ----------------------------------------------------------------------------- 11. faults
+def _flip_a_bit_of_theta(ckpt: Path) -> None:
+    """Flip the lowest mantissa bit of theta_tilde's first entry in the file's tensor data (the zip stays valid)."""
+    theta = torch.load(ckpt, weights_only=False)["trainer"]["theta_tilde"]
+    data = bytearray(ckpt.read_bytes())
+    where = data.find(theta.contiguous().numpy().tobytes())
+    assert where >= 0
+    data[where] ^= 1
+    ckpt.write_bytes(bytes(data))
+    changed = torch.load(ckpt, weights_only=False)["trainer"]["theta_tilde"]
+    assert not torch.equal(changed, theta)  # it loads, with another theta
+
+
+def test_a_flipped_bit_in_a_checkpoint_is_refused_and_the_previous_one_taken(finished_run, tmp_path):
+    run_dir = unfinished(finished_run, tmp_path)
+    old, new = sorted(run_dir.glob("checkpoint_*.pt"))
+    _flip_a_bit_of_theta(new)
+    proc = run_cli("--resume", str(run_dir), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    warnings = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and new.name in warnings[0] and old.name in warnings[0], proc.stderr
+    assert thetas(run_dir) == thetas(finished_run)  # retrained from step 0: the same result
+
+
+def test_when_every_checkpoint_is_truncated_the_error_advises_no_delete(finished_run, tmp_path):
+    run_dir = unfinished(finished_run, tmp_path)
+    for ckpt in run_dir.glob("checkpoint_*.pt"):
+        ckpt.write_bytes(ckpt.read_bytes()[:100])
+    line = one_line_error(run_cli("--resume", str(run_dir), "--no-progress"))
+    assert "unreadable" in line and "delete" not in line and "start a new run" in line, line
+
+
+def test_a_resume_without_a_checkpoint_says_it_starts_from_step_0_and_drops_old_events(finished_run, tmp_path):
+    run_dir = unfinished(finished_run, tmp_path)
+    for ckpt in run_dir.glob("checkpoint_*.pt*"):
+        ckpt.unlink()
+    before = {p.name for p in run_dir.glob("*/events.out.tfevents.*")}
+    assert before
+    proc = run_cli("--resume", str(run_dir), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    warnings = [ln for ln in proc.stderr.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and "step 0" in warnings[0], proc.stderr
+    assert not before & {p.name for p in run_dir.glob("*/events.out.tfevents.*")}  # the first attempt's are gone
+    assert thetas(run_dir) == thetas(finished_run)
+
+
+def test_a_second_process_in_a_run_folder_is_refused_and_a_stale_lock_taken_over(finished_run, tmp_path):
+    run_dir = unfinished(finished_run, tmp_path)
+    with open(run_dir / ".lock", "a+") as f:  # as a process training in the folder holds it
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        f.truncate(0)
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        line = one_line_error(run_cli("--resume", str(run_dir), "--no-progress"))
+        assert f"another process (pid {os.getpid()})" in line, line
+        fcntl.flock(f, fcntl.LOCK_UN)
+    assert not (run_dir / "results.json").exists()
+    # the lock file of a process that died (no flock held) is taken over
+    proc = run_cli("--resume", str(run_dir), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert thetas(run_dir) == thetas(finished_run)

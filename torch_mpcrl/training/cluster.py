@@ -42,11 +42,9 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import fcntl
 import json
 import os
 from collections.abc import Mapping, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +55,8 @@ from torch_mpcrl.training.loop import run_context, run_local
 from torch_mpcrl.training.options import OptionsError, TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, TrainingError
 from torch_mpcrl.training.results import TrainResult, finished_results, read_json, trajectory_figure, write_json
-from torch_mpcrl.training.run_folder import Interrupted, RunFolderError, new_run_dir, read_run_config
+from torch_mpcrl.training.run_folder import (Interrupted, RunFolderError, hold_run_folder, new_run_dir,
+                                             read_run_config)
 
 __all__ = ["train_on_ray", "check_ray", "split_groups", "is_cluster_run", "CLUSTER_FILE", "GroupFailed"]
 
@@ -370,17 +369,6 @@ def _Progress(*args):
 
 
 # ----------------------------------------------------------------------------- one trial
-@contextmanager
-def _exclusive(folder: Path):
-    """Hold an exclusive lock on ``folder/.lock`` (waits while another process, e.g. a dying worker, holds it)."""
-    with open(folder / ".lock", "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None) -> None:
     """One Tune trial: one group's agents trained as a local run, in (and resumed from) the group's folder."""
     import torch
@@ -399,11 +387,12 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
     # a sweep's combination is the group's own setting; the group trains here, in its folder
     group_options = dataclasses.replace(opts, sweep=None, ray=None, logdir=str(gdir.parent), progress=False,
                                         **dict(agents[0].choices))
-    with _exclusive(gdir):
+    with hold_run_folder(gdir, wait=True):  # waits while another process (a dying worker) holds it
         try:
             with run_context(group_options.seed):
                 result = run_local(task, group_options, _group_config(plan["run_config"], name, agents),
-                                   trainer_options=trainer_options, resume=gdir, on_batch=report, agents=agents)
+                                   trainer_options=trainer_options, resume=gdir, on_batch=report, agents=agents,
+                                   first_start_expected=True)
         except (TrainingError, RunFolderError, ValueError, TypeError) as err:  # would repeat: not retried
             repeats = isinstance(err, TrainingError) and err.__cause__ is None  # a non-finite update comes back
             report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}",
