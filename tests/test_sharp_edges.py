@@ -149,6 +149,37 @@ def test_a_logdir_that_cannot_be_made_exits_2_naming_logdir():
     assert line.startswith("train.py: error: --logdir /proc/forbidden"), line
 
 
+@pytest.mark.parametrize("option, name", [("horizon=abc", "horizon"), ("state_ref=abc", "state_ref"),
+                                          ("learn_model=3", "learn_model")])
+def test_a_task_option_of_the_wrong_kind_is_named(option, name, tmp_path):
+    line = one_line_error(run_cli(*TINY, "--task-option", option, "--logdir", str(tmp_path)))
+    assert f"--env lqr: {name} must be" in line, line
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_typo_in_a_config_files_task_table_names_the_file(tmp_path):
+    config = tmp_path / "settings.toml"
+    config.write_text("[task]\nhorizn = 3\n")
+    line = one_line_error(run_cli(*TINY, "--config", str(config), "--logdir", str(tmp_path / "runs")))
+    assert "horizn" in line and str(config) in line, line
+
+
+def test_a_next_step_vector_env_is_refused_with_how_to_make_a_same_step_one():
+    import gymnasium
+
+    from torch_mpcrl.envs import from_gymnasium, make
+
+    lqr = make("lqr")
+    with pytest.raises(ValueError) as info:
+        from_gymnasium(gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=2), lqr.mpc, batch_length=5,
+                       theta_bounds=lqr.theta_bounds(), state_bounds=lqr.state_bounds())
+    message = str(info.value)
+    assert "gymnasium.make_vec(" in message and "NEXT_STEP" in message
+    assert "vector_kwargs={'autoreset_mode': gymnasium.vector.AutoresetMode.SAME_STEP}" in message
+    page = (ROOT / "docs" / "how-to" / "gymnasium-env.md").read_text()
+    assert 'vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP}' in page
+
+
 # ----------------------------------------------------------------------------- 11. faults
 def _flip_a_bit_of_theta(ckpt: Path) -> None:
     """Flip the lowest mantissa bit of theta_tilde's first entry in the file's tensor data (the zip stays valid)."""

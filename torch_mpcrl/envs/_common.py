@@ -2,9 +2,37 @@
 
 from __future__ import annotations
 
+import dataclasses
+import numbers
+
 import torch
 
 from torch_mpcrl.task import TaskDefaults
+
+
+def _check_types(cfg) -> None:
+    """Each field of a built-in task's ``Config`` holds a value of its declared kind (int, float, bool, str,
+    a tuple of numbers), else a ValueError naming the field: a task option from the command line or a file
+    (``--task-option horizon=abc``) is named, not a bare ``int()`` error."""
+    def real(v):
+        return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+    kinds = {"int": (lambda v: real(v) and float(v).is_integer(), "an integer"),
+             "float": (real, "a number"), "bool": (lambda v: isinstance(v, bool), "true or false"),
+             "str": (lambda v: isinstance(v, str), "a string")}
+    for f in dataclasses.fields(cfg):
+        value, kind = getattr(cfg, f.name), str(f.type)
+        if kind.startswith("tuple"):
+            ok = (not isinstance(value, (str, bytes)) and hasattr(value, "__iter__")
+                  and all(real(v) for v in value))
+            what = f"a list of {kind.count(',') + 1} numbers"
+        elif kind in kinds:
+            check, what = kinds[kind]
+            ok = check(value)
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{f.name} must be {what}; got {value!r}")
 
 
 def _check_batch(x: torch.Tensor, n: int, name: str) -> None:

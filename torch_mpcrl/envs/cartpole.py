@@ -91,7 +91,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs._common import _check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds
+from torch_mpcrl.envs._common import (_check_batch, _check_pair, _check_types, _initial_state, _task_defaults,
+                                      _theta_bounds)
 from torch_mpcrl.mpc import MPC, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
@@ -156,6 +157,7 @@ class Config:
     """Upper corner of the IDW state box (18)."""
 
     def __post_init__(self) -> None:
+        _check_types(self)
         for name in ("state_ref", "state_weight", "initial_state", "state_low", "state_high"):
             value = tuple(float(v) for v in getattr(self, name))
             if len(value) != 4:

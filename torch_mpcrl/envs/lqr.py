@@ -65,7 +65,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs._common import _check_batch, _check_pair, _initial_state, _task_defaults, _theta_bounds
+from torch_mpcrl.envs._common import (_check_batch, _check_pair, _check_types, _initial_state, _task_defaults,
+                                      _theta_bounds)
 from torch_mpcrl.mpc import MPC, LinearModel, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
@@ -123,6 +124,7 @@ class Config:
     an affine term c (started at 0), x+ = A(theta) x + B(theta) u + c(theta); p = 15."""
 
     def __post_init__(self) -> None:
+        _check_types(self)
         for name in ("b_diag", "b0_diag", "state_ref", "initial_state"):
             value = tuple(float(v) for v in getattr(self, name))
             if len(value) != 2:

@@ -338,6 +338,17 @@ def make_task(cli: CommandLine) -> Any:
     return task
 
 
+def _task_options_source(cli: CommandLine) -> str:
+    """Where task options came from when a ``--config`` file gave some: ``; --config FILE [task] sets [...]``."""
+    if cli.config is None:
+        return ""
+    try:
+        keys = sorted(load_config(Path(cli.config)).get("task_options", {}))
+    except ValueError:
+        return ""
+    return f" (--config {cli.config} [task] sets {keys})" if keys else ""
+
+
 def build(cli: CommandLine, options: TrainOptions) -> tuple[Any, Any]:
     """Task and trainer as a run builds them (benchmarks use it)."""
     from torch_mpcrl.training.agents import agent_specs
@@ -394,7 +405,7 @@ def _run(cli: CommandLine, options: TrainOptions, saved: dict | None) -> int:
     try:
         task = make_task(cli)
     except ValueError as err:
-        _exit(str(err))
+        _exit(str(err) + _task_options_source(cli))
     run_config = saved if saved is not None else {"env": cli.env, "task_options": dict(cli.task_options),
                                                   **{k: v for k, v in run_config_of(task, options).items()
                                                      if k != "env"}}
