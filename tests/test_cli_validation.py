@@ -288,17 +288,17 @@ def test_ctrl_c_in_the_exploitation_run_keeps_the_training_and_resume_finishes(f
 def test_a_non_finite_update_gives_no_resume_advice(tmp_path, monkeypatch, capsys):
     import torch
 
-    from torch_mpcrl.envs.lqr import LQR
+    from torch_mpcrl.training.steps import StepSolves
 
-    real = LQR.stage_cost
+    real = StepSolves.values
     calls = {"n": 0}
 
-    def poisoned(self, s, a):
+    def poisoned(self, *args):  # the gradient of Q at step 150 non-finite (the task's outputs are fine)
         calls["n"] += 1
-        out = real(self, s, a)
-        return out * torch.nan if calls["n"] == 150 else out
+        *out, grad_q = real(self, *args)
+        return (*out, grad_q * torch.nan if calls["n"] == 150 else grad_q)
 
-    monkeypatch.setattr(LQR, "stage_cost", poisoned)
+    monkeypatch.setattr(StepSolves, "values", poisoned)
     assert train.main([*TINY, "--logdir", str(tmp_path)]) == 3
     err = capsys.readouterr().err
     assert "non-finite theta update" in err and "would repeat the same non-finite update" in err

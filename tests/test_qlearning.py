@@ -286,21 +286,22 @@ def test_project_bounds_keeps_theta_tilde_in_the_task_bounds():
 def test_a_non_finite_step_update_stops_the_batch_and_restores_it(monkeypatch, project_bounds, bad):
     """update="step": a non-finite TD gradient ends in TrainingError at its step, also where the
     projection onto the bounds would clip an infinite step to a finite theta; the trainer is
-    back at the batch start."""
-    from torch_mpcrl.envs.lqr import LQR
+    back at the batch start. (A non-finite stage cost is the task's fault, named as such:
+    tests/test_sharp_edges.py.)"""
+    from torch_mpcrl.training.steps import StepSolves
 
     tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.1)], update="step",
                        project_bounds=project_bounds)
     tr.run_batch()
     before = tr.theta_tilde.clone()
-    real, calls = LQR.stage_cost, {"n": 0}
+    real, calls = StepSolves.values, {"n": 0}
 
-    def poisoned(self, s, a):
+    def poisoned(self, *args):  # grad_theta Q of agent 1 non-finite at the batch's 5th step
         calls["n"] += 1
-        out = real(self, s, a)
-        return torch.stack([out[0], out[1] * bad]) if calls["n"] == 5 else out
+        *out, grad_q = real(self, *args)
+        return (*out, torch.stack([grad_q[0], grad_q[1] * bad]) if calls["n"] == 5 else grad_q)
 
-    monkeypatch.setattr(LQR, "stage_cost", poisoned)
+    monkeypatch.setattr(StepSolves, "values", poisoned)
     with pytest.raises(TrainingError, match=r"step 16 \(batch 1\): non-finite theta update for \['param_seed1'\]"):
         tr.run_batch()
     assert torch.equal(tr.theta_tilde, before) and tr.batch == 1
@@ -326,7 +327,7 @@ def test_an_affine_cost_reuses_the_batch_solver_with_the_same_results(monkeypatc
 
     real = LQR.stage_cost
     monkeypatch.setattr(LQR, "stage_cost", lambda self, s, a: real(self, s, a) * float("nan"))
-    with pytest.raises(TrainingError, match="non-finite theta update"):
+    with pytest.raises(TrainingError, match=r"stage_cost\(s, a\) returned a non-finite value"):  # a failed batch
         reused.run_batch()
     monkeypatch.undo()
     reused.run_batch()  # the failed batch handed nothing on: this one formed its own solver

@@ -241,3 +241,57 @@ def test_a_second_process_in_a_run_folder_is_refused_and_a_stale_lock_taken_over
     proc = run_cli("--resume", str(run_dir), "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert thetas(run_dir) == thetas(finished_run)
+
+
+class _BadSteps:
+    """The LQR task whose step() goes wrong (``bad(state)``) once armed, 50 steps into batch 2."""
+
+    def __init__(self, bad):
+        self._task, self._bad, self.calls, self.armed_at = torch_mpcrl.envs.make("lqr"), bad, 0, None
+
+    def __getattr__(self, name):
+        return getattr(self._task, name)
+
+    def step(self, state, action):
+        self.calls += 1
+        s = self._task.step(state, action)
+        return self._bad(s) if self.armed_at is not None and self.calls > self.armed_at else s
+
+
+@pytest.mark.parametrize("bad, what", [
+    (lambda s: s * float("nan"), "step(s, a) returned a non-finite value"),
+    (lambda s: s[:, :1], "step(s, a) returned shape (1, 1), expected (1, 2)"),
+])
+def test_a_bad_value_from_the_tasks_step_is_named_and_leaves_the_batch_start_checkpoint(bad, what, tmp_path):
+    task = _BadSteps(bad)
+
+    def arm(trainer, log, run_dir):
+        task.armed_at = task.calls + 50
+
+    with pytest.raises(torch_mpcrl.training.TrainingError) as info:
+        torch_mpcrl.train(task, explore="param", seeds=1, batches=3, progress=False, logdir=tmp_path, on_batch=arm)
+    message = str(info.value)
+    assert message.startswith("step 250 (batch 1): task 'lqr': ") and what in message, message
+    assert "MPC solve failed" not in message
+    (run_dir,) = tmp_path.iterdir()
+    newest = sorted(run_dir.glob("checkpoint_*.pt"))[-1]
+    assert torch.load(newest, weights_only=False)["trainer"]["global_step"] == 200
+
+
+def test_a_non_finite_stage_cost_is_the_tasks_fault_with_resume_advice(tmp_path, monkeypatch, capsys):
+    import train
+    from torch_mpcrl.envs.lqr import LQR
+
+    real = LQR.stage_cost
+    calls = {"n": 0}
+
+    def poisoned(self, s, a):
+        calls["n"] += 1  # call 1 is check_task's probe: call 150 is step 148
+        out = real(self, s, a)
+        return out * torch.nan if calls["n"] == 150 else out
+
+    monkeypatch.setattr(LQR, "stage_cost", poisoned)
+    assert train.main([*TINY, "--logdir", str(tmp_path)]) == 3
+    err = capsys.readouterr().err
+    assert "step 148 (batch 0): task 'lqr': stage_cost(s, a) returned a non-finite value for ['param_seed0']" in err
+    assert "once the cause is fixed" in err and "--resume" in err and "Traceback" not in err

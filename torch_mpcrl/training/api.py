@@ -87,7 +87,8 @@ def train(task: Any, options: TrainOptions | None = None, *, resume: str | os.Pa
         When ``resume`` names no run, an unreadable or foreign checkpoint, or a folder this
         process cannot write.
     TrainingError
-        When a batch fails (an MPC solve or a non-finite update); the trainer is back at the
+        When a batch fails (an MPC solve, a non-finite update, or a task's ``step`` or
+        ``stage_cost`` of a wrong shape or non-finite); the trainer is back at the
         batch start and a checkpoint of that state is written. ``err.run_dir`` is the run
         folder; ``err.repeats`` is True when resuming would repeat the same failure.
     Interrupted

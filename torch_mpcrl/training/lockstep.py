@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
+import numpy as np
 import torch
 
 from torch_mpcrl.explore import gaussian_steps
@@ -71,6 +72,11 @@ def _keep_freed_memory() -> None:
         libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
     except (OSError, AttributeError):
         pass
+
+
+def _finite(t: torch.Tensor) -> bool:
+    """Whether every entry of a tensor is finite (in NumPy for a CPU tensor, a third of torch's time)."""
+    return bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu" else bool(torch.isfinite(t).all())
 
 
 class LockstepQLearning:
@@ -214,8 +220,10 @@ class LockstepQLearning:
         Raises
         ------
         TrainingError
-            If an MPC solve fails (after the MPC's retry) or theta_tilde stops
-            being finite; the trainer is then back at the state of the batch start.
+            If an MPC solve fails (after the MPC's retry), theta_tilde stops
+            being finite, or the task's ``step``/``stage_cost`` give a wrong shape
+            or a non-finite value; the trainer is then back at the state of the
+            batch start.
         """
         snapshot = {k: getattr(self, k).clone() for k in ("theta", "theta_tilde", "theta_bar", "state")}
         optim = self.optim.state_dict()
@@ -253,6 +261,7 @@ class LockstepQLearning:
             a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
             s_next = task.step(s, a)
             cost = task.stage_cost(s, a)
+            self._check_task_outputs(s, s_next, cost, j)
             states.append(s), actions.append(a), costs.append(cost), values.append(v_bar)
             last = j == b - 1
             try:  # pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+) and Q_theta_tilde(s, a) with its gradient
@@ -309,6 +318,31 @@ class LockstepQLearning:
             state_mean=states.mean(1), action_mean=actions.mean(1),
             seconds=time.perf_counter() - t0,
         )
+
+    def _check_task_outputs(self, s: torch.Tensor, s_next: Any, cost: Any, j: int) -> None:
+        """The task's step() and stage_cost() gave an (A, n) state and (A,) costs, all finite (one cheap check
+        per step); otherwise a TrainingError naming the task, the step and the bad value."""
+        try:  # the cheap check of every step (~3 us a tensor in NumPy); the slow one below says what is wrong
+            if s_next.shape == s.shape and cost.shape == s.shape[:1] and _finite(s_next) and _finite(cost):
+                return
+        except (AttributeError, TypeError, RuntimeError):  # not a tensor, or no NumPy view of it
+            pass
+        for what, value, shape in (("step(s, a)", s_next, tuple(s.shape)), ("stage_cost(s, a)", cost, (s.shape[0],))):
+            if not isinstance(value, torch.Tensor):
+                problem = f"returned a {type(value).__name__}, not a tensor of shape {shape}"
+            elif tuple(value.shape) != shape:
+                problem = f"returned shape {tuple(value.shape)}, expected {shape}"
+            elif not all_finite(value):
+                rows = torch.nonzero(~torch.isfinite(value.reshape(shape[0], -1)).all(1)).flatten().tolist()
+                i = rows[0]
+                problem = (f"returned a non-finite value for {[self.agents[r].name for r in rows]}: "
+                           f"{value[i].tolist()} at s = {s[i].tolist()}")
+            else:
+                continue
+            name = getattr(self.task, "name", type(self.task).__name__)
+            err = ValueError(f"task {name!r}: {what} {problem}")
+            raise TrainingError(f"step {self.global_step + j} (batch {self.batch}): {err}", self.global_step + j,
+                                [a.name for a in self.agents]) from err
 
     def _check_finite(self, s: torch.Tensor, j: int) -> None:
         if not all_finite(self._theta_tilde):

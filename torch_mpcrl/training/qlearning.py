@@ -24,7 +24,8 @@ OPTIMIZERS = ("sgd", "momentum", "adam")
 
 
 class TrainingError(RuntimeError):
-    """A batch could not be completed (an MPC solve failed or theta became non-finite).
+    """A batch could not be completed (an MPC solve failed, theta became non-finite, or the task's
+    ``step``/``stage_cost`` gave a wrong shape or a non-finite value).
 
     The trainer is restored to the state it had at the start of that batch, so
     a checkpoint written after this error resumes there.
