@@ -307,8 +307,9 @@ def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[
         if mode == gymnasium.vector.AutoresetMode.NEXT_STEP:
             raise ValueError("a VectorEnv with autoreset_mode NEXT_STEP (gymnasium.make_vec's default) resets a "
                              "sub-env on the step after it ends, which skips an action of the agent; make it with "
-                             "gymnasium.make_vec(env_id, num_envs=..., vector_kwargs={'autoreset_mode': "
-                             "gymnasium.vector.AutoresetMode.SAME_STEP}) (or DISABLED), or pass an env factory")
+                             "gymnasium.make_vec(env_id, num_envs=..., vectorization_mode='sync', "
+                             "vector_kwargs={'autoreset_mode': gymnasium.vector.AutoresetMode.SAME_STEP}) "
+                             "(or DISABLED), or pass an env factory")
         single_obs, single_act = envs.single_observation_space, envs.single_action_space
     else:
         envs = list(envs)
