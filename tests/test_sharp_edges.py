@@ -180,6 +180,22 @@ def test_a_next_step_vector_env_is_refused_with_how_to_make_a_same_step_one():
     assert 'vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP}' in page
 
 
+# ----------------------------------------------------------------------------- 9. GLIE decay
+def test_the_glie_decay_follows_beta_a_exp_minus_omega_k(tmp_path):
+    """variance-nograd perturbs by beta zeta_p / 2 with the same normals whatever beta: the ratio of the
+    perturbation norms of two runs is beta_a exp(-omega k), k the global step at the batch start."""
+    def norms(**glie):
+        out = []
+        torch_mpcrl.train(torch_mpcrl.envs.make("lqr"), explore="variance-nograd", seeds=1, batches=3,
+                          progress=False, logdir=tmp_path / str(glie),
+                          on_batch=lambda trainer, log, run_dir: out.append(log.perturbation_norm.item()), **glie)
+        return out
+
+    plain, decayed = norms(), norms(beta_a=0.5, omega=1e-3)
+    ratios = [d / p for d, p in zip(decayed, plain)]
+    assert ratios == pytest.approx([0.5 * math.exp(-1e-3 * k) for k in (0, 200, 400)], rel=1e-12)
+
+
 # ----------------------------------------------------------------------------- 11. faults
 def _flip_a_bit_of_theta(ckpt: Path) -> None:
     """Flip the lowest mantissa bit of theta_tilde's first entry in the file's tensor data (the zip stays valid)."""

@@ -155,7 +155,7 @@ class TrainOptions:
         "averaged over the previous batch's states", sweep=True)
     beta_a: float = _option(1.0, "GLIE decay of the variance perturbation, beta = beta_a exp(-omega k) (V-B)",
                             sweep=True)
-    omega: float = _option(0.0, "GLIE decay rate omega, per batch k", sweep=True)
+    omega: float = _option(0.0, "GLIE decay rate omega per step: k is the global step at the batch start", sweep=True)
     saturation: Literal["componentwise", "norm", "max"] = _option(
         "componentwise", "reading of the saturation of the variance gradient in (29)-(30)", sweep=True)
     optimizer: Literal["sgd", "momentum", "adam"] = _option(
