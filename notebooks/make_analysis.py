@@ -34,12 +34,17 @@ CELLS = [
     # ------------------------------------------------------------------ parameters
     code('''
         # Parameters (tagged "parameters" for papermill): the run folders to analyse.
-        # Default: the newest finished run folder of each <env>-<explore> under ../runs
-        # (or ./runs when the kernel starts in the repository root).  Override with the
-        # environment variable TORCH_MPCRL_RUNS=dir1:dir2 (colon-separated); an entry
-        # that is a parent folder of run folders stands for its newest runs.
+        # Default: the newest finished run folder of each <env>-<explore> under runs/ of
+        # the working directory Jupyter was started in (or the repository's runs/).
+        # Override with the environment variable TORCH_MPCRL_RUNS=dir1:dir2
+        # (colon-separated); an entry that is a parent folder of run folders stands for
+        # its newest runs.  A relative entry is taken from that working directory (the
+        # kernel itself starts in notebooks/).
         import os
         from pathlib import Path
+
+        # where Jupyter (or jupyter execute) was started: $PWD; the kernel's own cwd is notebooks/
+        WORKDIRS = list(dict.fromkeys(Path(p).resolve() for p in (os.environ.get("PWD") or ".", ".", "..")))
 
 
         def newest_runs(parent):
@@ -51,24 +56,39 @@ CELLS = [
             return sorted(newest.values())
 
 
+        def resolve(entry):
+            """A path of TORCH_MPCRL_RUNS: absolute as it is, relative from the first working directory holding it."""
+            entry = Path(entry).expanduser()
+            if entry.is_absolute():
+                return entry
+            return next((w / entry for w in WORKDIRS if (w / entry).exists()), WORKDIRS[0] / entry)
+
+
         def expand(entry):
-            entry = Path(entry)
-            return [entry] if (entry / "config.json").is_file() else newest_runs(entry)
+            entry = resolve(entry)
+            if not entry.is_dir():
+                print(f"warning: TORCH_MPCRL_RUNS entry {entry}: no such folder")
+                return []
+            found = [entry] if (entry / "config.json").is_file() else newest_runs(entry)
+            if not found:
+                print(f"warning: TORCH_MPCRL_RUNS entry {entry}: no finished run folder in it")
+            return found
 
 
         if os.environ.get("TORCH_MPCRL_RUNS"):
             RUN_DIRS = [d for e in os.environ["TORCH_MPCRL_RUNS"].split(":") if e for d in expand(e)]
         else:
-            _parent = next((p for p in (Path("../runs"), Path("runs")) if p.is_dir()), None)
+            _parent = next((w / "runs" for w in WORKDIRS if (w / "runs").is_dir()), None)
             RUN_DIRS = newest_runs(_parent) if _parent is not None else []
+            if not RUN_DIRS:
+                print(f"warning: no finished run folder under {' or '.join(str(w / 'runs') for w in WORKDIRS)}")
         RUN_DIRS
     ''', tags=["parameters"]),
     md('''
         # torch_mpcrl: analysis of training runs
 
         Figures and tables of *Variance-driven exploration for learning-based MPC*
-        (`/work/shared/paper/variance_driven_exploration_lmpc.md`) from run folders of
-        `train.py`, e.g. `python train.py --env lqr --explore all --seeds 5` (Table I, Figs. 2-3)
+        from run folders of `train.py` or `torch_mpcrl.train`, e.g. `python train.py --env lqr --explore all --seeds 5` (Table I, Figs. 2-3)
         or `python train.py --env cartpole --explore all --seeds 3` (Table II, Fig. 5).
 
         Sections:
@@ -80,6 +100,9 @@ CELLS = [
         6. Per-seed distribution of the costs
 
         The first cell sets `RUN_DIRS`; the notebook runs top to bottom on a fresh kernel.
+        A run of your own task is drawn too; what needs the task itself (recomputing the
+        exploitation run) is done where the task can be rebuilt (the paper's tasks, or a
+        `--env package.module:factory` importable here) and skipped with a note otherwise.
     '''),
     code('''
         %matplotlib inline
@@ -93,7 +116,7 @@ CELLS = [
         from IPython.display import Markdown, display
         from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-        from torch_mpcrl.envs import make
+        from torch_mpcrl.envs import ENVS, make
         from torch_mpcrl.idw import IDWVariance
         from torch_mpcrl.training.results import PAPER_TABLES, format_table, summarise
 
@@ -149,12 +172,13 @@ CELLS = [
     md('''
         ## 2. The runs
 
-        Per run folder: `config.json` (the `TrainArgs`), `results.json` (per agent:
+        Per run folder: `config.json` (the run's options), `results.json` (per agent:
         explorer, seed, sigma, costs, learned $\\theta$), one TensorBoard sub-run per agent
-        (`<explore>_seed<k>`) and the newest `checkpoint_<step>.pt`, whose trainer state
-        holds the states and actions of every exploration batch.  The task is rebuilt
-        from the config (with its `stage_cost_scale` override, if any) to know the batch
-        length and to recompute the exploitation runs, which are not saved.
+        (`<explore>_seed<k>`), `trajectories.npz` and the newest `checkpoint_<step>.pt`, whose
+        trainer state holds the states and actions of every exploration batch.  The task is
+        rebuilt from the config (its env and task options) where it can be, to recompute the
+        exploitation runs and check them against `results.json`; otherwise the saved
+        exploitation trajectories are drawn.
     '''),
     code('''
         def read_scalars(logdir):
@@ -169,20 +193,39 @@ CELLS = [
             return out
 
 
+        def rebuild_task(config, results):
+            """(task, None) from the config's env and task options, or (None, why not)."""
+            env = config.get("env", results["env"])
+            options = dict(config.get("task_options") or {})
+            if config.get("stage_cost_scale") is not None:  # config.json of earlier versions
+                options["stage_cost_scale"] = config["stage_cost_scale"]
+            try:
+                if env in ENVS:
+                    return make(env, **options), None
+                if ":" in env:  # train.py --env package.module:factory
+                    from torch_mpcrl.training.cli import CommandLine, make_task
+
+                    return make_task(CommandLine(env=env, task_options=options)), None
+            except (ValueError, TypeError) as err:
+                return None, f"task {env!r} not rebuilt here ({err})"
+            return None, f"task {env!r} is not a built-in one (a run of torch_mpcrl.train on your own task)"
+
+
         def load_run(run_dir):
-            """config, results, task, per-agent scalars and the newest checkpoint of a run folder."""
+            """config, results, task (or None), per-agent scalars and the newest checkpoint of a run folder."""
             run_dir = Path(run_dir)
             config = json.loads((run_dir / "config.json").read_text())
             results = json.loads((run_dir / "results.json").read_text())
-            overrides = {} if config.get("stage_cost_scale") is None else {"stage_cost_scale": config["stage_cost_scale"]}
-            task = make(results["env"], **overrides)
+            task, no_task = rebuild_task(config, results)
             agents = results["agents"]
-            names = [f"{a['explore']}_seed{a['seed']}" for a in agents]
+            names = [a.get("name") or f"{a['explore']}_seed{a['seed']}" for a in agents]
             ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
-            return dict(dir=run_dir, name=run_dir.name, config=config, env=results["env"], task=task,
-                        agents=agents, names=names, theta_names=results["theta_names"],
+            batch_length = (results.get("settings") or {}).get("batch_length") or task.batch_length
+            return dict(dir=run_dir, name=run_dir.name, config=config, env=results["env"], task=task, no_task=no_task,
+                        batch_length=batch_length, agents=agents, names=names, theta_names=results["theta_names"],
                         scalars={n: read_scalars(run_dir / n) for n in names},
                         checkpoint=ckpts[-1] if ckpts else None,
+                        trajectories=run_dir / "trajectories.npz" if (run_dir / "trajectories.npz").is_file() else None,
                         explorers=list(dict.fromkeys(a["explore"] for a in agents)))
 
 
@@ -199,13 +242,15 @@ CELLS = [
         for run in RUNS:
             steps = run["agents"][0]["steps"]
             print(f"{run['name']}: env {run['env']}, explorers {run['explorers']}, {len(run['agents'])} agents, "
-                  f"{steps // run['task'].batch_length} batches x {run['task'].batch_length} steps, "
+                  f"{steps // run['batch_length']} batches x {run['batch_length']} steps, "
                   f"checkpoint {run['checkpoint'].name if run['checkpoint'] else '(none)'}")
+            if run["task"] is None:
+                print(f"{run['name']}: note: {run['no_task']}: the exploitation run is not recomputed")
     '''),
     code('''
         def batches(run, steps):
             """TensorBoard x-axis (global_step, logged after each batch) -> batch number 1, 2, ..."""
-            return steps / run["task"].batch_length
+            return steps / run["batch_length"]
 
 
         def seed_curves(run, explore, tag):
@@ -272,15 +317,18 @@ CELLS = [
           newest checkpoint's history (long series are thinned to about 2000 points);
         * **exploitation**: each agent's learned $\\theta$ (`results.json`) run greedily from
           the task's initial state for `exploitation_steps` steps, recomputed here; the
-          recomputed costs are checked against `results.json`;
+          recomputed costs are checked against `results.json` (where the task cannot be
+          rebuilt, the run's `trajectories.npz` is drawn instead);
         * **parameter updates**: `params/update_norm` $= \\|\\tilde\\theta - \\theta\\|$ per batch,
           mean over seeds (thin lines: the seeds).
     '''),
     code('''
-        def names_of(task):
-            if task.name == "cartpole":
-                return ["z", "z_dot", "phi", "phi_dot"], ["a0"]
-            return [f"s{i}" for i in range(task.n_state)], [f"a{i}" for i in range(task.n_action)]
+        def names_of(run, n, m):
+            """State and action names: the task's, where it has them, else s0, s1, ... and a0, a1, ..."""
+            names = getattr(run["task"], "state_names", None)
+            if run["env"] == "cartpole":
+                names = ["z", "z_dot", "phi", "phi_dot"]
+            return list(names or [f"s{i}" for i in range(n)]), [f"a{i}" for i in range(m)]
 
 
         def band_grid(groups, state_names, action_names, title, max_points=2000):
@@ -306,11 +354,17 @@ CELLS = [
 
 
         def exploration_history(run):
-            """Agent list and the (A, T, n) states, (A, T, m) actions of all batches, from the checkpoint."""
-            trainer = torch.load(run["checkpoint"], map_location="cpu", weights_only=False)["trainer"]
-            states = torch.cat([h["states"] for h in trainer["history"]], 1).numpy()
-            actions = torch.cat([h["actions"] for h in trainer["history"]], 1).numpy()
-            return trainer["agents"], states, actions
+            """Agent list and the (A, T, n) states, (A, T, m) actions of all batches: from the checkpoint,
+            or from trajectories.npz (then the agents of results.json), or None."""
+            if run["checkpoint"] is not None:
+                trainer = torch.load(run["checkpoint"], map_location="cpu", weights_only=False)["trainer"]
+                states = torch.cat([h["states"] for h in trainer["history"]], 1).numpy()
+                actions = torch.cat([h["actions"] for h in trainer["history"]], 1).numpy()
+                return trainer["agents"], states, actions
+            if run["trajectories"] is not None:
+                with np.load(run["trajectories"]) as npz:
+                    return run["agents"], npz["exploration_states"], npz["exploration_actions"]
+            return None
 
 
         def exploit(task, thetas, steps):
@@ -335,21 +389,33 @@ CELLS = [
     '''),
     code('''
         for run in RUNS:
-            task, s_names, a_names = run["task"], *names_of(run["task"])
-            if run["checkpoint"] is None:
-                print(f"{run['name']}: no checkpoint, exploration trajectories skipped")
+            task, history = run["task"], exploration_history(run)
+            if history is None:
+                print(f"{run['name']}: no checkpoint and no trajectories.npz, exploration trajectories skipped")
             else:
-                agents, states, actions = exploration_history(run)
+                agents, states, actions = history
+                s_names, a_names = names_of(run, states.shape[2], actions.shape[2])
                 fig = band_grid(by_explorer(agents, run["explorers"], states, actions), s_names, a_names,
                                 f"{run['name']}: exploration (mean $\\\\pm$ 2 std over seeds)")
                 show(fig)
 
-            steps = {a["exploitation_steps"] for a in run["agents"]}
-            assert len(steps) == 1, f"agents differ in exploitation_steps: {steps}"
-            cost, states, actions = exploit(task, [a["theta"] for a in run["agents"]], steps.pop())
-            recorded = np.array([a["exploitation_cost"] for a in run["agents"]])
-            rel = np.abs(cost - recorded) / np.maximum(np.abs(recorded), 1e-12)
-            print(f"{run['name']}: recomputed exploitation costs vs results.json: max relative difference {rel.max():.2e}")
+            if task is not None:
+                steps = {a["exploitation_steps"] for a in run["agents"]}
+                assert len(steps) == 1, f"agents differ in exploitation_steps: {steps}"
+                cost, states, actions = exploit(task, [a["theta"] for a in run["agents"]], steps.pop())
+                recorded = np.array([a["exploitation_cost"] for a in run["agents"]])
+                rel = np.abs(cost - recorded) / np.maximum(np.abs(recorded), 1e-12)
+                print(f"{run['name']}: recomputed exploitation costs vs results.json: "
+                      f"max relative difference {rel.max():.2e}")
+            elif run["trajectories"] is not None:
+                print(f"{run['name']}: note: exploitation run not recomputed ({run['no_task']}): "
+                      "drawn from trajectories.npz")
+                with np.load(run["trajectories"]) as npz:
+                    states, actions = npz["exploitation_states"], npz["exploitation_actions"]
+            else:
+                print(f"{run['name']}: note: exploitation trajectories skipped ({run['no_task']}, no trajectories.npz)")
+                continue
+            s_names, a_names = names_of(run, states.shape[2], actions.shape[2])
             fig = band_grid(by_explorer(run["agents"], run["explorers"], states, actions), s_names, a_names,
                             f"{run['name']}: exploitation with the learned $\\\\theta$ (mean $\\\\pm$ 2 std over seeds)")
             show(fig)
@@ -430,7 +496,9 @@ CELLS = [
     code('''
         for run in RUNS:
             paper = PAPER_TABLES.get(run["env"], {})
-            full = run["agents"][0]["steps"] == run["task"].total_batches * run["task"].batch_length
+            # the paper's exploration cost is for full runs: shown where this run has the task's full length
+            full = run["task"] is not None and run["env"] in PAPER_TABLES and \
+                run["agents"][0]["steps"] == run["task"].defaults.total_batches * run["batch_length"]
             fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
             for ax, key, col in ((axes[0], "exploration_cost", 1), (axes[1], "exploitation_cost", 3)):
                 data = [[a[key] for a in run["agents"] if a["explore"] == e] for e in run["explorers"]]

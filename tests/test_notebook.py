@@ -72,3 +72,34 @@ def test_notebook_runs_on_short_runs(tmp_path, monkeypatch):
     # Fig. 1; for the full run: Fig. 2, exploration, exploitation, update norms, table, costs (6);
     # for the param-only run the same without Fig. 2 (5)
     assert images >= 1 + 6 + 5, images
+
+
+def test_notebook_draws_a_users_run_found_from_the_working_directory(tmp_path, monkeypatch):
+    """examples/mass_spring.py writes into runs/ of where it runs; TORCH_MPCRL_RUNS=runs (relative) is taken from
+    that working directory, not from notebooks/; what needs a built-in task is skipped with a note."""
+    work = tmp_path / "work"
+    work.mkdir()
+    subprocess.run([sys.executable, str(ROOT / "examples" / "mass_spring.py"), "--batches", "2",
+                    "--episode-length", "10", "--seeds", "1"], cwd=work, check=True, capture_output=True,
+                   text=True, timeout=600)
+    (run_dir,) = (work / "runs").iterdir()
+    pin_kernel(tmp_path, monkeypatch)
+    monkeypatch.setenv("TORCH_MPCRL_RUNS", "runs:nowhere")
+    monkeypatch.setenv("PWD", str(work))  # as a shell in work/ sets it for jupyter
+    monkeypatch.delenv("MPLBACKEND", raising=False)
+
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=240,
+                                     resources={"metadata": {"path": str(NOTEBOOK.parent)}})
+    client.execute()
+
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    assert str(run_dir) in text
+    assert f"warning: TORCH_MPCRL_RUNS entry {work / 'nowhere'}: no such folder" in text
+    assert f"{run_dir.name}: note: task 'mass_spring' is not a built-in one" in text
+    assert "drawn from trajectories.npz" in text
+    images = sum("image/png" in o.get("data", {}) for o in outputs)
+    # Fig. 1, Fig. 2 (its variance agent), exploration, exploitation, update norms, table, costs
+    assert images >= 7, images
