@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import numbers
 
 import torch
 
@@ -14,11 +13,17 @@ def _check_types(cfg) -> None:
     """Each field of a built-in task's ``Config`` holds a value of its declared kind (int, float, bool, str,
     a tuple of numbers), else a ValueError naming the field: a task option from the command line or a file
     (``--task-option horizon=abc``) is named, not a bare ``int()`` error."""
-    def real(v):
-        return isinstance(v, numbers.Real) and not isinstance(v, bool)
+    def real(v):  # a number: a float, an int, a NumPy or 0-d torch scalar; not a bool or a string
+        if isinstance(v, (bool, str, bytes)) or type(v).__name__ in ("bool", "bool_"):
+            return False
+        try:
+            return isinstance(float(v), float)
+        except (TypeError, ValueError, RuntimeError):
+            return False
 
     kinds = {"int": (lambda v: real(v) and float(v).is_integer(), "an integer"),
-             "float": (real, "a number"), "bool": (lambda v: isinstance(v, bool), "true or false"),
+             "float": (real, "a number"),
+             "bool": (lambda v: isinstance(v, bool) or type(v).__name__ in ("bool", "bool_"), "true or false"),
              "str": (lambda v: isinstance(v, str), "a string")}
     for f in dataclasses.fields(cfg):
         value, kind = getattr(cfg, f.name), str(f.type)
