@@ -109,15 +109,14 @@ class Task(Protocol):
     defaults : TaskDefaults
         Defaults of the training settings (batches, alpha, p, noise levels, ...).
 
-    Optional members, used where present:
-
-    * ``state_names`` (a list of n strings) labels the figures;
-    * ``state_dict()`` / ``load_state_dict(sd)``: episode state of the task's own (e.g. a
-      reset counter), saved in every checkpoint and restored on resume;
-    * ``reset_run()``: called by :func:`~torch_mpcrl.train` at the start of every new run
-      (not on resume), so that a task object reused for a second run starts from its
-      first episode again and gives the same result (as
-      :func:`~torch_mpcrl.envs.from_gymnasium`'s tasks do).
+    Notes
+    -----
+    Optional members, used where present: ``state_names`` (a list of n strings) labels the
+    figures; ``state_dict()`` and ``load_state_dict(sd)`` save and restore episode state of
+    the task's own (e.g. a reset counter) in every checkpoint; ``reset_run()`` is called by
+    :func:`~torch_mpcrl.train` at the start of every new run (not on resume), so that a task
+    object reused for a second run starts from its first episode again and gives the same
+    result (as :func:`~torch_mpcrl.envs.from_gymnasium`'s tasks do).
     """
 
     name: str
