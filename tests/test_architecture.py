@@ -8,7 +8,7 @@
 * files of at most 600 lines, classes of at most 300;
 * in-package imports at module level, not hidden inside functions.
 
-The training side is being restructured (issue 21, its other half): its known offenders are
+Known offenders would be
 listed in the ``KNOWN_*`` sets below, to be emptied there. A set may only shrink: an entry that
 no longer offends fails the test too, so that the list stays true. Solver files are never in a
 list. Imports under ``if TYPE_CHECKING:`` are annotations only and do not count.
@@ -28,7 +28,7 @@ FLOORS = {"qp": {"qp"}, "mpc": {"mpc", "qp"}}  # unit -> the units it may import
 
 # known offenders (an allow-list may only shrink; the restructuring of issue 21 emptied them)
 KNOWN_LONG_FILES: set[str] = set()
-KNOWN_LONG_CLASSES: set[str] = {"torch_mpcrl/training/lockstep.py::LockstepQLearning"}
+KNOWN_LONG_CLASSES: set[str] = set()
 KNOWN_PRIVATE_IMPORTS: set[str] = set()
 KNOWN_CYCLES: set[frozenset[str]] = set()
 KNOWN_FUNCTION_IMPORTS: set[str] = set()
@@ -241,3 +241,13 @@ def test_no_class_over_300_lines():
 def test_in_package_imports_are_at_module_level():
     found = {e for e in map(_strip_line, _function_imports()) if e.split(" ")[0] not in LAZY_ON_PURPOSE}
     _check(found, KNOWN_FUNCTION_IMPORTS, "in-package imports inside functions")
+
+
+def test_the_lazy_namespaces_list_what_they_load():
+    import torch_mpcrl
+    import torch_mpcrl.training
+
+    assert set(torch_mpcrl.__all__) == set(torch_mpcrl._EXPORTS) | {"envs"}
+    assert set(torch_mpcrl.training.__all__) == set(torch_mpcrl.training._EXPORTS)
+    for name in torch_mpcrl.__all__:
+        assert getattr(torch_mpcrl, name) is not None

@@ -36,7 +36,10 @@ _EXPORTS = {
 }
 _SUBPACKAGES = ("envs", "explore", "idw", "mpc", "qp", "task", "training")
 
-__all__ = [*_EXPORTS, "envs"]
+__all__ = ["MPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints", "LinearModel", "Bounds",
+           "NativeQP", "QPSolveError", "IDWVariance", "Task", "TaskDefaults", "check_task", "train", "TrainOptions",
+           "TrainResult", "OptionsError", "TrainingError", "RunFolderError", "Interrupted", "LockstepQLearning",
+           "AgentSpec", "envs"]  # the names of _EXPORTS and envs (tests/test_architecture.py checks)
 
 if TYPE_CHECKING:  # what type checkers and the API reference see
     from torch_mpcrl import envs

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from torch_mpcrl.mpc import _host
-from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, _evaluate_cost, one_thread
+from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, one_thread
 from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics
 from torch_mpcrl.mpc.structured import _fallback, program, warm_start
 from torch_mpcrl.qp import active_order, solve_active_set

@@ -30,7 +30,8 @@ _EXPORTS = {"train": "api", "TrainOptions": "options", "OptionsError": "options"
             "GroupFailed": "cluster", "LockstepQLearning": "lockstep", "AgentSpec": "qlearning",
             "BatchLog": "qlearning"}
 
-__all__ = list(_EXPORTS)
+__all__ = ["train", "TrainOptions", "OptionsError", "TrainResult", "TrainingError", "RunFolderError", "Interrupted",
+           "GroupFailed", "LockstepQLearning", "AgentSpec", "BatchLog"]  # the names of _EXPORTS
 
 if TYPE_CHECKING:
     from torch_mpcrl.training.api import train

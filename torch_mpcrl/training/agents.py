@@ -8,7 +8,7 @@ not depend on which agents run beside it (one process, Ray groups or alone).
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -18,7 +18,7 @@ from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.training.options import TrainOptions, explorer_names
 from torch_mpcrl.training.qlearning import AgentSpec
 
-__all__ = ["agent_specs", "agent_seed", "explorer_groups"]
+__all__ = ["agent_specs", "agent_seed", "explorer_groups", "perturb"]
 
 
 def agent_specs(task: Any, options: TrainOptions) -> list[AgentSpec]:
@@ -76,3 +76,15 @@ def explorer_groups(task: Any, agents: Sequence[AgentSpec], value: Callable, *, 
     return groups, datasets
 
 
+
+
+def perturb(groups: dict, generators: Sequence[torch.Generator], theta: torch.Tensor, where: torch.Tensor,
+            step: int) -> torch.Tensor:
+    """Algorithm 1, lines 6-7: theta_bar, each group's rows of theta perturbed by its explorer ((16), (29)-(30);
+    the identity for action noise) at the states ``where`` (the batch start, or the previous batch's states),
+    each agent drawing from its own generator."""
+    theta_bar = theta.clone()
+    for explorer, rows in groups.values():
+        gens = [generators[i] for i in rows.tolist()]
+        theta_bar[rows] = explorer.perturb(theta[rows], where[rows], gens, step)
+    return theta_bar

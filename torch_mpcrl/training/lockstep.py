@@ -25,26 +25,22 @@ Algorithm 1, which reads the data set only at batch starts.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
-import numpy as np
 import torch
 
 from torch_mpcrl.explore import gaussian_steps
 from torch_mpcrl.mpc import MPCSolveError, one_thread
-from torch_mpcrl.training.agents import agent_seed, explorer_groups
+from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
 from torch_mpcrl.training.optim import ThetaOptimizer
-from torch_mpcrl.training.qlearning import (OPTIMIZERS, UPDATES, AgentSpec, BatchLog, TrainingError, all_finite,
+from torch_mpcrl.training.qlearning import (AgentSpec, BatchLog, TrainingError, all_finite, check_task_outputs,
+                                            check_trainer_options, failure,
                                             collect_targets, gauss_newton_step, td_error)
-from torch_mpcrl.training.steps import StepSolves
+from torch_mpcrl.training.steps import StepSolves, greedy_rollout
 
 __all__ = ["LockstepQLearning"]
-
-_CHOICES = {"update": UPDATES, "variance_states": ("batch_start", "previous_batch"),
-            "noise_scale": ("absolute", "normalised"), "saturation": ("componentwise", "norm", "max")}
 
 
 _MALLOC_TUNED = False
@@ -72,11 +68,6 @@ def _keep_freed_memory() -> None:
         libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
     except (OSError, AttributeError):
         pass
-
-
-def _finite(t: torch.Tensor) -> bool:
-    """Whether every entry of a tensor is finite (in NumPy for a CPU tensor, a third of torch's time)."""
-    return bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu" else bool(torch.isfinite(t).all())
 
 
 class LockstepQLearning:
@@ -155,20 +146,9 @@ class LockstepQLearning:
                  optimizer: str | Callable[[list[torch.Tensor]], torch.optim.Optimizer] = "sgd",
                  lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
                  project_bounds: bool = False, gn_regularisation: float = 1e-6) -> None:
-        if not agents:
-            raise ValueError("agents must not be empty")
-        if not 1 <= p < batch_length:
-            raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
-        for name, value in dict(update=update, variance_states=variance_states, noise_scale=noise_scale,
-                                saturation=saturation).items():
-            if value not in _CHOICES[name]:
-                raise ValueError(f"{name} must be one of {_CHOICES[name]}; got {value!r}")
-        if not (callable(optimizer) or optimizer in OPTIMIZERS):
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS} or a callable; got {optimizer!r}")
-        if lr_scheduler is not None and not callable(lr_scheduler):
-            raise TypeError(f"lr_scheduler must be None or a callable optimizer -> scheduler; got {lr_scheduler!r}")
-        if not (math.isfinite(gn_regularisation) and gn_regularisation >= 0):
-            raise ValueError(f"gn_regularisation must be finite and >= 0; got {gn_regularisation}")
+        check_trainer_options(agents, batch_length, p, update=update, variance_states=variance_states,
+                              noise_scale=noise_scale, saturation=saturation, optimizer=optimizer,
+                              lr_scheduler=lr_scheduler, gn_regularisation=gn_regularisation)
         _keep_freed_memory()
         self.task, self.mpc = task, task.mpc
         self.agents = list(agents)
@@ -247,7 +227,8 @@ class LockstepQLearning:
         if not task.continuing:
             self.state = task.initial_state(A).to(self.theta)
         try:
-            self.theta_bar = self._perturb(self.theta, self.state)
+            where = self.state if self.variance_states == "batch_start" else self.previous_states
+            self.theta_bar = perturb(self.groups, self.generators, self.theta, where, self.global_step)
             with torch.no_grad():
                 sol = mpc(self.state, theta=self.theta_bar)
         except MPCSolveError as err:
@@ -261,7 +242,7 @@ class LockstepQLearning:
             a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
             s_next = task.step(s, a)
             cost = task.stage_cost(s, a)
-            self._check_task_outputs(s, s_next, cost, j)
+            check_task_outputs(self.task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
             states.append(s), actions.append(a), costs.append(cost), values.append(v_bar)
             last = j == b - 1
             try:  # pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+) and Q_theta_tilde(s, a) with its gradient
@@ -319,52 +300,13 @@ class LockstepQLearning:
             seconds=time.perf_counter() - t0,
         )
 
-    def _check_task_outputs(self, s: torch.Tensor, s_next: Any, cost: Any, j: int) -> None:
-        """The task's step() and stage_cost() gave an (A, n) state and (A,) costs, all finite (one cheap check
-        per step); otherwise a TrainingError naming the task, the step and the bad value."""
-        try:  # the cheap check of every step (~3 us a tensor in NumPy); the slow one below says what is wrong
-            if s_next.shape == s.shape and cost.shape == s.shape[:1] and _finite(s_next) and _finite(cost):
-                return
-        except (AttributeError, TypeError, RuntimeError):  # not a tensor, or no NumPy view of it
-            pass
-        for what, value, shape in (("step(s, a)", s_next, tuple(s.shape)), ("stage_cost(s, a)", cost, (s.shape[0],))):
-            if not isinstance(value, torch.Tensor):
-                problem = f"returned a {type(value).__name__}, not a tensor of shape {shape}"
-            elif tuple(value.shape) != shape:
-                problem = f"returned shape {tuple(value.shape)}, expected {shape}"
-            elif not all_finite(value):
-                rows = torch.nonzero(~torch.isfinite(value.reshape(shape[0], -1)).all(1)).flatten().tolist()
-                i = rows[0]
-                problem = (f"returned a non-finite value for {[self.agents[r].name for r in rows]}: "
-                           f"{value[i].tolist()} at s = {s[i].tolist()}")
-            else:
-                continue
-            name = getattr(self.task, "name", type(self.task).__name__)
-            err = ValueError(f"task {name!r}: {what} {problem}")
-            raise TrainingError(f"step {self.global_step + j} (batch {self.batch}): {err}", self.global_step + j,
-                                [a.name for a in self.agents]) from err
-
     def _check_finite(self, s: torch.Tensor, j: int) -> None:
         if not all_finite(self._theta_tilde):
             bad = ~torch.isfinite(self._theta_tilde).all(1)
             self._fail(None, torch.nonzero(bad).flatten().tolist(), s, j)
 
     def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
-        A = len(self.agents)
-        idx = sorted({r % A for r in rows})
-        names = [self.agents[i].name for i in idx]
-        states = "; ".join(f"{self.agents[i].name}: s = {s[i].tolist()}" for i in idx)
-        what = f"MPC solve failed ({err})" if err is not None else "non-finite theta update"
-        raise TrainingError(f"step {self.global_step + j} (batch {self.batch}): {what} for {names}; "
-                            f"states: {states}", self.global_step + j, names) from err
-
-    def _perturb(self, theta: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        theta_bar = theta.clone()
-        where = state if self.variance_states == "batch_start" else self.previous_states
-        for explorer, rows in self.groups.values():
-            gens = [self.generators[i] for i in rows.tolist()]
-            theta_bar[rows] = explorer.perturb(theta[rows], where[rows], gens, self.global_step)
-        return theta_bar
+        raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err
 
     def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
         """Line 9 at step j of the batch: the greedy action, with action noise (15) where chosen
@@ -381,30 +323,9 @@ class LockstepQLearning:
 
     # ----------------------------------------------------------- evaluation
     def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Run each agent's learned theta greedily from the task's initial state.
-
-        Returns
-        -------
-        cost : torch.Tensor
-            (A,) summed stage cost over ``steps``.
-        states : torch.Tensor
-            (A, steps + 1, n).
-        actions : torch.Tensor
-            (A, steps, m).
-        """
-        A = len(self.agents)
-        s = self.task.initial_state(A).to(self.theta)
-        theta = self.theta_tilde
-        states, actions = [s], []
-        cost = torch.zeros(A, dtype=s.dtype, device=s.device)
-        with torch.no_grad(), one_thread():
-            for _ in range(steps):
-                a = self.mpc(s, theta=theta).action
-                cost += self.task.stage_cost(s, a)
-                s = self.task.step(s, a)
-                states.append(s)
-                actions.append(a)
-        return cost, torch.stack(states, 1), torch.stack(actions, 1)
+        """Each agent's learned theta_tilde run greedily from the task's initial state for ``steps`` steps:
+        (A,) summed stage costs, (A, steps + 1, n) states and (A, steps, m) actions (:func:`greedy_rollout`)."""
+        return greedy_rollout(self.task, self.mpc, self.theta_tilde, steps)
 
     # --------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:

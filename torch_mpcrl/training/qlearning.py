@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 __all__ = ["AgentSpec", "BatchLog", "TrainingError", "td_error", "p_step_targets", "gauss_newton_step",
-           "all_finite", "collect_targets", "UPDATES", "OPTIMIZERS"]
+           "all_finite", "collect_targets", "check_trainer_options", "check_task_outputs", "failure", "UPDATES", "OPTIMIZERS"]
 
 UPDATES = ("step", "batch", "gauss-newton")
 """Values of ``LockstepQLearning(update=...)``."""
@@ -202,3 +204,76 @@ def collect_targets(datasets: dict, theta_bar: torch.Tensor, states: torch.Tenso
         ds.add(eta[: b - p], targets[i])
         n_points[i] = ds.n_points
     return var_mean, var_std, n_points
+
+
+_CHOICES = {"update": UPDATES, "variance_states": ("batch_start", "previous_batch"),
+            "noise_scale": ("absolute", "normalised"), "saturation": ("componentwise", "norm", "max")}
+
+
+def check_trainer_options(agents: Sequence[AgentSpec], batch_length: int, p: int, *, update: str,
+                          variance_states: str, noise_scale: str, saturation: str, optimizer: Any,
+                          lr_scheduler: Any, gn_regularisation: float) -> None:
+    """What ``LockstepQLearning`` refuses (it is also built directly, without :class:`TrainOptions`).
+
+    Raises
+    ------
+    ValueError, TypeError
+        For no agents, p outside [1, b), an unknown choice, or a bad optimiser, scheduler or regulariser.
+    """
+    if not agents:
+        raise ValueError("agents must not be empty")
+    if not 1 <= p < batch_length:
+        raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
+    for name, value in dict(update=update, variance_states=variance_states, noise_scale=noise_scale,
+                            saturation=saturation).items():
+        if value not in _CHOICES[name]:
+            raise ValueError(f"{name} must be one of {_CHOICES[name]}; got {value!r}")
+    if not (callable(optimizer) or optimizer in OPTIMIZERS):
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS} or a callable; got {optimizer!r}")
+    if lr_scheduler is not None and not callable(lr_scheduler):
+        raise TypeError(f"lr_scheduler must be None or a callable optimizer -> scheduler; got {lr_scheduler!r}")
+    if not (math.isfinite(gn_regularisation) and gn_regularisation >= 0):
+        raise ValueError(f"gn_regularisation must be finite and >= 0; got {gn_regularisation}")
+
+
+def failure(agents: Sequence[AgentSpec], err: Exception | None, rows: list[int], s: torch.Tensor, step: int,
+            batch: int) -> TrainingError:
+    """The :class:`TrainingError` of a failed MPC solve (``err``) or, without one, a non-finite theta update,
+    naming the agents of ``rows`` (modulo the number of agents) and their states."""
+    A = len(agents)
+    idx = sorted({r % A for r in rows})
+    names = [agents[i].name for i in idx]
+    states = "; ".join(f"{agents[i].name}: s = {s[i].tolist()}" for i in idx)
+    what = f"MPC solve failed ({err})" if err is not None else "non-finite theta update"
+    return TrainingError(f"step {step} (batch {batch}): {what} for {names}; states: {states}", step, names)
+
+
+def _finite(t: torch.Tensor) -> bool:
+    """Whether every entry of a tensor is finite (in NumPy for a CPU tensor, a third of torch's time)."""
+    return bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu" else bool(torch.isfinite(t).all())
+
+
+def check_task_outputs(task: Any, agents: Sequence[AgentSpec], s: torch.Tensor, s_next: Any, cost: Any, step: int,
+                       batch: int) -> None:
+    """The task's ``step()`` and ``stage_cost()`` gave an (A, n) state and (A,) costs, all finite (one cheap
+    check per step); otherwise a :class:`TrainingError` naming the task, the step and the bad value."""
+    try:  # the cheap check of every step (~3 us a tensor in NumPy); the slow one below says what is wrong
+        if s_next.shape == s.shape and cost.shape == s.shape[:1] and _finite(s_next) and _finite(cost):
+            return
+    except (AttributeError, TypeError, RuntimeError):  # not a tensor, or no NumPy view of it
+        pass
+    for what, value, shape in (("step(s, a)", s_next, tuple(s.shape)), ("stage_cost(s, a)", cost, (s.shape[0],))):
+        if not isinstance(value, torch.Tensor):
+            problem = f"returned a {type(value).__name__}, not a tensor of shape {shape}"
+        elif tuple(value.shape) != shape:
+            problem = f"returned shape {tuple(value.shape)}, expected {shape}"
+        elif not all_finite(value):
+            rows = torch.nonzero(~torch.isfinite(value.reshape(shape[0], -1)).all(1)).flatten().tolist()
+            i = rows[0]
+            problem = (f"returned a non-finite value for {[agents[r].name for r in rows]}: "
+                       f"{value[i].tolist()} at s = {s[i].tolist()}")
+        else:
+            continue
+        name = getattr(task, "name", type(task).__name__)
+        err = ValueError(f"task {name!r}: {what} {problem}")
+        raise TrainingError(f"step {step} (batch {batch}): {err}", step, [a.name for a in agents]) from err

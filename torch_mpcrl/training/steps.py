@@ -15,7 +15,9 @@ from typing import Any
 
 import torch
 
-__all__ = ["StepSolves"]
+from torch_mpcrl.mpc import one_thread
+
+__all__ = ["StepSolves", "greedy_rollout"]
 
 
 class StepSolves:
@@ -89,3 +91,30 @@ class StepSolves:
         if getattr(self, "_fixed_mask", None) is None or self._fixed_mask.shape[0] != 3 * A:
             self._fixed_mask = torch.arange(3 * A, device=device) >= 2 * A
         return self._fixed_mask
+
+
+def greedy_rollout(task: Any, mpc: Any, theta: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The exploitation run: each row's theta (A, p) run greedily (u = pi_theta(s), no noise) from the task's
+    initial state for ``steps`` steps.
+
+    Returns
+    -------
+    cost : torch.Tensor
+        (A,) summed stage cost over ``steps``.
+    states : torch.Tensor
+        (A, steps + 1, n).
+    actions : torch.Tensor
+        (A, steps, m).
+    """
+    A = theta.shape[0]
+    s = task.initial_state(A).to(theta)
+    states, actions = [s], []
+    cost = torch.zeros(A, dtype=s.dtype, device=s.device)
+    with torch.no_grad(), one_thread():
+        for _ in range(steps):
+            a = mpc(s, theta=theta).action
+            cost += task.stage_cost(s, a)
+            s = task.step(s, a)
+            states.append(s)
+            actions.append(a)
+    return cost, torch.stack(states, 1), torch.stack(actions, 1)
