@@ -21,6 +21,8 @@ Which function does what:
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 
@@ -106,8 +108,9 @@ def solve_on_active_set(L: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: to
     C = G[order] * valid.unsqueeze(-1).to(g.dtype)  # (B, K_in, d)
     rhs_d = torch.gather(h, 1, order)
     if with_eq:  # then the equality rows F w = f of the rows that have them
+        assert F is not None and has_eq is not None  # with_eq needs both
         C = torch.cat([C, F.expand(B, m_f, d) * has_eq.to(g.dtype)[:, None, None]], 1)
-        rhs_d = torch.cat([rhs_d, f], 1)
+        rhs_d = torch.cat([rhs_d, cast(torch.Tensor, f)], 1)  # f comes with F; a missing f fails here as before
         valid = torch.cat([valid, has_eq[:, None].expand(B, m_f)], 1)
     vf = valid.to(g.dtype)
     HiCt = torch.cholesky_solve(C.mT, L)  # (B, d, K)
@@ -189,6 +192,7 @@ def solve_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch
         if k == 0:
             ok = ~singular
             break
+        assert tol_p is not None  # k > 0 here
         viol = (w @ G.T - h) > tol_p
         viol &= free & ~act
         neg = act & (lam < 0)
@@ -197,6 +201,8 @@ def solve_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch
             break
         act = torch.where(ok.unsqueeze(1), act, (act & ~neg) | viol)
     active = act if k else torch.zeros(B, 0, dtype=torch.bool, device=g.device)
+    # w, lam, nu are None only for iterations < 0 (no solve), which fails here as before
+    w, lam, nu = cast(torch.Tensor, w), cast(torch.Tensor, lam), cast(torch.Tensor, nu)
     return w, lam.clamp(min=0.0), nu, active, ok
 
 
@@ -242,8 +248,9 @@ def daqp_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.
         A_, up = Gn[rows], hn[b, rows]
         sense = np.zeros(rows.size, np.int32)
         if eqn[b] and m_f:
+            assert Fn is not None  # m_f > 0: F is given
             A_ = np.vstack([A_, Fn])
-            up = np.concatenate([up, fn[b]])
+            up = np.concatenate([up, cast(np.ndarray, fn)[b]])  # f comes with F; a missing f fails here as before
             sense = np.concatenate([sense, np.full(m_f, 5, np.int32)])  # 5: equality
         lo = np.where(sense == 5, up, -np.inf)
         _, _, flag, info = daqp.solve(Hn[b], gn[b], np.ascontiguousarray(A_), up, lo, sense)

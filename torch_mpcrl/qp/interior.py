@@ -25,6 +25,8 @@ same system through its Schur complement instead, which needs a positive definit
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from torch_mpcrl.qp.base import _INFEASIBLE, _MAX_ITER, _NON_FINITE, _SOLVED, _UNBOUNDED, bmv
@@ -478,7 +480,8 @@ def _mehrotra(H, g, G, h, tol, max_iter, guard=False):
         alpha = 0.99 / torch.cat([-ds / s, -dz / z], dim=1).amax(dim=1).clamp(min=0.99)
         if guard:  # the largest alpha 2^-i that stays in the neighbourhood
             a = alpha.unsqueeze(1) * halving
-            prod = (s.unsqueeze(1) + a.unsqueeze(2) * ds.unsqueeze(1)) * (z.unsqueeze(1) + a.unsqueeze(2) * dz.unsqueeze(1))
+            prod = ((s.unsqueeze(1) + a.unsqueeze(2) * ds.unsqueeze(1))
+                    * (z.unsqueeze(1) + a.unsqueeze(2) * dz.unsqueeze(1)))
             inside = prod.amin(2) >= _GUARD * prod.mean(2)
             first = torch.where(inside.any(1), inside.to(torch.int8).argmax(1), halving.numel() - 1)
             alpha = a.gather(1, first.unsqueeze(1)).squeeze(1)
@@ -507,16 +510,19 @@ class ReducedKKT(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(H, g, G, h, w, z, s):  # noqa: D102
+    def forward(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, w: torch.Tensor,  # noqa: D102
+                z: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return w.clone(), z.clone()
 
     @staticmethod
-    def setup_context(ctx, inputs, output):  # noqa: D102
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: tuple[torch.Tensor, torch.Tensor]  # noqa: D102
+                      ) -> None:
         H, g, G, h, w, z, s = inputs
         ctx.save_for_backward(H, G, w, z, s)
 
     @staticmethod
-    def backward(ctx, gw, gz):  # noqa: D102
+    def backward(ctx: Any, gw: torch.Tensor, gz: torch.Tensor  # noqa: D102
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, None, None, None]:
         H, G, w, z, s = ctx.saved_tensors
         B, d = w.shape
         act = (z > s).to(H.dtype)  # (B, k)

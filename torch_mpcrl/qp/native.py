@@ -76,9 +76,9 @@ class _Structure:
     keep: torch.Tensor  # (k,) indices of those rows in A_in
     fixed: torch.Tensor  # (m_in - k,) indices of rows that the equalities fix
 
-    def to(self, dtype: torch.dtype, device: torch.device) -> "_Structure":
+    def to(self, dtype: torch.dtype, device: torch.device) -> _Structure:
         """A copy with the floating tensors in ``dtype`` and every tensor on ``device``."""
-        fields = {f: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
+        fields: dict[str, Any] = {f: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
                   if isinstance(v, torch.Tensor) else v for f, v in vars(self).items()}
         return _Structure(**fields)
 
@@ -285,7 +285,8 @@ class NativeQP(SolverInterface):
 
     # ------------------------------------------------------------ reduction
     @staticmethod
-    def _reduce(st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor):
+    def _reduce(st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(P, q, [A|b]) values -> reduced data (H, g, h) and the particular solution x_p."""
         B = q.shape[0]
         b_eq = A[:, st.b_eq_pos]  # the entries of b_eq that can be nonzero
@@ -311,7 +312,9 @@ class NativeQP(SolverInterface):
         return out
 
     # ---------------------------------------------------------------- solve
-    def solve_torch_batch(self, P, q, A, dims, solver_args, needs_grad):  # noqa: D401
+    def solve_torch_batch(self, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor, dims: Any,
+                          solver_args: dict[str, Any], needs_grad: bool
+                          ) -> tuple[torch.Tensor, torch.Tensor, tuple[Any, ...] | None]:  # noqa: D401
         """Solve the batch; see the class docstring."""
         st = self._structure(dims, q.dtype, q.device)
         tol = float(solver_args.get("tol", self.tol))
@@ -342,7 +345,8 @@ class NativeQP(SolverInterface):
         state = (st, P, q, A, w, z, s) if needs_grad else None
         return primal, dual, state
 
-    def _recover(self, st, P, q_n, x_p, w, z):
+    def _recover(self, st: _Structure, P: torch.Tensor | None, q_n: torch.Tensor, x_p: torch.Tensor,
+                 w: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Primal x and duals [y_eq, y_in]; of y_eq only the entries the layer returns are
         computed (the others are returned as 0 and never read)."""
         x = x_p + w @ st.Z.T
@@ -355,7 +359,8 @@ class NativeQP(SolverInterface):
         return x, torch.cat([y_eq, lam], dim=1)
 
     # ------------------------------------------------------------- backward
-    def derivative_torch_batch(self, dprimal, ddual, saved_state):
+    def derivative_torch_batch(self, dprimal: torch.Tensor, ddual: torch.Tensor, saved_state: tuple[Any, ...] | None
+                               ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
         """Exact vector-Jacobian product through the KKT conditions."""
         if saved_state is None:
             raise RuntimeError("NativeQP: backward called on a forward run without grad")
@@ -368,9 +373,9 @@ class NativeQP(SolverInterface):
             w_, z_ = ReducedKKT.apply(H, g, st.G, h_all[:, st.keep], w, z, s)
             primal, dual = self._recover(st, P_, q_n, x_p, w_, z_)
             inputs = [t for t in (P_, q_, A_) if t is not None]
-            grads = torch.autograd.grad((primal, dual), inputs, (dprimal, ddual),
-                                        allow_unused=True)
-        grads = [torch.zeros_like(t) if gr is None else gr for t, gr in zip(inputs, grads)]
+            raw_grads = torch.autograd.grad((primal, dual), inputs, (dprimal, ddual),
+                                            allow_unused=True)
+        grads = [torch.zeros_like(t) if gr is None else gr for t, gr in zip(inputs, raw_grads)]
         if P is None:
             return None, grads[0], grads[1]
         return grads[0], grads[1], grads[2]
