@@ -26,8 +26,15 @@ on the solution's active set.
 
 from torch_mpcrl.mpc.fixed import FixedThetaMPC
 from torch_mpcrl.mpc.module import MPC
-from torch_mpcrl.mpc.problem import (Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints,
-                                     one_thread)
+from torch_mpcrl.mpc.problem import (
+    Bounds,
+    LinearModel,
+    MPCSolution,
+    MPCSolveError,
+    QuadraticCost,
+    SoftConstraints,
+    one_thread,
+)
 
 __all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints",
            "LinearModel", "Bounds", "one_thread"]

@@ -9,7 +9,7 @@ envelope-theorem gradients from the layer's duals.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cvxpy as cp
 import numpy as np
@@ -29,7 +29,8 @@ def solve_layer(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torc
     """V (5) or Q (7) for a batch through the MPC's ``CvxpyLayer`` (module docstring)."""
     N, dtype, B = mpc.horizon, theta.dtype, state.shape[0]
     if fixed is not None and not bool(fixed.all()):
-        raise ValueError(f"mixed V and Q rows (fixed) need the structured native backend; this MPC uses {mpc.backend!r}")
+        raise ValueError("mixed V and Q rows (fixed) need the structured native backend; "
+                         f"this MPC uses {mpc.backend!r}")
     W, z_ref, P, x_ref, V0 = qc
 
     layer, n_out = cvxpy_layer(mpc, action is not None)
@@ -68,7 +69,8 @@ def solve_layer(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torc
     return MPCSolution(value, u[:, 0], x, u)
 
 
-def _call_layer(mpc: MPC, layer: CvxpyLayer, params: list, solver_args: dict, B: int):
+def _call_layer(mpc: MPC, layer: CvxpyLayer, params: list[torch.Tensor], solver_args: dict[str, Any],
+                B: int) -> tuple[torch.Tensor, ...]:
     """Solve; on an iteration-limit failure retry once with 4x the limit (the retry policy)."""
     solve = native_layer_call if mpc.backend != "diffcp" else _layer_call
     try:
@@ -93,13 +95,15 @@ def _call_layer(mpc: MPC, layer: CvxpyLayer, params: list, solver_args: dict, B:
 
 def _soft_penalty(mpc: MPC, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     s = mpc._soft
+    assert s is not None  # called only for an MPC with soft constraints
     psi = np.tile(s.psi, mpc.horizon)
     if s.C_N is not None:
         psi = np.concatenate([psi, s.psi_N])
     return torch.as_tensor(psi, dtype=dtype, device=device)
 
 
-def _check_solution(mpc: MPC, x, u, state, action) -> None:
+def _check_solution(mpc: MPC, x: torch.Tensor, u: torch.Tensor, state: torch.Tensor,
+                    action: torch.Tensor | None) -> None:
     """Independent check of every row: finite, x_0 = s, dynamics and bounds hold."""
     with torch.no_grad():
         x, u = x.detach(), u.detach()
@@ -182,5 +186,5 @@ def _build(mpc: MPC, with_action: bool) -> tuple[CvxpyLayer, int]:
     return layer, len(variables)
 
 
-def _layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:
+def _layer_call(layer: CvxpyLayer, params: list[torch.Tensor], solver_args: dict[str, Any]) -> tuple[torch.Tensor, ...]:
     return layer(*params, solver_args=solver_args)

@@ -20,19 +20,36 @@ backend (``MPC.backend``): the structured reduction (:mod:`~torch_mpcrl.mpc.stru
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
 
 from torch_mpcrl.mpc.fixed import FixedThetaMPC
 from torch_mpcrl.mpc.layer import solve_layer
-from torch_mpcrl.mpc.problem import (BoundsFn, CostFn, ModelFn, MPCSolution, QuadraticCost, SoftConstraints, StorageFn,
-                                     _batch_inputs, _check_problem, _check_solver_options, _choose_backend,
-                                     _discounts, _evaluate_cost, one_thread)
+from torch_mpcrl.mpc.problem import (
+    BoundsFn,
+    CostFn,
+    ModelFn,
+    MPCSolution,
+    QuadraticCost,
+    SoftConstraints,
+    StorageFn,
+    _batch_inputs,
+    _check_problem,
+    _check_solver_options,
+    _choose_backend,
+    _discounts,
+    _evaluate_cost,
+    one_thread,
+)
 from torch_mpcrl.mpc.sparse import solve_sparse
 from torch_mpcrl.mpc.structured import solve_structured
 from torch_mpcrl.qp import NativeQP
+
+if TYPE_CHECKING:  # annotations only
+    from torch_mpcrl.mpc.structured import _Program
+    from torch_mpcrl.qp import CvxpyLayer
 
 __all__ = ["MPC"]
 
@@ -144,6 +161,14 @@ class MPC(torch.nn.Module):
     True
     """
 
+    # non-persistent buffers (registered in __init__), in the MPC's dtype
+    _A: torch.Tensor  #: (n, n)
+    _B: torch.Tensor  #: (n, m)
+    _c: torch.Tensor  #: (n,)
+    _u_min: torch.Tensor  #: (m,), entries may be -inf
+    _u_max: torch.Tensor  #: (m,), entries may be +inf
+    _discount: torch.Tensor  #: (N + 1,) gamma^k
+
     def __init__(
         self,
         A: np.typing.ArrayLike,
@@ -185,16 +210,16 @@ class MPC(torch.nn.Module):
         if int(self.solver_options.get("active_set_iterations", 8)) < 0:
             raise ValueError("solver_options['active_set_iterations'] must be >= 0")
         self._model_fn, self._bounds_fn = model, bounds
-        self._programs: dict = {}
+        self._programs: dict[tuple[torch.dtype, torch.device], _Program] = {}
         self._warm: dict[tuple, torch.Tensor] = {}  # (batch size, device) -> active set of the last solve
         self.theta_names = names
         self.cost = cost
         self.storage = storage
         self.theta = torch.nn.Parameter(theta0_t.clone())
-        self._model = (A, B, c)
-        self._u_bounds = (u_min, u_max)
-        self._soft = soft
-        self._layers: dict = {}
+        self._model: tuple[np.ndarray, np.ndarray, np.ndarray] = (A, B, c)
+        self._u_bounds: tuple[np.ndarray, np.ndarray] = (u_min, u_max)
+        self._soft: SoftConstraints | None = soft
+        self._layers: dict[bool, tuple[CvxpyLayer, int]] = {}
         self.register_buffer("_A", torch.as_tensor(A, dtype=dtype), persistent=False)
         self.register_buffer("_B", torch.as_tensor(B, dtype=dtype), persistent=False)
         self.register_buffer("_c", torch.as_tensor(c, dtype=dtype), persistent=False)
@@ -290,7 +315,8 @@ class MPC(torch.nn.Module):
         return FixedThetaMPC(self, theta)
 
     # ---------------------------------------------------------------- private
-    def _solve(self, state, action, theta, differentiable_action: bool, fixed=None) -> MPCSolution:
+    def _solve(self, state: torch.Tensor, action: torch.Tensor | None, theta: torch.Tensor | None,
+               differentiable_action: bool, fixed: torch.Tensor | None = None) -> MPCSolution:
         with one_thread():
             state, action, theta, fixed, B, unbatched = _batch_inputs(self, state, action, theta, fixed)
             qc = self._cost(theta, B)
@@ -304,6 +330,7 @@ class MPC(torch.nn.Module):
                 sol = solve_layer(self, state, theta, action, fixed, qc, differentiable_action)
             return MPCSolution(*(t[0] for t in sol)) if unbatched and B == 1 else sol
 
-    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True, check_finite: bool = True) -> QuadraticCost:
+    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True,
+              check_finite: bool = True) -> QuadraticCost:
         """``cost(theta)`` checked (:func:`torch_mpcrl.mpc.problem._evaluate_cost`)."""
         return _evaluate_cost(self.cost, theta, B, self.n_state, self.n_action, check_weights, check_finite)

@@ -10,8 +10,8 @@ solve runs.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator
-from typing import TYPE_CHECKING, NamedTuple
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -157,7 +157,7 @@ def _psd_factor(P: torch.Tensor) -> torch.Tensor:
     return (evecs * evals.clamp(min=0).sqrt()[:, None, :]) @ evecs.mT
 
 
-def _as_tensor(t, name: str, dtype: torch.dtype, device=None) -> torch.Tensor:
+def _as_tensor(t: object, name: str, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
     """Tensors pass; numpy arrays, lists and numbers become tensors of ``dtype``; else TypeError."""
     if isinstance(t, torch.Tensor):
         return t
@@ -172,7 +172,7 @@ def _as_tensor(t, name: str, dtype: torch.dtype, device=None) -> torch.Tensor:
     return torch.as_tensor(arr, dtype=dtype, device=device)
 
 
-def _as_batch(t, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
+def _as_batch(t: object, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
     t = _as_tensor(t, name, dtype)
     if not t.is_floating_point():
         raise ValueError(f"{name} must be a floating tensor of dtype {dtype}; got {t.dtype}")
@@ -210,7 +210,8 @@ def _check_soft(soft: SoftConstraints, n: int, m: int) -> SoftConstraints:
 BACKENDS = ("native", "native-layer", "diffcp", "sparse")
 
 
-def _choose_backend(backend: str | None, soft: SoftConstraints | None, model, bounds) -> str:
+def _choose_backend(backend: str | None, soft: SoftConstraints | None, model: ModelFn | None,
+                    bounds: BoundsFn | None) -> str:
     """The backend that solves (5): the requested one, or a ValueError that says why not.
 
     ``None`` chooses: ``"sparse"`` when theta enters the model or the bounds (the
@@ -234,7 +235,11 @@ def _choose_backend(backend: str | None, soft: SoftConstraints | None, model, bo
     return backend
 
 
-def _check_problem(A, B, horizon, gamma, c, u_min, u_max, theta0, theta_names, soft, dtype):
+def _check_problem(A: np.typing.ArrayLike, B: np.typing.ArrayLike, horizon: int, gamma: float,
+                   c: np.typing.ArrayLike | None, u_min: np.typing.ArrayLike | None, u_max: np.typing.ArrayLike | None,
+                   theta0: np.typing.ArrayLike, theta_names: Sequence[str] | None, soft: SoftConstraints | None,
+                   dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                torch.Tensor, list[str], SoftConstraints | None]:
     """The constant data of (5) checked and normalised: (A, B, c, u_min, u_max, theta0, names, soft)."""
     A = np.atleast_2d(np.asarray(A, dtype=float))
     B = np.atleast_2d(np.asarray(B, dtype=float))
@@ -265,7 +270,7 @@ def _check_problem(A, B, horizon, gamma, c, u_min, u_max, theta0, theta_names, s
     return A, B, c, u_min, u_max, theta0_t, names, soft
 
 
-def _check_solver_options(options: dict) -> None:
+def _check_solver_options(options: dict[str, Any]) -> None:
     unknown = sorted(set(options) - {"tol", "max_iter", "active_set_iterations", "fallback"})
     if unknown:
         raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations, fallback")
@@ -273,7 +278,9 @@ def _check_solver_options(options: dict) -> None:
         raise ValueError(f"solver_options['fallback'] must be 'daqp' or 'ipm'; got {options['fallback']!r}")
 
 
-def _batch_inputs(mpc: MPC, state, action, theta, fixed):
+def _batch_inputs(mpc: MPC, state: torch.Tensor, action: torch.Tensor | None, theta: torch.Tensor | None,
+                  fixed: torch.Tensor | None
+                  ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None, int, bool]:
     """The inputs of one solve checked and broadcast: (state, action, theta, fixed, B, unbatched)."""
     n, m = mpc.n_state, mpc.n_action
     dtype = mpc.theta.dtype

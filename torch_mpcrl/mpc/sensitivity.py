@@ -27,7 +27,8 @@ if TYPE_CHECKING:  # annotations only
 __all__: list[str] = []
 
 
-def _envelope_statistics(prog: "_Program", xi, W, z_ref, P, x_ref) -> torch.Tensor:
+def _envelope_statistics(prog: _Program, xi: torch.Tensor, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor,
+                         x_ref: torch.Tensor) -> torch.Tensor:
     """d (5a) / d (W, z_ref, P, x_ref, V0) at the solution xi, flattened per row (R, O).
 
     The objective is linear in these cost data at a fixed solution, so the value is
@@ -51,15 +52,16 @@ def _cost_jacobian(qc: QuadraticCost, theta: torch.Tensor) -> torch.Tensor:
     graph; zeros where qc does not depend on theta): one batched backward."""
     R, p = theta.shape
     flat = torch.cat([t.reshape(R, -1) for t in qc], 1)
-    O = flat.shape[1]
+    n_o = flat.shape[1]  # O, the length of the flattened cost data
     if not flat.requires_grad:
-        return flat.new_zeros(R, O, p)
-    go = torch.eye(O, dtype=flat.dtype, device=flat.device)[:, None, :].expand(O, R, O)
+        return flat.new_zeros(R, n_o, p)
+    go = torch.eye(n_o, dtype=flat.dtype, device=flat.device)[:, None, :].expand(n_o, R, n_o)
     (J,) = torch.autograd.grad(flat, theta, go, is_grads_batched=True, allow_unused=True)
-    return flat.new_zeros(R, O, p) if J is None else J.permute(1, 0, 2).contiguous()
+    return flat.new_zeros(R, n_o, p) if J is None else J.permute(1, 0, 2).contiguous()
 
 
-def _cost_vector(W, z_ref, P, x_ref, V0) -> torch.Tensor:
+def _cost_vector(W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
+                 V0: torch.Tensor) -> torch.Tensor:
     """[W, 0, P, 0, V0] flattened per row: (5a) = statistics . this vector."""
     R = W.shape[0]
     return torch.cat([W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1), torch.zeros_like(x_ref),

@@ -26,8 +26,14 @@ import torch
 
 from torch_mpcrl.mpc.problem import MPCSolution, MPCSolveError, QuadraticCost, _check_finite
 from torch_mpcrl.mpc.sensitivity import _cost_vector, _envelope_statistics, _EnvelopeValue
-from torch_mpcrl.qp import (QPSolveError, daqp_active_set, interior_point, null_space, solve_active_set,
-                            solve_on_active_set)
+from torch_mpcrl.qp import (
+    QPSolveError,
+    daqp_active_set,
+    interior_point,
+    null_space,
+    solve_active_set,
+    solve_on_active_set,
+)
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
@@ -75,6 +81,7 @@ def solve_structured(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action:
         h = prog.h0 - s @ prog.Gs.T
         if action is not None:
             f = action.detach() - (s @ prog.F_s.T + prog.F_c)
+            assert fixed is not None  # MPC._solve gives a batch with an action its fixed rows
             exclude = fixed[:, None] & prog.u0_rows[None, :]
         else:
             f, exclude = None, None
@@ -189,10 +196,10 @@ def _fallback(mpc: MPC, prog: _Program, H, g, h, f, fixed, exclude, ok, w, lam, 
         H[rows], g[rows], prog.G, h[rows], guess[rows], prog.F, fs,
         fixed[rows] if fixed is not None else None, ex, tol=tol, iterations=8)
     if not bool(ok_r.all()):
-        bad = rows[~ok_r].tolist()
+        bad_rows = rows[~ok_r].tolist()
         mpc.solver_stats["failures"] += 1
-        raise MPCSolveError(bad, ["inaccurate"] * len(bad),
-                            f"MPC solve failed: no exact active set found in batch rows {bad}")
+        raise MPCSolveError(bad_rows, ["inaccurate"] * len(bad_rows),
+                            f"MPC solve failed: no exact active set found in batch rows {bad_rows}")
     w, lam, nu, active = w.clone(), lam.clone(), nu.clone(), active.clone()
     w[rows], lam[rows], active[rows] = w_r, lam_r, act_r
     if nu.shape[1]:
@@ -292,7 +299,8 @@ class _Program:
         B = W.shape[0]
         return (W.reshape(B, -1) @ self.S_W + P.reshape(B, -1) @ self.S_P).reshape(B, self.d, self.d)
 
-    def gradient(self, W, z_ref, P, x_ref, xi_p) -> torch.Tensor:
+    def gradient(self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
+                 xi_p: torch.Tensor) -> torch.Tensor:
         """g = Z' (P_xi xi_p + q) (B, d): the objective's slope at the particular solution."""
         e = xi_p[:, self.z_index] - z_ref[:, None, :]  # (B, N, n+m)
         We = torch.einsum("bij,bkj->bki", W, e) * self.disc[: self.N, None]
@@ -300,7 +308,8 @@ class _Program:
         return 2.0 * (torch.einsum("bki,kia->ba", We, self.Zz)
                       + self.disc[self.N] * (torch.einsum("bij,bj->bi", P, eN) @ self.ZN))
 
-    def objective_slope(self, W, z_ref, P, x_ref, xi) -> torch.Tensor:
+    def objective_slope(self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
+                        xi: torch.Tensor) -> torch.Tensor:
         """d objective / d xi (B, n_xi) at xi (the stationarity residual without multipliers)."""
         B = xi.shape[0]
         e = xi[:, self.z_index] - z_ref[:, None, :]
