@@ -34,7 +34,7 @@ QP with a shared G.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import torch
 
@@ -43,6 +43,7 @@ from torch_mpcrl.qp import bmv, interior_point
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
+    from torch_mpcrl.mpc.problem import SoftConstraints
 
 __all__: list[str] = []
 
@@ -95,12 +96,13 @@ def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: tor
     n, m, N = mpc.n_state, mpc.n_action, mpc.horizon
     B = state.shape[0]
     model, bounds = _model_and_bounds(mpc, theta)
+    assert bounds.u_min is not None and bounds.u_max is not None  # _model_and_bounds gives both
     if action is not None:
         outside = ((action < bounds.u_min.detach() - 1e-9) | (action > bounds.u_max.detach() + 1e-9)).any(1)
         outside = outside if fixed is None else outside & fixed
         if bool(outside.any()):
-            rows = torch.nonzero(outside).flatten().tolist()
-            raise ValueError(f"action outside the input bounds in batch rows {rows}")
+            bad_rows = torch.nonzero(outside).flatten().tolist()
+            raise ValueError(f"action outside the input bounds in batch rows {bad_rows}")
     everything = torch.arange(B, device=state.device)
     if action is None or fixed is None or bool(fixed.all()):
         groups = [(everything, action is not None)]
@@ -109,14 +111,15 @@ def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: tor
     opts = mpc.solver_options
     tol, max_iter = float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60))
     finite_min, finite_max = torch.isfinite(mpc._u_min), torch.isfinite(mpc._u_max)
-    value, xi_all = state.new_zeros(B), None
+    value = state.new_zeros(B)
+    xi_all: torch.Tensor | None = None
     for rows, with_action in groups:
         if rows.numel() == 0:
             continue
         pick = lambda t: None if t is None else t[rows]  # noqa: E731
-        qp = _sparse_qp(LinearModel(*map(pick, model)), QuadraticCost(*map(pick, qc)),
+        qp = _sparse_qp(LinearModel(*(t[rows] for t in model)), QuadraticCost(*(t[rows] for t in qc)),
                                Bounds(*map(pick, bounds)), mpc._soft, mpc._discount, state[rows],
-                               action[rows] if with_action else None, finite_min, finite_max)
+                               action[rows] if with_action and action is not None else None, finite_min, finite_max)
         xi, z, s, nu, ok, retried = _solve_qp(qp, tol, max_iter)
         mpc.solver_stats["retries"] += int(retried)
         with torch.no_grad():  # the solution's own check: finite, equalities and inequalities hold
@@ -135,6 +138,7 @@ def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: tor
             xi = _kkt_solution(qp, z, s)  # u_0's exact derivative on the active set
         xi_all = xi.new_zeros(B, xi.shape[1]) if xi_all is None else xi_all
         xi_all = xi_all.index_put((rows,), xi)
+    xi_all = cast(torch.Tensor, xi_all)  # None only for an empty batch, which fails here as before
     x = xi_all[:, : n * (N + 1)].reshape(B, N + 1, n)
     u = xi_all[:, n * (N + 1): n * (N + 1) + N * m].reshape(B, N, m)
     if mpc.storage is not None:
@@ -155,8 +159,9 @@ class _SparseQP(NamedTuple):
     h: torch.Tensor  #: (B, k)
 
 
-def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.Tensor,
-              state: torch.Tensor, action: torch.Tensor | None, finite_min, finite_max) -> _SparseQP:
+def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: SoftConstraints | None,
+               discount: torch.Tensor, state: torch.Tensor, action: torch.Tensor | None, finite_min: torch.Tensor,
+               finite_max: torch.Tensor) -> _SparseQP:
     """The QP (5) (or (7) with ``action``) of each row in the variables xi.
 
     ``cost`` is a batched :class:`~torch_mpcrl.mpc.QuadraticCost`; ``bounds`` has
@@ -168,7 +173,7 @@ def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.T
     W, z_ref, P, x_ref, V0 = cost
     Bsz, n, m = Bm.shape
     N = discount.numel() - 1
-    like = dict(dtype=state.dtype, device=state.device)
+    like: dict[str, Any] = dict(dtype=state.dtype, device=state.device)
     n_c = 0 if soft is None else soft.C.shape[0]
     n_cN = 0 if soft is None or soft.C_N is None else soft.C_N.shape[0]
     nx, nu = n * (N + 1), N * m
@@ -205,7 +210,8 @@ def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.T
     if action is not None:
         F[:, nx:, nx:nx + m] = torch.eye(m, **like)
     # inequalities (constant G): soft constraints (5c), sigma >= 0 (5d), input bounds (5d)
-    G_rows, h_rows = [], []
+    G_rows: list[torch.Tensor] = []
+    h_rows: list[torch.Tensor] = []
     if soft is not None:
         C = torch.as_tensor(soft.C, **like)
         Dm = torch.as_tensor(soft.D, **like)
@@ -231,6 +237,7 @@ def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.T
         h_rows.append(torch.zeros(Bsz, n_s, **like))
         g = g + torch.cat([torch.zeros(nx + nu, **like)] + psi_all)
     eye_D = torch.eye(D, **like)
+    assert bounds.u_min is not None and bounds.u_max is not None  # solve_sparse passes both
     for k in range(0 if action is None else 1, N):
         if bool(finite_max.any()):
             G_rows.append(eye_D[u_at(k)][finite_max])
@@ -244,7 +251,8 @@ def _sparse_qp(model: LinearModel, cost, bounds: Bounds, soft, discount: torch.T
 
 
 @torch.no_grad()
-def _solve_qp(qp: _SparseQP, tol: float, max_iter: int):
+def _solve_qp(qp: _SparseQP, tol: float, max_iter: int
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
     """Optimum of each row: (xi, z, s, nu, converged, retried), all detached.
 
     The equalities are eliminated on an orthonormal null-space basis Z of F (from a
@@ -278,14 +286,15 @@ def _solve_qp(qp: _SparseQP, tol: float, max_iter: int):
     return xi, z, s, nu, ok, retried
 
 
-def _lagrangian(qp: _SparseQP, xi, z, nu) -> tuple[torch.Tensor, torch.Tensor]:
+def _lagrangian(qp: _SparseQP, xi: torch.Tensor, z: torch.Tensor,
+                nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(objective at xi, Lagrangian at (xi, z, nu)), differentiable in the QP data."""
     obj = 0.5 * (xi * bmv(qp.H, xi)).sum(1) + (qp.g * xi).sum(1) + qp.const
     lagr = obj + (z * (xi @ qp.G.T - qp.h)).sum(1) + (nu * (bmv(qp.F, xi) - qp.f)).sum(1)
     return obj, lagr
 
 
-def _kkt_solution(qp: _SparseQP, z, s) -> torch.Tensor:
+def _kkt_solution(qp: _SparseQP, z: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """xi of the KKT system on the active set {z > s}, with autograd (exact dxi/d data).
 
     ``[[H, F', G'], [F, 0, 0], [M G, 0, -(I - M)]] [xi; nu; z] = [-g; f; M h]``,
