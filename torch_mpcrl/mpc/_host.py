@@ -18,7 +18,9 @@ __all__: list[str] = []
 
 
 @numba.njit(cache=True, nogil=True)
-def statistics(xi, W, z_ref, P, x_ref, cw, disc_N, disc_last, n, m, nx, J, stats, value, grad):  # pragma: no cover
+def statistics(xi: np.ndarray, W: np.ndarray, z_ref: np.ndarray, P: np.ndarray, x_ref: np.ndarray,  # pragma: no cover
+               cw: np.ndarray, disc_N: np.ndarray, disc_last: float, n: int, m: int, nx: int, J: np.ndarray,
+               stats: np.ndarray, value: np.ndarray, grad: np.ndarray) -> None:
     """Envelope statistics (R, O) of the solutions xi (R, n_xi), the values (R,) and, if J
     (R, O, p) has rows, d value / d theta = statistics . J (R, p), written into the outputs.
 
@@ -79,7 +81,7 @@ def statistics(xi, W, z_ref, P, x_ref, cw, disc_N, disc_last, n, m, nx, J, stats
 
 
 @numba.njit(cache=True, nogil=True)
-def subtract_bmv(y, A, x):  # pragma: no cover
+def subtract_bmv(y: np.ndarray, A: np.ndarray, x: np.ndarray) -> None:  # pragma: no cover
     """y (R, a) -= A (R, a, K) @ x (R, K), in place (the active-set correction)."""
     K = A.shape[2]
     for r in range(y.shape[0]):

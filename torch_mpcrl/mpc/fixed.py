@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import contextlib
 from types import SimpleNamespace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, TypeAlias, cast
 
 import numpy as np
 import torch
 
 from torch_mpcrl.mpc import _host
-from torch_mpcrl.mpc.problem import MPCSolveError, _as_batch, _check_weights, _evaluate_cost, one_thread
+from torch_mpcrl.mpc.problem import MPCSolveError, QuadraticCost, _as_batch, _check_weights, one_thread
 from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics
 from torch_mpcrl.mpc.structured import _fallback, program, warm_start
 from torch_mpcrl.qp import active_order, solve_active_set
@@ -43,11 +43,14 @@ HOST_ROWS = 512
 """FixedThetaMPC solves at most this many rows on the CPU in NumPy (benchmarks/README.md); 0 switches
 the host form off (the tests and benchmarks/host_path.py compare the two forms this way)."""
 
+_Array: TypeAlias = Any  # an array of the solve's namespace: a torch.Tensor, or an np.ndarray on the host path
+
 _identity = lambda t: t  # noqa: E731
 _TORCH_OPS = SimpleNamespace(xp=torch, array=_identity, tensor=_identity, baddbmm=torch.baddbmm,
                              take=lambda x, i: torch.gather(x, 1, i), equal=torch.equal,
                              quiet=contextlib.nullcontext)
-_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(), tensor=lambda a: None if a is None else torch.from_numpy(a),
+_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(),
+                            tensor=lambda a: None if a is None else torch.from_numpy(a),
                             baddbmm=lambda c, a, b: c + a @ b, take=lambda x, i: x[np.arange(len(x))[:, None], i],
                             equal=np.array_equal, quiet=lambda: np.errstate(over="ignore", invalid="ignore"))
 
@@ -80,11 +83,20 @@ class FixedThetaMPC:
         If the MPC uses another backend, or for a bad theta or cost (as :class:`MPC`).
     """
 
-    def __init__(self, mpc: "MPC", theta: torch.Tensor) -> None:
+    qc: QuadraticCost | None  #: cost(theta) (set by _set_theta); None while update maps the references without it
+    W: torch.Tensor
+    P: torch.Tensor
+    z_ref: torch.Tensor
+    _J: torch.Tensor | None  #: d (cost data) / d theta, once formed
+    _J_arr: np.ndarray | None  #: its NumPy form on the host path
+    _ref_maps: tuple[torch.Tensor, ...] | None
+    _maps: tuple[_Array, ...]
+
+    def __init__(self, mpc: MPC, theta: torch.Tensor) -> None:
         with one_thread():
             self._build(mpc, theta)
 
-    def _build(self, mpc: "MPC", theta: torch.Tensor) -> None:
+    def _build(self, mpc: MPC, theta: torch.Tensor) -> None:
         if not mpc.structured:
             raise ValueError("MPC.at needs the structured native backend (MPC.structured is False): this MPC "
                              f"uses backend {mpc.backend!r}; build it with backend='native' (no soft constraints, "
@@ -125,9 +137,9 @@ class FixedThetaMPC:
         ``check=False`` skips the finiteness check of the cost data (the trainer's
         updates: a non-finite value still ends in MPCSolveError)."""
         mpc, prog, R = self.mpc, self.prog, self.rows
-        if getattr(self, "_affine_refs", None) is not None:  # only z_ref, x_ref, V0 move, affinely in theta
+        if (affine := getattr(self, "_affine_refs", None)) is not None:  # only z_ref, x_ref, V0 move, affinely in theta
             self.theta = theta.detach()
-            ops, (J, c) = self._ops, self._affine_refs
+            ops, (J, c) = self._ops, affine
             refs = c + (J @ ops.array(self.theta)[:, :, None])[:, :, 0]  # [z_ref, x_ref, V0] per row
             nz = self.z_ref.shape[1]
             self.z_ref, self.x_ref, self.V0 = (ops.tensor(a) for a in (refs[:, :nz], refs[:, nz:-1], refs[:, -1]))
@@ -181,7 +193,7 @@ class FixedThetaMPC:
         self._factor: tuple | None = None  # (active pattern, order, valid, Minv, M_S, ZHiC_S)
         self._set_offsets()
 
-    def _set_offsets(self, refs=None) -> None:
+    def _set_offsets(self, refs: _Array | None = None) -> None:
         """The parts that move with the references and V0 only (cheap: used by :meth:`update`).
 
         kg, and so w_free, the free trajectory and the residuals, are affine in
@@ -191,7 +203,8 @@ class FixedThetaMPC:
         prog = self.prog
         if getattr(self, "_ref_maps", None) is None:
             c_ref = -2.0 * torch.cat([self.WZ.sum(1), self.PZ], 1)  # kg = kg_c + ref @ c_ref
-            kg_c = 2.0 * (torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ) + torch.einsum("i,bia->ba", prog.xic_N, self.PZ))
+            kg_c = 2.0 * (torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ)
+                          + torch.einsum("i,bia->ba", prog.xic_N, self.PZ))
             Hi_ref = -torch.cholesky_solve(c_ref.mT, self.L).mT  # kw = kw_c + ref @ Hi_ref
             kw_c = -torch.cholesky_solve(kg_c.unsqueeze(-1), self.L).squeeze(-1)
             const = torch.cat([prog.h0, -prog.F_c])
@@ -264,11 +277,12 @@ class FixedThetaMPC:
     def _jacobian(self) -> torch.Tensor:
         """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
         if self._J is None:
-            self._J = _cost_jacobian(self.qc, self.theta)
+            self._J = _cost_jacobian(cast(QuadraticCost, self.qc), self.theta)  # qc: None only once _J is formed
         return self._J
 
     def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
-              fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True):
+              fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """V (5) and Q (7) rows at the fixed theta rows.
 
         Parameters
@@ -314,10 +328,12 @@ class FixedThetaMPC:
             if validate:
                 a = _as_batch(a, "action", m, self.W.dtype).expand(R, m)
                 if fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
-                    raise ValueError(f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}")
+                    raise ValueError(f"fixed must be a bool tensor of shape ({R},); "
+                                     f"got {fixed.dtype} {tuple(fixed.shape)}")
                 outside = ((a < mpc._u_min - 1e-9) | (a > mpc._u_max + 1e-9)).any(1) & fixed
                 if bool(outside.any()):
-                    raise ValueError(f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}")
+                    raise ValueError("action outside the input bounds in batch rows "
+                                     f"{torch.nonzero(outside).flatten().tolist()}")
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
         ops = self._ops
@@ -325,6 +341,7 @@ class FixedThetaMPC:
         with torch.no_grad(), one_thread(), ops.quiet():  # quiet: overflow is reported as MPCSolveError
             value, u0, stats, grad = map(ops.tensor, _solve_rows(self, s, a, fixed, J))
         if theta_gradient and self._vjp:
+            assert self.qc is not None  # _vjp: updated without cost_affine, so the cost was evaluated
             flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
             grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
                     if flat.requires_grad else torch.zeros_like(self.theta))
@@ -339,13 +356,14 @@ class FixedThetaMPC:
         return value, u0, grad
 
 
-def _reference_map(at: FixedThetaMPC) -> tuple | None:
+def _reference_map(at: FixedThetaMPC) -> tuple[_Array, _Array] | None:
     """cost_affine with weights W, P that do not depend on theta (a zero Jacobian there, e.g.
     theta holding references and V0): the map ``[z_ref, x_ref, V0] = c + J theta`` per row,
     (J (R, n + m + n + 1, p), c (R, n + m + n + 1)) in the solve's array type, which lets
     :meth:`update` skip the cost function, its checks and the comparison of the weights
     (equal to evaluating the cost to rounding; exactly, where J selects entries of theta)."""
     J, qc = at._jacobian(), at.qc
+    assert qc is not None  # at construction, the cost is evaluated
     R, nz, n = at.rows, qc.stage_ref.shape[1], qc.terminal_ref.shape[1]
     z_end, p_end = nz * nz + nz, nz * nz + nz + n * n  # the layout of _cost_vector: W, z_ref, P, x_ref, V0
     if bool(J[:, : nz * nz].any()) or bool(J[:, z_end:p_end].any()):  # d W / dtheta, d P / dtheta
@@ -357,7 +375,7 @@ def _reference_map(at: FixedThetaMPC) -> tuple | None:
     return (np.ascontiguousarray(Jr.numpy()), np.ascontiguousarray(c.numpy())) if at._host else (Jr, c)
 
 
-def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple:
+def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple[_Array, ...]:
     """Schur system of the active rows ``act`` (R, k + m), compacted and inverted."""
     order, valid = active_order(act)
     valid = valid.to(at.W.dtype)
@@ -371,7 +389,8 @@ def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple:
     return tuple(np.ascontiguousarray(t.numpy()) for t in parts) if at._host else parts
 
 
-def _solve_rows(at: FixedThetaMPC, s, a, fixed, J=None):
+def _solve_rows(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Tensor, J: torch.Tensor | None = None
+                ) -> tuple[_Array, _Array, _Array, _Array | None]:
     """(value, u_0, envelope statistics, d value / d theta = statistics . J or None) for
     validated, detached inputs.
 
@@ -421,11 +440,17 @@ def _solve_rows(at: FixedThetaMPC, s, a, fixed, J=None):
         xi, act_G = map(ops.array, _repair(at, t(s), t(a), fixed, t(ok), t(xi), t(act_G), t(free), tol))
     mpc._warm[key] = ops.tensor(act_G)
     # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
+    stats: _Array
+    value: _Array
+    grad: _Array | None
     if at._host:
-        if J is not None and at._J_arr is None:
-            at._J_arr = np.ascontiguousarray(J.numpy())
         dt = d.cw.dtype  # the MPC's dtype
-        Jh = at._J_arr if J is not None else np.empty((0, 0, 0), dtype=dt)
+        if J is not None:
+            if at._J_arr is None:
+                at._J_arr = np.ascontiguousarray(J.numpy())
+            Jh = at._J_arr
+        else:
+            Jh = np.empty((0, 0, 0), dtype=dt)
         stats, value = np.empty(d.cw.shape, dtype=dt), np.empty(R, dtype=dt)
         grad = np.empty((R, Jh.shape[2]), dtype=dt) if J is not None else np.empty((0, 0), dtype=dt)
         h = prog.host
@@ -442,7 +467,8 @@ def _solve_rows(at: FixedThetaMPC, s, a, fixed, J=None):
     return value, xi[:, prog.nx: prog.nx + m], stats, grad
 
 
-def _repair(at: FixedThetaMPC, s, a, fixed, ok, xi, act_G, free, tol):
+def _repair(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Tensor, ok: torch.Tensor,
+            xi: torch.Tensor, act_G: torch.Tensor, free: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows whose warm-started active set failed the KKT check: active-set iteration, fallback."""
     mpc, prog = at.mpc, at.prog
     rows = torch.nonzero(~ok).flatten()
