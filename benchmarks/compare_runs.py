@@ -3,9 +3,10 @@
     python benchmarks/compare_runs.py OLD NEW            # every results.json under OLD matched with NEW's
     python benchmarks/compare_runs.py OLD NEW --rtol 1e-12
 
-Folders are matched in sorted order (one run per protocol on each side); agents by name. Prints, per run,
-the number of agents (matched in order, by name), how many are equal to the bit, and the largest relative difference of theta and of the
-exploration / exploitation costs; exits 1 if a difference exceeds ``--rtol`` (0: equal to the bit).
+Folders are matched in sorted order (one run per protocol on each side), agents in order and by name.
+Prints, per run, the number of agents, how many are equal to the bit, and the largest relative
+difference of theta and of the exploration / exploitation costs; exits 1 if a difference exceeds
+``--rtol`` (0: equal to the bit).
 """
 
 from __future__ import annotations
@@ -47,8 +48,10 @@ def main() -> int:
     for o, n in zip(olds, news):
         agents, equal, worst = compare(o, n)
         bad |= worst > args.rtol
-        print(f"{o.parent.relative_to(args.old)} vs {n.parent.relative_to(args.new)}: {agents} agents, "
-              f"{equal} equal to the bit, largest relative difference {worst:.3g}")
+        print(
+            f"{o.parent.relative_to(args.old)} vs {n.parent.relative_to(args.new)}: {agents} agents, "
+            f"{equal} equal to the bit, largest relative difference {worst:.3g}"
+        )
     return 1 if bad else 0
 
 

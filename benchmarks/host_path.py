@@ -16,8 +16,8 @@ import timeit
 
 import torch
 
-from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.envs import make
+from torch_mpcrl.mpc import fixed as fixed_module
 
 
 def main() -> None:

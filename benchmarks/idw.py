@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -118,10 +118,14 @@ def batch_statistics(gen: torch.Generator) -> None:
     IDWVariance.host_path = True
     diff = float(((values[True] - values[False]).abs() / values[False].abs().clamp_min(1e-300)).max())
     h, t = statistics.median(times[True]), statistics.median(times[False])
-    print(f"\nbatch statistics, (24) without gradient: {queries} queries x {M} points, q = {q}, "
-          f"{zone} pairs in the cancellation zone")
-    print(f"  host path (NumPy + Numba) {h:7.2f} ms   torch path {t:7.2f} ms   torch/host {t / h:4.1f}x   "
-          f"max rel. difference {diff:.1e}   (CPU ms, median of 30)")
+    print(
+        f"\nbatch statistics, (24) without gradient: {queries} queries x {M} points, q = {q}, "
+        f"{zone} pairs in the cancellation zone"
+    )
+    print(
+        f"  host path (NumPy + Numba) {h:7.2f} ms   torch path {t:7.2f} ms   torch/host {t / h:4.1f}x   "
+        f"max rel. difference {diff:.1e}   (CPU ms, median of 30)"
+    )
 
 
 if __name__ == "__main__":

@@ -42,8 +42,18 @@ def main() -> None:
     for name, extra in CHOICES.items():
         if opts.only and name not in opts.only:
             continue
-        argv = ["--env", "lqr", "--explore", "all+nograd", "--seeds", str(opts.seeds), "--no-progress",
-                "--logdir", opts.logdir, *extra]
+        argv = [
+            "--env",
+            "lqr",
+            "--explore",
+            "all+nograd",
+            "--seeds",
+            str(opts.seeds),
+            "--no-progress",
+            "--logdir",
+            opts.logdir,
+            *extra,
+        ]
         out = io.StringIO()
         t0 = time.perf_counter()
         with redirect_stdout(out):
@@ -57,11 +67,14 @@ def main() -> None:
         rows = {r["explore"]: r for r in summarise(json.loads((run_dir / "results.json").read_text())["agents"])}
         order = lambda key: rows["variance"][key] < rows["param"][key] < rows["action"][key]  # noqa: E731
         summary.append((name, rows, order("exploration_mean"), order("exploration_median"), wall))
-    print("\nconfiguration                      variance   param    action   nograd  (mean exploration cost)"
-          "   paper order (mean / median)")
+    print(
+        "\nconfiguration                      variance   param    action   nograd  (mean exploration cost)"
+        "   paper order (mean / median)"
+    )
     for name, rows, by_mean, by_median, wall in summary:
-        vals = "  ".join(f"{rows[e]['exploration_mean']:8.2f}" for e in ("variance", "param", "action",
-                                                                          "variance-nograd"))
+        vals = "  ".join(
+            f"{rows[e]['exploration_mean']:8.2f}" for e in ("variance", "param", "action", "variance-nograd")
+        )
         print(f"{name:<32} {vals}     {str(by_mean):>5} / {str(by_median):<5}  ({wall:.0f} s)")
 
 

@@ -96,11 +96,14 @@ def draw(task, mpc, n: int, falling: bool, gen: torch.Generator):
 
 def make_batch(task, mpc, B: int, gen: torch.Generator, falling_every: int | None = 5):
     """B realistic rows, every ``falling_every``-th falling (1: all falling, None: none)."""
-    fall = torch.zeros(B, dtype=torch.bool) if falling_every is None else \
-        (torch.arange(B) % falling_every == falling_every - 1)
+    fall = (
+        torch.zeros(B, dtype=torch.bool)
+        if falling_every is None
+        else (torch.arange(B) % falling_every == falling_every - 1)
+    )
     out = [torch.empty(B, k, dtype=torch.float64) for k in (4, 1, task.theta0.numel())]
     for flag in (False, True):
-        if (k := int((fall == flag).sum())):
+        if k := int((fall == flag).sum()):
             for o, t in zip(out, draw(task, mpc, k, flag, gen)):
                 o[fall == flag] = t
     return tuple(out)
@@ -128,8 +131,7 @@ def naive_layer(task, solver_args: dict | None = None) -> CvxpyLayer:
         obj += g**k * (cp.sum_squares(F @ z) + w_lin @ z)
         cons.append(x[k + 1] == A @ x[k] + Bm @ u[k])
     obj += g**N * (cp.sum_squares(P_factor @ x[N]) + p_lin @ x[N])
-    return CvxpyLayer(cp.Problem(cp.Minimize(obj), cons), [F, w_lin, p_lin, s, a], [x, u],
-                      solver_args=solver_args)
+    return CvxpyLayer(cp.Problem(cp.Minimize(obj), cons), [F, w_lin, p_lin, s, a], [x, u], solver_args=solver_args)
 
 
 def naive(layer: CvxpyLayer, task, s, a, theta):
@@ -164,24 +166,40 @@ def rel(x, ref):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
-    if (threads := parser.parse_args().threads):
+    if threads := parser.parse_args().threads:
         torch.set_num_threads(threads)
     task = make("cartpole")
     mpc_a = task.mpc
     A, Bm = task.prediction_model()
-    mpc_b = MPC(A, Bm, horizon=task.horizon, cost=task.cost, theta0=task.theta0, gamma=task.gamma,
-                u_min=[-U_MAX], u_max=[U_MAX], backend="diffcp")
+    mpc_b = MPC(
+        A,
+        Bm,
+        horizon=task.horizon,
+        cost=task.cost,
+        theta0=task.theta0,
+        gamma=task.gamma,
+        u_min=[-U_MAX],
+        u_max=[U_MAX],
+        backend="diffcp",
+    )
     layer_c = naive_layer(task)
     gen = torch.Generator().manual_seed(0)
-    print(f"cartpole MPC, N = {task.horizon}, float64, torch threads = {torch.get_num_threads()}; "
-          f"'Q + dQ/dtheta', ms per problem (median; (a) {ROUNDS * CALLS_A}, (b) {ROUNDS}, (c) {ROUNDS_C} calls)")
+    print(
+        f"cartpole MPC, N = {task.horizon}, float64, torch threads = {torch.get_num_threads()}; "
+        f"'Q + dQ/dtheta', ms per problem (median; (a) {ROUNDS * CALLS_A}, (b) {ROUNDS}, (c) {ROUNDS_C} calls)"
+    )
     print("(a) native + envelope   (b) diffcp/Clarabel + envelope   (c) plain CvxpyLayer, SCS, lsqr backward")
-    print(f"{'B':>3} {'(a) ms':>8} {'(b) ms':>8} {'(c) ms':>8} {'(b)/(a)':>8} {'(c)/(a)':>8} "
-            f"{'val a-b':>9} {'grad a-b':>9} {'val a-c':>9} {'grad a-c med/max':>17}")
+    print(
+        f"{'B':>3} {'(a) ms':>8} {'(b) ms':>8} {'(c) ms':>8} {'(b)/(a)':>8} {'(c)/(a)':>8} "
+        f"{'val a-b':>9} {'grad a-b':>9} {'val a-c':>9} {'grad a-c med/max':>17}"
+    )
     for B in BATCHES:
         s, a, th = make_batch(task, mpc_a, B, gen)
-        (qa, ga), (qb, gb), (qc, gc) = (envelope(mpc_a, s, a, th), envelope(mpc_b, s, a, th),
-                                        naive(layer_c, task, s, a, th))  # warm-up and accuracy
+        (qa, ga), (qb, gb), (qc, gc) = (
+            envelope(mpc_a, s, a, th),
+            envelope(mpc_b, s, a, th),
+            naive(layer_c, task, s, a, th),
+        )  # warm-up and accuracy
         t = {"a": [], "b": [], "c": []}
         for r in range(ROUNDS):
             t["a"] += [timed(lambda: envelope(mpc_a, s, a, th)) for _ in range(CALLS_A)]
@@ -190,12 +208,17 @@ def main() -> None:
                 t["c"].append(timed(lambda: naive(layer_c, task, s, a, th)))
         ms = {k: 1e3 * statistics.median(v) / B for k, v in t.items()}
         gerr = rel(gc, ga)
-        print(f"{B:>3} {ms['a']:>8.3f} {ms['b']:>8.3f} {ms['c']:>8.3f} {ms['b'] / ms['a']:>8.1f} "
-              f"{ms['c'] / ms['a']:>8.1f} {rel(qb, qa).max():>9.1e} {rel(gb, ga).max():>9.1e} "
-              f"{rel(qc, qa).max():>9.1e} {f'{gerr.median():.1%} / {gerr.max():.1%}':>17}", flush=True)
+        print(
+            f"{B:>3} {ms['a']:>8.3f} {ms['b']:>8.3f} {ms['c']:>8.3f} {ms['b'] / ms['a']:>8.1f} "
+            f"{ms['c'] / ms['a']:>8.1f} {rel(qb, qa).max():>9.1e} {rel(gb, ga).max():>9.1e} "
+            f"{rel(qc, qa).max():>9.1e} {f'{gerr.median():.1%} / {gerr.max():.1%}':>17}",
+            flush=True,
+        )
     print("val/grad columns: max over rows of the relative difference (gradients: |g - g_a| / |g_a|, 2-norm per row)")
-    print("candidate rows rejected because no native solution exists (pendulum not recoverable with |u| <= 7): "
-          + ", ".join(f"{k} {REJECTED[f][0]}/{REJECTED[f][1]}" for k, f in (("upright", False), ("falling", True))))
+    print(
+        "candidate rows rejected because no native solution exists (pendulum not recoverable with |u| <= 7): "
+        + ", ".join(f"{k} {REJECTED[f][0]}/{REJECTED[f][1]}" for k, f in (("upright", False), ("falling", True)))
+    )
 
     # where the native solver spends its time: closed form vs interior point
     print("\nnative backend at B = 27: rows that need interior-point iterations (an input bound active at k >= 1)")
@@ -223,8 +246,10 @@ def main() -> None:
                 t[n].append(timed(lambda: envelope(mpc_a, s, a, th)))
         torch.set_num_threads(threads)
         ms = {n: 1e3 * statistics.median(v) / B for n, v in t.items()}
-        print(f"  B = {B:>2}: {ms[1]:.3f} ms (1 thread), {ms[default]:.3f} ms ({default} threads), "
-              f"ratio {ms[default] / ms[1]:.1f}")
+        print(
+            f"  B = {B:>2}: {ms[1]:.3f} ms (1 thread), {ms[default]:.3f} ms ({default} threads), "
+            f"ratio {ms[default] / ms[1]:.1f}"
+        )
 
     # is the error of (c) the lsqr backward or SCS's accuracy? same layer with Clarabel inside diffcp
     s, a, th = make_batch(task, mpc_a, 27, gen)
@@ -233,8 +258,10 @@ def main() -> None:
     qd, gd = naive(naive_layer(task, {"solve_method": "Clarabel", "mode": "dense"}), task, s, a, th)
     for label, q, g in (("Clarabel, lsqr", qc, gc), ("Clarabel, dense", qd, gd)):
         e = rel(g, ga)
-        print(f"(c) with {label:<16} B = 27: val a-c {rel(q, qa).max():.1e}, grad a-c median {e.median():.1%}, "
-              f"max {e.max():.1%}")
+        print(
+            f"(c) with {label:<16} B = 27: val a-c {rel(q, qa).max():.1e}, grad a-c median {e.median():.1%}, "
+            f"max {e.max():.1%}"
+        )
 
 
 if __name__ == "__main__":

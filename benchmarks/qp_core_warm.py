@@ -9,6 +9,7 @@ workspace keeps the previous active set), QP only. CPU seconds per row.
 
 Run:  python benchmarks/qp_core_warm.py      (a few seconds; needs daqp)
 """
+
 import time
 
 import daqp
@@ -17,7 +18,9 @@ import torch
 
 torch.set_num_threads(1)
 from torch_mpcrl.envs import make
-task = make("cartpole"); mpc = task.mpc
+
+task = make("cartpole")
+mpc = task.mpc
 gen = torch.Generator().manual_seed(0)
 for A in (1, 9, 80):
     th = task.theta0 + 0.02 * torch.randn(A, 17, generator=gen, dtype=torch.float64)
@@ -26,22 +29,30 @@ for A in (1, 9, 80):
     with torch.no_grad():
         for k in range(60):  # a closed-loop trajectory per agent
             u = mpc(s, theta=th).action
-            traj.append((s, u)); s = task.step(s, u + 0.3 * torch.randn(A, 1, generator=gen, dtype=torch.float64).clamp(-7, 7)).clamp(-5, 5)
+            traj.append((s, u))
+            s = task.step(s, u + 0.3 * torch.randn(A, 1, generator=gen, dtype=torch.float64).clamp(-7, 7)).clamp(-5, 5)
     at = mpc.at(th)
     prog = at.prog
     # (a) FixedThetaMPC: V rows at s, warm, with the value (no gradient)
     t0 = time.process_time()
-    for s_, u_ in traj: at.solve(s_, validate=False)
+    for s_, u_ in traj:
+        at.solve(s_, validate=False)
     ta = (time.process_time() - t0) / len(traj) / A
     # (b) DAQP Model per row, same reduced QP (H, g(s), G, h(s)), warm (kept workspace), numpy in/out
-    H = at.H.numpy(); G = prog.G.numpy()
+    H = at.H.numpy()
+    G = prog.G.numpy()
     models = []
     for i in range(A):
-        m = daqp.Model(); models.append(m)
+        m = daqp.Model()
+        models.append(m)
     first = True
     t0 = time.process_time()
     for s_, u_ in traj:
-        g = (torch.einsum("bn,bna->ba", s_, at.Kg) + at._kg_maps[0] + torch.einsum("bi,bia->ba", torch.cat([at.z_ref, at.x_ref], 1), at._kg_maps[1])).numpy()
+        g = (
+            torch.einsum("bn,bna->ba", s_, at.Kg)
+            + at._kg_maps[0]
+            + torch.einsum("bi,bia->ba", torch.cat([at.z_ref, at.x_ref], 1), at._kg_maps[1])
+        ).numpy()
         h = (prog.h0 - s_ @ prog.Gs.T).numpy()
         for i in range(A):
             if first:
@@ -52,4 +63,7 @@ for A in (1, 9, 80):
             assert flag >= 1
         first = False
     tb = (time.process_time() - t0) / len(traj) / A
-    print(f"A = {A:3d}: FixedThetaMPC {ta*1e3:.3f} ms/row   DAQP Model (warm, per row) {tb*1e3:.3f} ms/row   ratio {tb/ta:.1f}")
+    print(
+        f"A = {A:3d}: FixedThetaMPC {ta * 1e3:.3f} ms/row   DAQP Model (warm, per row) {tb * 1e3:.3f} ms/row   "
+        f"ratio {tb / ta:.1f}"
+    )

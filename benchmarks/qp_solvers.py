@@ -63,8 +63,8 @@ import piqp
 import proxsuite
 import scipy.sparse as sp
 import torch
-
 from mpc_solve import make_batch  # this script's folder is on sys.path when run as a script
+
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError
 from torch_mpcrl.mpc.layer import cvxpy_layer
@@ -93,8 +93,10 @@ class ReducedQP:
         self.solver = layer.ctx.solver
         for attr in ("_structure", "_reduce", "solve_torch_batch"):
             if not hasattr(self.solver, attr):
-                raise RuntimeError(f"the Q layer's solver {type(self.solver).__name__} has no {attr}: "
-                                   "this benchmark reads NativeQP's null-space reduction")
+                raise RuntimeError(
+                    f"the Q layer's solver {type(self.solver).__name__} has no {attr}: "
+                    "this benchmark reads NativeQP's null-space reduction"
+                )
         self.st = self.solver._structure(layer.ctx.cone_dims, torch.float64, torch.device("cpu"))
         G = self.st.G.numpy()
         # pair the one-sided rows G_i w <= h_i, G_j = -G_i into lo <= C w <= up
@@ -102,8 +104,7 @@ class ReducedQP:
         for i in range(G.shape[0]):
             if i in used:
                 continue
-            j = next((j for j in range(i + 1, G.shape[0]) if j not in used
-                      and np.array_equal(G[j], -G[i])), None)
+            j = next((j for j in range(i + 1, G.shape[0]) if j not in used and np.array_equal(G[j], -G[i])), None)
             if j is None:
                 single.append(i)
             else:
@@ -332,7 +333,7 @@ def reference(qp: ReducedQP, H, g, h):
         k = rows.shape[0]
         K = np.block([[Hn[i], rows.T], [rows, np.zeros((k, k))]])
         sol = np.linalg.solve(K, np.concatenate([-gn[i], rhs]))
-        w, y = sol[:qp.d], sol[qp.d:]
+        w, y = sol[: qp.d], sol[qp.d :]
         ok = (C @ w <= up[i] + 1e-9).all() and (C @ w >= lo[i] - 1e-9).all() and (y >= -1e-9).all()
         W[i], n_act[i] = (w if ok else x), k
     return torch.from_numpy(W), n_act
@@ -381,60 +382,87 @@ def main() -> None:
     load0 = os.getloadavg()
     task = make("cartpole")
     m0 = task.mpc  # the same MPC on the layer path, whose NativeQP exposes the reduced QP it solves
-    qp = ReducedQP(MPC(*task.prediction_model(), horizon=task.horizon, cost=task.cost, theta0=task.theta0,
-                       gamma=task.gamma, u_min=m0._u_bounds[0], u_max=m0._u_bounds[1], backend="native-layer"))
+    qp = ReducedQP(
+        MPC(
+            *task.prediction_model(),
+            horizon=task.horizon,
+            cost=task.cost,
+            theta0=task.theta0,
+            gamma=task.gamma,
+            u_min=m0._u_bounds[0],
+            u_max=m0._u_bounds[1],
+            backend="native-layer",
+        )
+    )
     gen = torch.Generator().manual_seed(0)
     s, a, th = draw_rows(task, N_ROWS, gen)
     H, g, h = qp(s, a, th)
     cond = torch.linalg.cond(H).max().item()
-    print(f"cart pendulum Q problem (N = {task.horizon}) reduced by NativeQP: {qp.d} variables, "
-          f"{qp.m} two-sided rows ({qp.G.shape[0]} one-sided), cond(H) <= {cond:.2g}; {N_ROWS} rows; "
-          f"torch threads = {torch.get_num_threads()}")
-    print(f"versions: daqp {daqp_version()}, proxsuite {proxsuite.__version__}, piqp {piqp.__version__}, "
-          f"clarabel {clarabel.__version__}, torch {torch.__version__}")
+    print(
+        f"cart pendulum Q problem (N = {task.horizon}) reduced by NativeQP: {qp.d} variables, "
+        f"{qp.m} two-sided rows ({qp.G.shape[0]} one-sided), cond(H) <= {cond:.2g}; {N_ROWS} rows; "
+        f"torch threads = {torch.get_num_threads()}"
+    )
+    print(
+        f"versions: daqp {daqp_version()}, proxsuite {proxsuite.__version__}, piqp {piqp.__version__}, "
+        f"clarabel {clarabel.__version__}, torch {torch.__version__}"
+    )
     print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} cpus)")
 
     w_ref, n_act = reference(qp, H, g, h)
     obj_ref = objective(H, g, w_ref)
-    print(f"rows with an active bound |u_k| = 7 (k >= 1) at the solution: {int((n_act > 0).sum())}/{N_ROWS} "
-          f"(up to {n_act.max()} active rows); reference = Clarabel polished on its active set")
+    print(
+        f"rows with an active bound |u_k| = 7 (k >= 1) at the solution: {int((n_act > 0).sum())}/{N_ROWS} "
+        f"(up to {n_act.max()} active rows); reference = Clarabel polished on its active set"
+    )
 
     solvers = [TorchIPM(qp), DaqpSolve(qp), DaqpModel(qp), Proxsuite(qp), Piqp(qp), Clarabel(qp)]
     # accuracy and iterations on all rows (also the warm-up)
     acc = {}
     for sv in solvers:
         w, its, _ = sv.solve(H, g, h)
-        acc[sv.name] = ((w - w_ref).abs().max().item(),
-                        ((objective(H, g, w) - obj_ref).abs() / (1 + obj_ref.abs())).max().item(),
-                        int(np.median(its)), int(its.max()))
+        acc[sv.name] = (
+            (w - w_ref).abs().max().item(),
+            ((objective(H, g, w) - obj_ref).abs() / (1 + obj_ref.abs())).max().item(),
+            int(np.median(its)),
+            int(its.max()),
+        )
     # B = 1: every row alone, interleaved solver by solver; B = 27: two fixed batches
     t1 = {sv.name: [] for sv in solvers}
     t27 = {sv.name: [] for sv in solvers}
     inner27 = {sv.name: [] for sv in solvers}
     for r in range(ROUNDS_B1):
         for i in range(N_ROWS):
-            for sv in solvers[r % len(solvers):] + solvers[:r % len(solvers)]:
-                t1[sv.name].append(timed(lambda: sv.solve(H[i:i + 1], g[i:i + 1], h[i:i + 1]))[0])
+            for sv in solvers[r % len(solvers) :] + solvers[: r % len(solvers)]:
+                t1[sv.name].append(timed(lambda: sv.solve(H[i : i + 1], g[i : i + 1], h[i : i + 1]))[0])
     batches = [slice(0, BATCH), slice(BATCH, 2 * BATCH)]
     for r in range(ROUNDS_B27):
         b = batches[r % 2]
-        for sv in solvers[r % len(solvers):] + solvers[:r % len(solvers)]:
+        for sv in solvers[r % len(solvers) :] + solvers[: r % len(solvers)]:
             t, (_, _, inner) = timed(lambda: sv.solve(H[b], g[b], h[b]))
             t27[sv.name].append(t / BATCH)
             inner27[sv.name].append(inner / BATCH)
-    print(f"\nrandom rows, ms per problem (median; B = 1: {ROUNDS_B1} x {N_ROWS} calls, B = {BATCH}: "
-          f"{ROUNDS_B27} calls); inner = the library's own solve time per problem (B = {BATCH})")
-    print(f"{'solver':<24} {'B=1 ms':>8} {'B=27 ms':>8} {'inner ms':>9} {'IPM/this B=1':>12} {'B=27':>6} "
-          f"{'iter med/max':>12} {'max|w-w_ref|':>12} {'obj rel':>8}")
+    print(
+        f"\nrandom rows, ms per problem (median; B = 1: {ROUNDS_B1} x {N_ROWS} calls, B = {BATCH}: "
+        f"{ROUNDS_B27} calls); inner = the library's own solve time per problem (B = {BATCH})"
+    )
+    print(
+        f"{'solver':<24} {'B=1 ms':>8} {'B=27 ms':>8} {'inner ms':>9} {'IPM/this B=1':>12} {'B=27':>6} "
+        f"{'iter med/max':>12} {'max|w-w_ref|':>12} {'obj rel':>8}"
+    )
     ipm1, ipm27 = statistics.median(t1[solvers[0].name]), statistics.median(t27[solvers[0].name])
     for sv in solvers:
         m1, m27 = statistics.median(t1[sv.name]), statistics.median(t27[sv.name])
         inner = statistics.median(inner27[sv.name])
         dw, dobj, itm, itx = acc[sv.name]
-        print(f"{sv.name:<24} {1e3 * m1:>8.3f} {1e3 * m27:>8.3f} {1e3 * inner:>9.3f} {ipm1 / m1:>11.1f}x "
-              f"{ipm27 / m27:>5.1f}x {f'{itm}/{itx}':>12} {dw:>12.1e} {dobj:>8.1e}")
-    print("(torch IPM: iterations of the batch, 0 when every row is solved in closed form; daqp.Model's inner "
-          "time is solve() only, without the refactorisation in update())")
+        print(
+            f"{sv.name:<24} {1e3 * m1:>8.3f} {1e3 * m27:>8.3f} {1e3 * inner:>9.3f} {ipm1 / m1:>11.1f}x "
+            f"{ipm27 / m27:>5.1f}x {f'{itm}/{itx}':>12} {dw:>12.1e} {dobj:>8.1e}"
+        )
+    print(
+        "(torch IPM: iterations of the batch, 0 when every row is solved in closed form; daqp.Model's inner "
+        "time is solve() only, without the refactorisation in update())"
+    )
 
     # larger batches: where does the batched torch IPM catch up with a row loop over DAQP?
     big = {64: (H, g, h), 256: (H.repeat(4, 1, 1), g.repeat(4, 1), h.repeat(4, 1))}  # 256: the 64 rows 4 times
@@ -442,7 +470,7 @@ def main() -> None:
     tb = {(B, sv.name): [] for B in big for sv in few}
     for r in range(ROUNDS_BIG):
         for B, (Hb, gb, hb) in big.items():
-            for sv in few[r % len(few):] + few[:r % len(few)]:
+            for sv in few[r % len(few) :] + few[: r % len(few)]:
                 tb[B, sv.name].append(timed(lambda: sv.solve(Hb, gb, hb))[0] / B)
     print(f"\nlarger batches, ms per problem (median of {ROUNDS_BIG} calls; B = 256 is the 64 rows 4 times)")
     print(f"{'solver':<24} " + " ".join(f"{f'B={B} ms':>10} {'IPM/this':>8}" for B in big))
@@ -454,35 +482,53 @@ def main() -> None:
         print(f"{sv.name:<24} " + " ".join(cells))
 
     # warm-start sequences: one agent's consecutive Q problems, one problem per call
-    makers = [lambda: TorchIPM(qp), lambda: DaqpSolve(qp), lambda: DaqpSolve(qp, warm="dual_start"),
-              lambda: DaqpSolve(qp, warm="sense"),
-              lambda: DaqpModel(qp), lambda: DaqpModel(qp, warm=True), lambda: DaqpModel(qp, fixed_H=True),
-              lambda: Proxsuite(qp), lambda: Proxsuite(qp, warm=True), lambda: Piqp(qp), lambda: Clarabel(qp)]
+    makers = [
+        lambda: TorchIPM(qp),
+        lambda: DaqpSolve(qp),
+        lambda: DaqpSolve(qp, warm="dual_start"),
+        lambda: DaqpSolve(qp, warm="sense"),
+        lambda: DaqpModel(qp),
+        lambda: DaqpModel(qp, warm=True),
+        lambda: DaqpModel(qp, fixed_H=True),
+        lambda: Proxsuite(qp),
+        lambda: Proxsuite(qp, warm=True),
+        lambda: Piqp(qp),
+        lambda: Clarabel(qp),
+    ]
     names = [mk().name for mk in makers]
     th_sweep = task.theta0.clone()
     th_sweep[-1] = 0.3
     sequences = [
-        ("closed loop from the task's start s0 = [-1.15, 0, 0, 0]", *trajectory(task, [-1.15, 0.0, 0.0, 0.0],
-                                                                               TRAJ_STEPS, gen)),
-        ("closed loop from a falling start [0, 0, 0.15, 0.6]", *trajectory(task, [0.0, 0.0, 0.15, 0.6],
-                                                                          TRAJ_STEPS, gen)),
-        ("action sweep a = 4 .. 7 at the falling state [0, 0, 0.13, 0.5]",
-         torch.tensor([[0.0, 0.0, 0.13, 0.5]], dtype=torch.float64).expand(TRAJ_STEPS, -1),
-         torch.linspace(4.0, 7.0, TRAJ_STEPS, dtype=torch.float64)[:, None], th_sweep.expand(TRAJ_STEPS, -1)),
+        (
+            "closed loop from the task's start s0 = [-1.15, 0, 0, 0]",
+            *trajectory(task, [-1.15, 0.0, 0.0, 0.0], TRAJ_STEPS, gen),
+        ),
+        (
+            "closed loop from a falling start [0, 0, 0.15, 0.6]",
+            *trajectory(task, [0.0, 0.0, 0.15, 0.6], TRAJ_STEPS, gen),
+        ),
+        (
+            "action sweep a = 4 .. 7 at the falling state [0, 0, 0.13, 0.5]",
+            torch.tensor([[0.0, 0.0, 0.13, 0.5]], dtype=torch.float64).expand(TRAJ_STEPS, -1),
+            torch.linspace(4.0, 7.0, TRAJ_STEPS, dtype=torch.float64)[:, None],
+            th_sweep.expand(TRAJ_STEPS, -1),
+        ),
     ]
     for label, S, A, TH in sequences:
         Ht, gt, ht = qp(S, A, TH.contiguous())
         w_ref, n_act = reference(qp, Ht, gt, ht)
-        print(f"\nwarm-start sequence, {label}: {TRAJ_STEPS} consecutive Q problems (theta fixed), "
-              f"{int((n_act > 0).sum())} with an active bound, "
-              f"{int((n_act[1:] != n_act[:-1]).sum())} changes of the number of active rows")
+        print(
+            f"\nwarm-start sequence, {label}: {TRAJ_STEPS} consecutive Q problems (theta fixed), "
+            f"{int((n_act > 0).sum())} with an active bound, "
+            f"{int((n_act[1:] != n_act[:-1]).sum())} changes of the number of active rows"
+        )
         ts, res = {n: [] for n in names}, {}
         for r in range(ROUNDS_TRAJ):
-            for mk in makers[r % len(makers):] + makers[:r % len(makers)]:
+            for mk in makers[r % len(makers) :] + makers[: r % len(makers)]:
                 sv = mk()  # fresh state: the warm ones start cold at step 0
                 w, its, per = np.empty((TRAJ_STEPS, qp.d)), [], []
                 for k in range(TRAJ_STEPS):
-                    t, (wk, itk, _) = timed(lambda: sv.solve(Ht[k:k + 1], gt[k:k + 1], ht[k:k + 1]))
+                    t, (wk, itk, _) = timed(lambda: sv.solve(Ht[k : k + 1], gt[k : k + 1], ht[k : k + 1]))
                     per.append(t)
                     w[k] = wk[0].numpy()
                     its.append(int(itk[0]))
@@ -500,6 +546,7 @@ def main() -> None:
 
 def daqp_version() -> str:
     from importlib.metadata import version
+
     return version("daqp")
 
 

@@ -60,13 +60,32 @@ def build(name: str, backend: str) -> LockstepQLearning:
     if backend != "native":
         A, B = task.prediction_model()
         bounds = {} if env == "lqr" else dict(u_min=[-task.config.action_max], u_max=[task.config.action_max])
-        task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
-                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
+        task.__dict__["mpc"] = MPC(
+            A,
+            B,
+            horizon=task.horizon,
+            cost=task.cost,
+            theta0=task.theta0,
+            theta_names=task.theta_names,
+            gamma=task.gamma,
+            backend=backend,
+            **bounds,
+        )
     cfg = task.config
-    agents = [AgentSpec(e, s, cfg.action_noise_std if e == "action" else cfg.parameter_noise_std)
-              for e in explorers for s in range(seeds)]
-    return LockstepQLearning(task, agents, alpha=task.alpha, batch_length=task.batch_length, p=task.p_step,
-                             max_samples=task.idw_max_points, update=cfg.q_update)
+    agents = [
+        AgentSpec(e, s, cfg.action_noise_std if e == "action" else cfg.parameter_noise_std)
+        for e in explorers
+        for s in range(seeds)
+    ]
+    return LockstepQLearning(
+        task,
+        agents,
+        alpha=task.alpha,
+        batch_length=task.batch_length,
+        p=task.p_step,
+        max_samples=task.idw_max_points,
+        update=cfg.q_update,
+    )
 
 
 def fill_datasets(trainer, gen: torch.Generator) -> None:
@@ -100,19 +119,31 @@ def main() -> None:
     parser.add_argument("--protocols", nargs="+", default=list(PROTOCOLS), choices=list(PROTOCOLS))
     parser.add_argument("--batches", type=int, default=2, help="measured batches per backend (after one warm-up)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
-    parser.add_argument("--fill", choices=["run", "random"], default="run",
-                        help="how the IDW data sets reach M_max before the full-set batches are timed: by running "
-                             "(the agents' own points, as in a run; every batch up to then is timed) or random points")
-    parser.add_argument("--no-layer", dest="layer", action="store_false",
-                        help="skip the native-layer baseline (slow on the 80-agent protocol)")
+    parser.add_argument(
+        "--fill",
+        choices=["run", "random"],
+        default="run",
+        help="how the IDW data sets reach M_max before the full-set batches are timed: by running "
+        "(the agents' own points, as in a run; every batch up to then is timed) or random points",
+    )
+    parser.add_argument(
+        "--no-layer",
+        dest="layer",
+        action="store_false",
+        help="skip the native-layer baseline (slow on the 80-agent protocol)",
+    )
     opts = parser.parse_args()
     if opts.threads:
         torch.set_num_threads(opts.threads)
-    print(f"run_batch per backend, torch threads = {torch.get_num_threads()}, load average at start "
-          f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them); {speed()}")
+    print(
+        f"run_batch per backend, torch threads = {torch.get_num_threads()}, load average at start "
+        f"{os.getloadavg()[0]:.2f} (2 cores: above 2 means other work shares them); {speed()}"
+    )
     backends = ["native", "native-layer"] if opts.layer else ["native"]
-    print(f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch CPU':>9} {'agent-steps/s':>13} {'batch, D full':>13} "
-          f"{'extrapolated':>12} {'target':>15} {'layer/native':>12} {'wall/CPU':>8}")
+    print(
+        f"\n{'protocol':<8} {'agents':>6} {'backend':<12} {'batch CPU':>9} {'agent-steps/s':>13} {'batch, D full':>13} "
+        f"{'extrapolated':>12} {'target':>15} {'layer/native':>12} {'wall/CPU':>8}"
+    )
     for name in opts.protocols:
         env, _, _, target = PROTOCOLS[name]
         trainers = {b: build(name, b) for b in backends}
@@ -127,8 +158,11 @@ def main() -> None:
         full = {}
         any_tr = next(iter(trainers.values()))
         total = any_tr.task.total_batches
-        n_grow = (math.ceil(max(ds.max_samples for ds in any_tr.datasets.values()) / (any_tr.b - any_tr.p))
-                  if any_tr.datasets else total)
+        n_grow = (
+            math.ceil(max(ds.max_samples for ds in any_tr.datasets.values()) / (any_tr.b - any_tr.p))
+            if any_tr.datasets
+            else total
+        )
         grown = {b: [] for b in backends}  # batches run until the data sets are full ("run")
         if n_grow < total:
             if opts.fill == "random":
@@ -150,14 +184,16 @@ def main() -> None:
                 done = 1 + len(times[b]) + len(grown[b])
                 wall = steady[b] + sum(times[b]) + sum(grown[b]) + (total - done) * full[b]
             elif b in full:
-                wall = (n_grow * (steady[b] + full[b]) / 2 + (total - n_grow) * full[b])
+                wall = n_grow * (steady[b] + full[b]) / 2 + (total - n_grow) * full[b]
             else:
                 wall = total * steady[b]
             ratio = f"{steady['native-layer'] / steady['native']:.1f}x" if b == "native-layer" else ""
             tgt = "" if target is None else ("<= " + fmt(target) + (" ok" if wall <= target else " MISSED"))
             load = statistics.median(walls[b]) / steady[b]
-            print(f"{name:<8} {A:>6} {b:<12} {steady[b]:>7.2f} s {A * steps / steady[b]:>13.0f} "
-                  f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>15} {ratio:>12} {load:>8.1f}")
+            print(
+                f"{name:<8} {A:>6} {b:<12} {steady[b]:>7.2f} s {A * steps / steady[b]:>13.0f} "
+                f"{(f'{full[b]:.2f} s' if b in full else '-'):>13} {fmt(wall):>12} {tgt:>15} {ratio:>12} {load:>8.1f}"
+            )
     print(f"\nload average at the end {os.getloadavg()[0]:.2f}; {speed()}")
 
 

@@ -65,10 +65,21 @@ N_DRAWS = 20
 # "gap-closing constraints must be like this: x_{k+1}-F(xk,uk)"), and through the conic
 # interface it returned V and Q off by O(1) in the check below.
 SOLVERS = {
-    "ipopt": ("nlp", {"expand": True, "print_time": False, "bound_consistency": True, "calc_lam_x": True,
-                      "calc_lam_p": False, "ipopt": {"max_iter": 500, "sb": "yes", "print_level": 0}}),
-    "osqp": ("conic", {"print_time": False, "osqp": {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12,
-                                                     "polish": True}}),
+    "ipopt": (
+        "nlp",
+        {
+            "expand": True,
+            "print_time": False,
+            "bound_consistency": True,
+            "calc_lam_x": True,
+            "calc_lam_p": False,
+            "ipopt": {"max_iter": 500, "sb": "yes", "print_level": 0},
+        },
+    ),
+    "osqp": (
+        "conic",
+        {"print_time": False, "osqp": {"verbose": False, "eps_abs": 1e-12, "eps_rel": 1e-12, "polish": True}},
+    ),
 }
 
 
@@ -118,13 +129,22 @@ def mpcrl_agent(task, solver: str):
     kind, opts = SOLVERS[solver]
     mpc.init_solver(dict(opts), solver=solver, type=kind)
     th0 = task.theta0.numpy()
-    pars = LearnableParametersDict[cs.SX]((LearnableParameter("x_ref", 2, th0[:2]),
-                                           LearnableParameter("u_ref", 2, th0[2:4]),
-                                           LearnableParameter("V0", 1, th0[4:])))
-    agent = LstdQLearningAgent(mpc=mpc, update_strategy=1, discount_factor=gamma,
-                               optimizer=GradientDescent(learning_rate=task.alpha), learnable_parameters=pars,
-                               exploration=E.GreedyExploration(0.1, mode="additive", seed=0),
-                               record_td_errors=True)
+    pars = LearnableParametersDict[cs.SX](
+        (
+            LearnableParameter("x_ref", 2, th0[:2]),
+            LearnableParameter("u_ref", 2, th0[2:4]),
+            LearnableParameter("V0", 1, th0[4:]),
+        )
+    )
+    agent = LstdQLearningAgent(
+        mpc=mpc,
+        update_strategy=1,
+        discount_factor=gamma,
+        optimizer=GradientDescent(learning_rate=task.alpha),
+        learnable_parameters=pars,
+        exploration=E.GreedyExploration(0.1, mode="additive", seed=0),
+        record_td_errors=True,
+    )
     return agent
 
 
@@ -151,9 +171,13 @@ def check_same_problem(task, agent) -> dict:
         (gV,) = torch.autograd.grad(sol.value, theta)
         q = mpc.q_value(st, at, theta=theta)
         (gQ,) = torch.autograd.grad(q, theta)
-        for k, (x, y) in {"V": (float(solV.f), sol.value.item()), "Q": (float(solQ.f), q.item()),
-                          "u0": (np.asarray(solV.vals["u"][:, 0]).ravel(), sol.action.detach().numpy()),
-                          "dV/dtheta": (dV, gV.numpy()), "dQ/dtheta": (dQ, gQ.numpy())}.items():
+        for k, (x, y) in {
+            "V": (float(solV.f), sol.value.item()),
+            "Q": (float(solQ.f), q.item()),
+            "u0": (np.asarray(solV.vals["u"][:, 0]).ravel(), sol.action.detach().numpy()),
+            "dV/dtheta": (dV, gV.numpy()),
+            "dQ/dtheta": (dQ, gQ.numpy()),
+        }.items():
             diff[k] = max(diff[k], float(np.max(np.abs(np.asarray(x) - np.asarray(y)))))
     return diff
 
@@ -173,18 +197,30 @@ def main() -> None:
     for solver in SOLVERS:
         agents[solver] = mpcrl_agent(task, solver)
         diffs[solver] = check_same_problem(task, agents[solver])
-    print(f"LQR task (N = {task.horizon}, gamma = {task.gamma}), mpcrl {version('mpcrl')} "
-          f"(csnlp {version('csnlp')}, casadi {cs.__version__}) vs torch_mpcrl "
-          f"(torch {torch.__version__}); load average at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} "
-          f"({os.cpu_count()} cpus)")
+    print(
+        f"LQR task (N = {task.horizon}, gamma = {task.gamma}), mpcrl {version('mpcrl')} "
+        f"(csnlp {version('csnlp')}, casadi {cs.__version__}) vs torch_mpcrl "
+        f"(torch {torch.__version__}); load average at start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} "
+        f"({os.cpu_count()} cpus)"
+    )
     for solver, diff in diffs.items():
-        print(f"same problem (mpcrl with {solver}), max abs difference over {N_DRAWS} random (s, a, theta): "
-              + ", ".join(f"{k} {v:.1e}" for k, v in diff.items()))
+        print(
+            f"same problem (mpcrl with {solver}), max abs difference over {N_DRAWS} random (s, a, theta): "
+            + ", ".join(f"{k} {v:.1e}" for k, v in diff.items())
+        )
 
     env = gym.wrappers.TimeLimit(LqrEnv(task, STEPS), STEPS)
-    trainers = {n: LockstepQLearning(task, [AgentSpec("param", seed, 0.1) for seed in range(n)],
-                                     alpha=task.alpha, batch_length=task.batch_length, p=task.p_step,
-                                     update="step") for n in (1, 15)}
+    trainers = {
+        n: LockstepQLearning(
+            task,
+            [AgentSpec("param", seed, 0.1) for seed in range(n)],
+            alpha=task.alpha,
+            batch_length=task.batch_length,
+            p=task.p_step,
+            update="step",
+        )
+        for n in (1, 15)
+    }
     b = task.batch_length
     # warm-up: the layers' first build and one episode each
     for agent in agents.values():
@@ -192,30 +228,39 @@ def main() -> None:
     for tr in trainers.values():
         tr.run_batch()
     rows = [(f"mpcrl + {s}, 1 agent", s, 1, None) for s in SOLVERS] + [
-        ("torch_mpcrl, 1 agent", None, 1, 1), ("torch_mpcrl, 15 agents", None, 15, 1),
-        ("torch_mpcrl, 1 agent", None, 1, DEFAULT_THREADS), ("torch_mpcrl, 15 agents", None, 15, DEFAULT_THREADS)]
+        ("torch_mpcrl, 1 agent", None, 1, 1),
+        ("torch_mpcrl, 15 agents", None, 15, 1),
+        ("torch_mpcrl, 1 agent", None, 1, DEFAULT_THREADS),
+        ("torch_mpcrl, 15 agents", None, 15, DEFAULT_THREADS),
+    ]
     times: dict[int, list[float]] = {i: [] for i in range(len(rows))}
     for r in range(ROUNDS):
         for i, (_, solver, n, threads) in enumerate(rows):
             if solver is not None:
-                times[i].append(timed(lambda: agents[solver].train(env, episodes=1, seed=r + 1, raises=True))
-                                / STEPS)
+                times[i].append(timed(lambda: agents[solver].train(env, episodes=1, seed=r + 1, raises=True)) / STEPS)
             else:
                 torch.set_num_threads(threads)
                 times[i].append(timed(trainers[n].run_batch) / (n * b))
                 torch.set_num_threads(1)
     ms = {i: 1e3 * statistics.median(v) for i, v in times.items()}
     peers = list(SOLVERS)
-    print(f"\nms per agent-step (median of {ROUNDS} rounds, interleaved; mpcrl: {STEPS}-step episodes, "
-          f"torch_mpcrl: batches of {b} steps); ratio = mpcrl's ms / the row's ms")
-    print(f"{'':<24} {'threads':>7} {'ms/agent-step':>13} {'agent-steps/s':>13} "
-          + " ".join(f"{'vs ' + s:>10}" for s in peers))
+    print(
+        f"\nms per agent-step (median of {ROUNDS} rounds, interleaved; mpcrl: {STEPS}-step episodes, "
+        f"torch_mpcrl: batches of {b} steps); ratio = mpcrl's ms / the row's ms"
+    )
+    print(
+        f"{'':<24} {'threads':>7} {'ms/agent-step':>13} {'agent-steps/s':>13} "
+        + " ".join(f"{'vs ' + s:>10}" for s in peers)
+    )
     for i, (label, _, _, threads) in enumerate(rows):
-        print(f"{label:<24} {'-' if threads is None else threads:>7} {ms[i]:>13.3f} {1e3 / ms[i]:>13.0f} "
-              + " ".join(f"{ms[j] / ms[i]:>9.2f}x" for j in range(len(peers))))
+        print(
+            f"{label:<24} {'-' if threads is None else threads:>7} {ms[i]:>13.3f} {1e3 / ms[i]:>13.0f} "
+            + " ".join(f"{ms[j] / ms[i]:>9.2f}x" for j in range(len(peers)))
+        )
     load1 = os.getloadavg()
-    print(f"load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; torch default threads = "
-          f"{DEFAULT_THREADS}")
+    print(
+        f"load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; torch default threads = {DEFAULT_THREADS}"
+    )
 
 
 if __name__ == "__main__":

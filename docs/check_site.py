@@ -88,16 +88,28 @@ def chromium() -> str:
 
 
 def run_chromium(exe: str, *args: str) -> subprocess.CompletedProcess:
-    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--hide-scrollbars",
-             "--allow-file-access-from-files", "--virtual-time-budget=20000", "--run-all-compositor-stages-before-draw"]
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--hide-scrollbars",
+        "--allow-file-access-from-files",
+        "--virtual-time-budget=20000",
+        "--run-all-compositor-stages-before-draw",
+    ]
     return subprocess.run([exe, *flags, *args], capture_output=True, text=True, timeout=120)
 
 
 def build(site: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-           "NO_MKDOCS_2_WARNING": "1"}
-    subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(site)], cwd=ROOT, env=env,
-                   check=True)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        "NO_MKDOCS_2_WARNING": "1",
+    }
+    subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(site)], cwd=ROOT, env=env, check=True
+    )
 
 
 def check_page(exe: str, site: Path, page: str, want: tuple[int, int, int], shots: Path) -> tuple[bool, dict]:
@@ -117,17 +129,27 @@ def check_page(exe: str, site: Path, page: str, want: tuple[int, int, int], shot
     run_chromium(exe, f"--screenshot={shot}", "--window-size=1280,3600", src.as_uri())
     got["screenshot"] = str(shot) if shot.is_file() else None
     min_code, min_eq, min_img = want
-    ok = (got["code_blocks"] >= min_code and got["equations"] >= min_eq and got["raw_math"] == 0
-          and got["images_loaded"] == got["images"] and got["images"] >= min_img
-          and got["screenshot"] is not None and (min_eq == 0 or got["mathjax"]))
+    ok = (
+        got["code_blocks"] >= min_code
+        and got["equations"] >= min_eq
+        and got["raw_math"] == 0
+        and got["images_loaded"] == got["images"]
+        and got["images"] >= min_img
+        and got["screenshot"] is not None
+        and (min_eq == 0 or got["mathjax"])
+    )
     return ok, got
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--site", type=Path, help="a built site (default: build one into a temp dir)")
-    ap.add_argument("--shots", type=Path, default=Path(tempfile.gettempdir()) / "torch_mpcrl-site-shots",
-                    help="folder for the screenshots")
+    ap.add_argument(
+        "--shots",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "torch_mpcrl-site-shots",
+        help="folder for the screenshots",
+    )
     args = ap.parse_args(argv)
     exe = chromium()
     args.shots.mkdir(parents=True, exist_ok=True)

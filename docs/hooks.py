@@ -50,8 +50,11 @@ def _options_table() -> str:
             default = "the task's" if f.default is None and f.name not in ("ray", "config", "resume") else f.default
             saved = "yes" if f.metadata["saved"] else "no"
             what = f.metadata["help"].replace("|", "\\|")
-            rows.append(f"| {keyword} | `{flag}` | `{default!r}` | {saved} | {what} |" if default != "the task's"
-                        else f"| {keyword} | `{flag}` | the task's | {saved} | {what} |")
+            rows.append(
+                f"| {keyword} | `{flag}` | `{default!r}` | {saved} | {what} |"
+                if default != "the task's"
+                else f"| {keyword} | `{flag}` | the task's | {saved} | {what} |"
+            )
     return "\n".join(rows)
 
 

@@ -54,8 +54,9 @@ class MassSpringDamper(gymnasium.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, mass: float = 1.0, stiffness: float = 1.0, damping: float = 0.3,
-                 episode_length: int = 50) -> None:
+    def __init__(
+        self, mass: float = 1.0, stiffness: float = 1.0, damping: float = 0.3, episode_length: int = 50
+    ) -> None:
         self.A, self.B = discretise(mass, stiffness, damping)
         self.episode_length = episode_length
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float64)
@@ -78,8 +79,9 @@ class MassSpringDamper(gymnasium.Env):
         return self.s.copy(), float(reward), terminated, truncated, {}
 
 
-def make_mpc(mass: float = 1.0, model_stiffness: float = 0.7, model_damping: float = 0.1,
-             horizon: int = 10, gamma: float = 0.95) -> torch_mpcrl.MPC:
+def make_mpc(
+    mass: float = 1.0, model_stiffness: float = 0.7, model_damping: float = 0.1, horizon: int = 10, gamma: float = 0.95
+) -> torch_mpcrl.MPC:
     """The MPC on the wrong model; theta = [x_ref, u_ref, V0], started at the model's equilibrium."""
     A, B = discretise(mass, model_stiffness, model_damping)
     P = scipy.linalg.solve_discrete_are(A, B, np.diag(WEIGHTS[:2]), np.diag(WEIGHTS[2:]))
@@ -90,26 +92,59 @@ def make_mpc(mass: float = 1.0, model_stiffness: float = 0.7, model_damping: flo
         n = theta.shape[0]
         zeros = torch.zeros_like(theta[:, 0])
         z_ref = torch.stack([theta[:, 0], zeros, theta[:, 1]], 1)  # references of [x, x', u]
-        return torch_mpcrl.QuadraticCost(stage_weight=W0.to(theta).expand(n, 3, 3), stage_ref=z_ref,
-                                         terminal_weight=P0.to(theta).expand(n, 2, 2),
-                                         terminal_ref=z_ref[:, :2], constant=theta[:, 2])
+        return torch_mpcrl.QuadraticCost(
+            stage_weight=W0.to(theta).expand(n, 3, 3),
+            stage_ref=z_ref,
+            terminal_weight=P0.to(theta).expand(n, 2, 2),
+            terminal_ref=z_ref[:, :2],
+            constant=theta[:, 2],
+        )
 
-    return torch_mpcrl.MPC(A, B, horizon=horizon, cost=cost, theta0=[X_REF0, model_stiffness * X_REF0, 0.0],
-                           theta_names=["x_ref", "u_ref", "V0"], gamma=gamma, u_min=[-U_MAX], u_max=[U_MAX])
+    return torch_mpcrl.MPC(
+        A,
+        B,
+        horizon=horizon,
+        cost=cost,
+        theta0=[X_REF0, model_stiffness * X_REF0, 0.0],
+        theta_names=["x_ref", "u_ref", "V0"],
+        gamma=gamma,
+        u_min=[-U_MAX],
+        u_max=[U_MAX],
+    )
 
 
-def make_task(mass: float = 1.0, stiffness: float = 1.0, damping: float = 0.3, model_stiffness: float = 0.7,
-              model_damping: float = 0.1, horizon: int = 10, episode_length: int = 50, batches: int = 20,
-              seed: int = 0):
+def make_task(
+    mass: float = 1.0,
+    stiffness: float = 1.0,
+    damping: float = 0.3,
+    model_stiffness: float = 0.7,
+    model_damping: float = 0.1,
+    horizon: int = 10,
+    episode_length: int = 50,
+    batches: int = 20,
+    seed: int = 0,
+):
     """The task for ``torch_mpcrl.train`` and ``train.py --env examples.mass_spring:make_task``."""
     mpc = make_mpc(mass, model_stiffness, model_damping, horizon)
     return from_gymnasium(
-        lambda: MassSpringDamper(mass, stiffness, damping, episode_length), mpc,
-        batch_length=episode_length, name="mass_spring", seed=seed,
-        theta_bounds=([0.0, -1.0, -5.0], [2.0, 2.0, 5.0]), state_bounds=([-2.0, -2.0], [3.0, 2.0]),
-        defaults=torch_mpcrl.TaskDefaults(total_batches=batches, exploitation_steps=episode_length, alpha=0.2,
-                                          p_step=min(10, episode_length - 1), idw_max_points=2000,
-                                          action_noise_std=0.1, parameter_noise_std=0.05, q_update="batch"))
+        lambda: MassSpringDamper(mass, stiffness, damping, episode_length),
+        mpc,
+        batch_length=episode_length,
+        name="mass_spring",
+        seed=seed,
+        theta_bounds=([0.0, -1.0, -5.0], [2.0, 2.0, 5.0]),
+        state_bounds=([-2.0, -2.0], [3.0, 2.0]),
+        defaults=torch_mpcrl.TaskDefaults(
+            total_batches=batches,
+            exploitation_steps=episode_length,
+            alpha=0.2,
+            p_step=min(10, episode_length - 1),
+            idw_max_points=2000,
+            action_noise_std=0.1,
+            parameter_noise_std=0.05,
+            q_update="batch",
+        ),
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -120,8 +155,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--logdir", default="runs")
     args = parser.parse_args(argv)
     task = make_task(episode_length=args.episode_length)
-    result = torch_mpcrl.train(task, explore="all", seeds=args.seeds, batches=args.batches, logdir=args.logdir,
-                               progress=False)
+    result = torch_mpcrl.train(
+        task, explore="all", seeds=args.seeds, batches=args.batches, logdir=args.logdir, progress=False
+    )
     print(result.table())
     for r in result.records:
         print(f"{r['name']:>18}: theta = {np.round(r['theta'], 3).tolist()}")

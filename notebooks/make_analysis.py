@@ -32,7 +32,8 @@ def code(text: str, **metadata):
 
 CELLS = [
     # ------------------------------------------------------------------ parameters
-    code('''
+    code(
+        '''
         # Parameters (tagged "parameters" for papermill): the run folders to analyse.
         # Default: the newest finished run folder of each <env>-<explore> under runs/ of
         # the working directory Jupyter was started in (or the repository's runs/).
@@ -83,12 +84,15 @@ CELLS = [
             if not RUN_DIRS:
                 print(f"warning: no finished run folder under {' or '.join(str(w / 'runs') for w in WORKDIRS)}")
         RUN_DIRS
-    ''', tags=["parameters"]),
-    md('''
+    ''',
+        tags=["parameters"],
+    ),
+    md("""
         # torch_mpcrl: analysis of training runs
 
         Figures and tables of *Variance-driven exploration for learning-based MPC*
-        from run folders of `train.py` or `torch_mpcrl.train`, e.g. `python train.py --env lqr --explore all --seeds 5` (Table I, Figs. 2-3)
+        from run folders of `train.py` or `torch_mpcrl.train`,
+        e.g. `python train.py --env lqr --explore all --seeds 5` (Table I, Figs. 2-3)
         or `python train.py --env cartpole --explore all --seeds 3` (Table II, Fig. 5).
 
         Sections:
@@ -103,7 +107,7 @@ CELLS = [
         A run of your own task is drawn too; what needs the task itself (recomputing the
         exploitation run) is done where the task can be rebuilt (the paper's tasks, or a
         `--env package.module:factory` importable here) and skipped with a note otherwise.
-    '''),
+    """),
     code('''
         %matplotlib inline
         import json
@@ -132,7 +136,7 @@ CELLS = [
             plt.close(fig)
     '''),
     # ------------------------------------------------------------------ Fig. 1
-    md('''
+    md("""
         ## 1. Fig. 1: IDW interpolation and variance in 1-D
 
         A scalar function $y$ (green), samples $(\\eta_k, y_k)$ (blue dots), the IDW
@@ -140,8 +144,8 @@ CELLS = [
         (here a least-squares cubic through the samples) with the band
         $\\hat y(\\eta) \\pm 3\\sqrt{r^2(\\eta)}$ of the IDW variance (24).  The band closes at the
         samples where $\\hat y$ meets them and widens where $\\hat y$ misses the nearby samples.
-    '''),
-    code('''
+    """),
+    code("""
         def y_true(eta):
             return np.sin(2.0 * eta) + 0.3 * eta
 
@@ -167,9 +171,9 @@ CELLS = [
         ax.set(xlabel=r"$\\eta$", ylabel="$y$", title="Fig. 1: IDW variance as an error band")
         ax.legend(fontsize=7, loc="lower right")
         show(fig)
-    '''),
+    """),
     # ------------------------------------------------------------------ loading
-    md('''
+    md("""
         ## 2. The runs
 
         Per run folder: `config.json` (the run's options), `results.json` (per agent:
@@ -179,7 +183,7 @@ CELLS = [
         rebuilt from the config (its env and task options) where it can be, to recompute the
         exploitation runs and check them against `results.json`; otherwise the saved
         exploitation trajectories are drawn.
-    '''),
+    """),
     code('''
         def read_scalars(logdir):
             """tag -> (steps, values) of one TensorBoard sub-run (last value wins on a repeated step)."""
@@ -264,7 +268,7 @@ CELLS = [
             return batches(run, np.array(common)), values
     '''),
     # ------------------------------------------------------------------ Fig. 2
-    md('''
+    md("""
         ## 3. Fig. 2: IDW variance over batches
 
         Mean $\\pm$ 2 std of the IDW variance (24) over the states of each batch
@@ -272,15 +276,17 @@ CELLS = [
         against the data set collected so far; the first batch has no data and no point.
         One panel per variance agent, and the seeds pooled (mean of the means;
         std of all the batch's values, $\\sqrt{\\overline{\\sigma^2 + \\mu^2} - \\bar\\mu^2}$).
-    '''),
-    code('''
+    """),
+    code("""
         def band(ax, x, mean, std, label=None, color=None):
             (line,) = ax.plot(x, mean, ".-", lw=1, ms=3, label=label, color=color)
             ax.fill_between(x, mean - 2 * std, mean + 2 * std, color=line.get_color(), alpha=0.2, lw=0)
 
 
         for run in RUNS:
-            variance_explorers = [e for e in run["explorers"] if seed_curves(run, e, "idw/variance_mean")[0] is not None]
+            variance_explorers = [
+                e for e in run["explorers"] if seed_curves(run, e, "idw/variance_mean")[0] is not None
+            ]
             if not variance_explorers:
                 has_idw = any("idw/n_points" in sc for sc in run["scalars"].values())
                 why = "its variance agents have no IDW variance yet (logged from the second batch on)" if has_idw \
@@ -307,9 +313,9 @@ CELLS = [
                 fig.suptitle(f"Fig. 2 ({run['name']}): IDW variance, mean $\\\\pm$ 2 std over the batch", fontsize=10)
                 fig.tight_layout()
                 show(fig)
-    '''),
+    """),
     # ------------------------------------------------------------------ Figs. 3/5
-    md('''
+    md("""
         ## 4. Figs. 3/5: states and actions, parameter updates
 
         Mean $\\pm$ 2 std over seeds, one column per explorer:
@@ -321,7 +327,7 @@ CELLS = [
           rebuilt, the run's `trajectories.npz` is drawn instead);
         * **parameter updates**: `params/update_norm` $= \\|\\tilde\\theta - \\theta\\|$ per batch,
           mean over seeds (thin lines: the seeds).
-    '''),
+    """),
     code('''
         def names_of(run, n, m):
             """State and action names: the task's, where it has them, else s0, s1, ... and a0, a1, ..."""
@@ -368,7 +374,9 @@ CELLS = [
 
 
         def exploit(task, thetas, steps):
-            """Greedy runs of the rows of thetas (all agents batched): cost (A,), states (A, T+1, n), actions (A, T, m)."""
+            """Greedy runs of the rows of thetas (all agents batched).
+
+            Returns cost (A,), states (A, T+1, n), actions (A, T, m)."""
             theta = torch.tensor(thetas, dtype=torch.float64)
             s = task.initial_state(len(theta))
             cost, states, actions = torch.zeros(len(theta)), [s], []
@@ -387,7 +395,7 @@ CELLS = [
             return {e: (states[[i for i, a in enumerate(agents) if a["explore"] == e]],
                         actions[[i for i, a in enumerate(agents) if a["explore"] == e]]) for e in explorers}
     '''),
-    code('''
+    code("""
         for run in RUNS:
             task, history = run["task"], exploration_history(run)
             if history is None:
@@ -417,10 +425,11 @@ CELLS = [
                 continue
             s_names, a_names = names_of(run, states.shape[2], actions.shape[2])
             fig = band_grid(by_explorer(run["agents"], run["explorers"], states, actions), s_names, a_names,
-                            f"{run['name']}: exploitation with the learned $\\\\theta$ (mean $\\\\pm$ 2 std over seeds)")
+                            f"{run['name']}: exploitation with the learned $\\\\theta$ "
+                            "(mean $\\\\pm$ 2 std over seeds)")
             show(fig)
-    '''),
-    code('''
+    """),
+    code("""
         for run in RUNS:
             fig, ax = plt.subplots(figsize=(7, 3))
             for c, explore in enumerate(run["explorers"]):
@@ -435,9 +444,9 @@ CELLS = [
             ax.legend(fontsize=7)
             fig.tight_layout()
             show(fig)
-    '''),
+    """),
     # ------------------------------------------------------------------ tables
-    md('''
+    md("""
         ## 5. Tables I/II: exploration and exploitation costs
 
         Per explorer: sum of the stage cost over all training steps (exploration) and over
@@ -446,14 +455,14 @@ CELLS = [
         for the full runs (LQR 25 x 200 steps, cart pendulum 1000 x 300); shorter runs
         are not comparable with them.  First `torch_mpcrl.training.results.format_table`, then the
         same numbers as a Markdown table and a matplotlib table.
-    '''),
-    code('''
+    """),
+    code("""
         for run in RUNS:
             print(f"== {run['name']}")
             print(format_table(run["agents"], run["env"]))
             print()
-    '''),
-    code('''
+    """),
+    code("""
         COLUMNS = ["explorer", "sigma", "seeds", "steps", "exploration mean (std)", "exploitation mean (std)",
                    "paper exploration", "paper exploitation"]
 
@@ -484,16 +493,16 @@ CELLS = [
             tab.auto_set_column_width(list(range(len(COLUMNS))))
             ax.set_title(f"{run['name']}: costs (Table {'I' if run['env'] == 'lqr' else 'II'} layout)", fontsize=10)
             show(fig)
-    '''),
+    """),
     # ------------------------------------------------------------------ distributions
-    md('''
+    md("""
         ## 6. Per-seed distribution of the costs
 
         Box plot and the individual seeds (jittered dots) of the exploration and
         exploitation costs per explorer; the red cross is the paper's mean (shown for the
         exploration cost only when the run has the paper's full length).
-    '''),
-    code('''
+    """),
+    code("""
         for run in RUNS:
             paper = PAPER_TABLES.get(run["env"], {})
             # the paper's exploration cost is for full runs: shown where this run has the task's full length
@@ -514,16 +523,18 @@ CELLS = [
             fig.suptitle(f"{run['name']}: per-seed costs", fontsize=10)
             fig.tight_layout()
             show(fig)
-    '''),
+    """),
 ]
 
 
 def build() -> nbformat.NotebookNode:
     nb = new_notebook(cells=CELLS)
-    nb.metadata.update({
-        "kernelspec": {"name": "python3", "display_name": "Python 3 (ipykernel)", "language": "python"},
-        "language_info": {"name": "python"},
-    })
+    nb.metadata.update(
+        {
+            "kernelspec": {"name": "python3", "display_name": "Python 3 (ipykernel)", "language": "python"},
+            "language_info": {"name": "python"},
+        }
+    )
     return nb
 
 

@@ -60,7 +60,7 @@ def readings_figure(panels: list[list[str]], out: Path) -> Path:
     cols = min(3, len(panels))
     rows = -(-len(panels) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5.0 * cols, 3.8 * rows), squeeze=False)
-    for ax in axes.flat[len(panels):]:
+    for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
     rng = np.random.default_rng(0)
     for ax, (name, *runs) in zip(axes.flat, panels):
@@ -70,11 +70,15 @@ def readings_figure(panels: list[list[str]], out: Path) -> Path:
             sat = res["settings"].get("saturation", "componentwise")
             sat = sat if isinstance(sat, str) else sat[0]
             for a in res["agents"]:
-                key = (a["explore"] if a["explore"] in ("param", "action", "variance-nograd")
-                       else f"{a['explore']}\n{a.get('saturation', sat)}")
+                key = (
+                    a["explore"]
+                    if a["explore"] in ("param", "action", "variance-nograd")
+                    else f"{a['explore']}\n{a.get('saturation', sat)}"
+                )
                 groups.setdefault(key, {})[a["seed"]] = a["exploration_cost"]
-        order = ["param", "action", "variance-nograd"] + [f"{e}\n{r}" for r in ("componentwise", "norm", "max")
-                                                          for e in ("variance", "variance-randdir")]
+        order = ["param", "action", "variance-nograd"] + [
+            f"{e}\n{r}" for r in ("componentwise", "norm", "max") for e in ("variance", "variance-randdir")
+        ]
         keys = [k for k in order if k in groups]
         for i, k in enumerate(keys):
             v = np.array(list(groups[k].values()))
@@ -97,8 +101,14 @@ def main() -> None:
     parser.add_argument("--lqr", nargs="*", default=[], type=Path)
     parser.add_argument("--cartpole", nargs="*", default=[], type=Path)
     parser.add_argument("--out", default=Path("docs"), type=Path)
-    parser.add_argument("--readings", nargs="+", action="append", default=[], metavar="NAME RUN_DIR",
-                        help="a panel of per-seed costs under each reading of (30)")
+    parser.add_argument(
+        "--readings",
+        nargs="+",
+        action="append",
+        default=[],
+        metavar="NAME RUN_DIR",
+        help="a panel of per-seed costs under each reading of (30)",
+    )
     opts = parser.parse_args()
     opts.out.mkdir(exist_ok=True)
     if opts.readings:
@@ -109,8 +119,11 @@ def main() -> None:
         fig, axes = plt.subplots(2, len(runs), figsize=(max(5.0, 3.6 * len(runs)), 5.5), squeeze=False)
         for j, run in enumerate(runs):
             cfg = json.loads((run / "config.json").read_text())
-            label = ", ".join(f"{k}={v}" for k, v in cfg.items()
-                              if k in ("update", "stage_cost_scale", "variance_states") and v not in (None, "batch_start"))
+            label = ", ".join(
+                f"{k}={v}"
+                for k, v in cfg.items()
+                if k in ("update", "stage_cost_scale", "variance_states") and v not in (None, "batch_start")
+            )
             default = "literal" if env == "lqr" else "defaults: alpha 0.05, batch update"
             strip(axes[0, j], run, "exploration_cost", env, f"exploration cost\n{label or default}")
             strip(axes[1, j], run, "exploitation_cost", env, "exploitation cost")
@@ -122,8 +135,11 @@ def main() -> None:
         agents = json.loads((run / "results.json").read_text())["agents"]
         names = [a["name"] for a in agents]
         fig, axes = plt.subplots(1, 3 if env == "cartpole" else 2, figsize=(12 if env == "cartpole" else 8, 3))
-        stats = [(scalars(run, n, "idw/variance_mean"), scalars(run, n, "idw/variance_std")[1])
-                 for n in names if n.startswith("variance_")]
+        stats = [
+            (scalars(run, n, "idw/variance_mean"), scalars(run, n, "idw/variance_std")[1])
+            for n in names
+            if n.startswith("variance_")
+        ]
         stats = [(s, m, sd) for (s, m), sd in stats if s.size]
         if len(stats) > 3:  # many seeds: one curve, the per-batch statistics averaged over agents
             n_min = min(len(s) for s, _, _ in stats)

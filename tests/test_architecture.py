@@ -35,7 +35,7 @@ KNOWN_FUNCTION_IMPORTS: set[str] = set()
 # files whose in-function in-package imports are lazy on purpose, with the reason
 LAZY_ON_PURPOSE: dict[str, str] = {
     "torch_mpcrl/training/cli.py": "train.py parses and checks its flags before torch, cvxpy and numba are imported "
-                                   "(--help and a wrong flag answer in a fraction of a second)",
+    "(--help and a wrong flag answer in a fraction of a second)",
 }
 
 
@@ -82,8 +82,9 @@ def _imports(module: str, path: Path):
 def _imports_of_source(module: str, path: Path, source: str):
     tree = ast.parse(source, filename=str(path))
     skip = _type_checking_nodes(tree)
-    in_function = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
-                   for n in ast.walk(f)}
+    in_function = {
+        id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef)) for n in ast.walk(f)
+    }
     is_package = path.name == "__init__.py"
     for node in ast.walk(tree):
         if id(node) in skip:
@@ -167,18 +168,29 @@ def _long_files() -> dict[str, int]:
 
 def _class_lengths(source: str) -> dict[str, int]:
     """Lines of every class (``class`` line to its last line, nested classes too)."""
-    return {node.name: node.end_lineno - node.lineno + 1 for node in ast.walk(ast.parse(source))
-            if isinstance(node, ast.ClassDef)}
+    return {
+        node.name: node.end_lineno - node.lineno + 1
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, ast.ClassDef)
+    }
 
 
 def _long_classes() -> dict[str, int]:
-    return {f"{_rel(path)}::{name}": n for path in MODULES.values()
-            for name, n in _class_lengths(path.read_text()).items() if n > MAX_CLASS_LINES}
+    return {
+        f"{_rel(path)}::{name}": n
+        for path in MODULES.values()
+        for name, n in _class_lengths(path.read_text()).items()
+        if n > MAX_CLASS_LINES
+    }
 
 
 def _function_imports() -> set[str]:
-    return {f"{_rel(MODULES[m])}:{line} {t}{'' if n is None else '.' + n}"
-            for m, imps in IMPORTS.items() for t, n, line, nested in imps if nested}
+    return {
+        f"{_rel(MODULES[m])}:{line} {t}{'' if n is None else '.' + n}"
+        for m, imps in IMPORTS.items()
+        for t, n, line, nested in imps
+        if nested
+    }
 
 
 def _strip_line(entry: str) -> str:
@@ -198,8 +210,15 @@ def _check(found, known, what):
 
 
 def test_the_checker_sees_the_whole_package():
-    assert {"torch_mpcrl", "torch_mpcrl.mpc", "torch_mpcrl.qp", "torch_mpcrl.mpc.module", "torch_mpcrl.qp.native",
-            "torch_mpcrl.training", "torch_mpcrl.envs.cartpole"} <= set(MODULES)
+    assert {
+        "torch_mpcrl",
+        "torch_mpcrl.mpc",
+        "torch_mpcrl.qp",
+        "torch_mpcrl.mpc.module",
+        "torch_mpcrl.qp.native",
+        "torch_mpcrl.training",
+        "torch_mpcrl.envs.cartpole",
+    } <= set(MODULES)
     assert "torch_mpcrl.qp.native" in _graph()["torch_mpcrl.qp"]  # from-imports of submodules resolve
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [frozenset("abc")]
     assert _is_private("_x") and not _is_private("__all__") and not _is_private("x")

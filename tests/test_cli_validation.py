@@ -20,8 +20,9 @@ TINY = ["--env", "lqr", "--explore", "param", "--batches", "1", "--no-progress"]
 
 
 def run_cli(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
@@ -51,14 +52,17 @@ def main_in_process(argv: list[str], capsys) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--seed", "-1"], "--seed must be an integer in [0, 2**32 - 1]; got -1"),
-    (["--sigma", "nan"], "--sigma must be finite numbers >= 0"),
-    (["--beta-a", "inf"], "--beta-a must be a finite number"),
-    (["--threads", "100000"], "--threads must be between 1 and"),
-    (["--max-samples", "1000000000000"], "GiB of memory"),
-    (["--seeds", "100000000"], "GiB of memory"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seed", "-1"], "--seed must be an integer in [0, 2**32 - 1]; got -1"),
+        (["--sigma", "nan"], "--sigma must be finite numbers >= 0"),
+        (["--beta-a", "inf"], "--beta-a must be a finite number"),
+        (["--threads", "100000"], "--threads must be between 1 and"),
+        (["--max-samples", "1000000000000"], "GiB of memory"),
+        (["--seeds", "100000000"], "GiB of memory"),
+    ],
+)
 def test_bad_flags_in_a_subprocess_give_one_line_exit_2_and_no_run_folder(argv, message, tmp_path):
     logdir = tmp_path / "runs"
     line = one_line_error(run_cli("--env", "lqr", *argv, "--logdir", str(logdir), "--no-progress"))
@@ -66,43 +70,49 @@ def test_bad_flags_in_a_subprocess_give_one_line_exit_2_and_no_run_folder(argv, 
     assert not logdir.exists()
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--seed", "-1"], "--seed must be an integer in [0, 2**32 - 1]; got -1"),
-    (["--seed", str(2**32)], "--seed must be an integer in [0, 2**32 - 1]"),
-    (["--seed", str(2**32 - 1), "--seeds", "2"], "exceeds 2**32 - 1"),
-    (["--sigma", "nan"], "--sigma must be finite numbers >= 0"),
-    (["--sigma", "inf"], "--sigma must be finite numbers >= 0"),
-    (["--sigma", "0.1,0.1"], "--sigma lists 0.1 more than once"),
-    (["--sigma", ","], "--sigma must be finite numbers >= 0"),
-    (["--beta-a", "nan"], "--beta-a must be a finite number"),
-    (["--beta-a", "inf"], "--beta-a must be a finite number"),
-    (["--beta-a", "-1"], "--beta-a must be a finite number >= 0"),
-    (["--omega", "nan"], "--omega must be a finite number"),
-    (["--omega=-inf"], "--omega must be a finite number"),
-    (["--alpha", "nan"], "--alpha must be a finite number"),
-    (["--alpha", "inf"], "--alpha must be a finite number"),
-    (["--alpha", "0"], "--alpha must be a finite number > 0"),
-    (["--gn-regularisation", "nan"], "--gn-regularisation must be a finite number"),
-    (["--task-option", "stage_cost_scale=Infinity"], "--env lqr: stage_cost_scale must be a finite number > 0"),
-    (["--threads", "100000"], "--threads must be between 1 and"),
-    (["--threads", "0"], "--threads must be between 1 and"),
-    (["--max-samples", "1000000000000"], "GiB of memory"),
-    (["--seeds", "100000000"], "GiB of memory"),
-    (["--batches", "1000000000"], "GiB of memory"),
-    (["--seeds", "1e8"], "argument --seeds: invalid int value: '1e8'"),
-    (["--batches", "0"], "--batches must be an integer >= 1"),
-    (["--exploitation-steps", "0"], "--exploitation-steps must be an integer >= 1"),
-    (["--save-every", "0"], "--save-every must be an integer >= 1"),
-    (["--p", "0"], "--p must be an integer >= 1"),
-    (["--explore", "boltzmann"], "argument --explore: invalid choice"),
-    (["--env", "cartpole", "--task-option", "stage_cost_scale=0.5"], "unknown cartpole Config field(s) ['stage_cost_scale']"),
-    (["--task-option", "horizon=0"], "--env lqr: horizon must be a positive integer"),
-    (["--task-option", "colour=1"], "--env lqr: unknown lqr Config field(s) ['colour']"),
-    (["--task-option", "novalue"], "expected KEY=VALUE"),
-    (["--env", "no_such_module_xyz:make"], "--env no_such_module_xyz:make: cannot import"),
-    (["--env", "torch_mpcrl.envs:no_such_factory"], "has no function 'no_such_factory'"),
-    (["--env", "torch_mpcrl.training:TrainOptions"], "is not a torch_mpcrl.Task: missing"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seed", "-1"], "--seed must be an integer in [0, 2**32 - 1]; got -1"),
+        (["--seed", str(2**32)], "--seed must be an integer in [0, 2**32 - 1]"),
+        (["--seed", str(2**32 - 1), "--seeds", "2"], "exceeds 2**32 - 1"),
+        (["--sigma", "nan"], "--sigma must be finite numbers >= 0"),
+        (["--sigma", "inf"], "--sigma must be finite numbers >= 0"),
+        (["--sigma", "0.1,0.1"], "--sigma lists 0.1 more than once"),
+        (["--sigma", ","], "--sigma must be finite numbers >= 0"),
+        (["--beta-a", "nan"], "--beta-a must be a finite number"),
+        (["--beta-a", "inf"], "--beta-a must be a finite number"),
+        (["--beta-a", "-1"], "--beta-a must be a finite number >= 0"),
+        (["--omega", "nan"], "--omega must be a finite number"),
+        (["--omega=-inf"], "--omega must be a finite number"),
+        (["--alpha", "nan"], "--alpha must be a finite number"),
+        (["--alpha", "inf"], "--alpha must be a finite number"),
+        (["--alpha", "0"], "--alpha must be a finite number > 0"),
+        (["--gn-regularisation", "nan"], "--gn-regularisation must be a finite number"),
+        (["--task-option", "stage_cost_scale=Infinity"], "--env lqr: stage_cost_scale must be a finite number > 0"),
+        (["--threads", "100000"], "--threads must be between 1 and"),
+        (["--threads", "0"], "--threads must be between 1 and"),
+        (["--max-samples", "1000000000000"], "GiB of memory"),
+        (["--seeds", "100000000"], "GiB of memory"),
+        (["--batches", "1000000000"], "GiB of memory"),
+        (["--seeds", "1e8"], "argument --seeds: invalid int value: '1e8'"),
+        (["--batches", "0"], "--batches must be an integer >= 1"),
+        (["--exploitation-steps", "0"], "--exploitation-steps must be an integer >= 1"),
+        (["--save-every", "0"], "--save-every must be an integer >= 1"),
+        (["--p", "0"], "--p must be an integer >= 1"),
+        (["--explore", "boltzmann"], "argument --explore: invalid choice"),
+        (
+            ["--env", "cartpole", "--task-option", "stage_cost_scale=0.5"],
+            "unknown cartpole Config field(s) ['stage_cost_scale']",
+        ),
+        (["--task-option", "horizon=0"], "--env lqr: horizon must be a positive integer"),
+        (["--task-option", "colour=1"], "--env lqr: unknown lqr Config field(s) ['colour']"),
+        (["--task-option", "novalue"], "expected KEY=VALUE"),
+        (["--env", "no_such_module_xyz:make"], "--env no_such_module_xyz:make: cannot import"),
+        (["--env", "torch_mpcrl.envs:no_such_factory"], "has no function 'no_such_factory'"),
+        (["--env", "torch_mpcrl.training:TrainOptions"], "is not a torch_mpcrl.Task: missing"),
+    ],
+)
 def test_bad_flags_give_one_line_exit_2_and_no_run_folder(argv, message, tmp_path, capsys):
     logdir = tmp_path / "runs"
     argv = ["--env", "lqr", *argv] if "--env" not in argv else argv
@@ -113,19 +123,22 @@ def test_bad_flags_give_one_line_exit_2_and_no_run_folder(argv, message, tmp_pat
     assert not logdir.exists()
 
 
-@pytest.mark.parametrize("suffix, text, message", [
-    (".json", '{"seeds": 2, "colour": "red"}', "unknown setting 'colour'"),
-    (".json", '{"seeds": "two"}', "--seeds must be an integer; got 'two'"),
-    (".json", '{"alpha": 1e999}', "--alpha must be a finite number"),
-    (".json", '{"explore": "boltzmann"}', "--explore must be one of 'none', 'action'"),
-    (".yaml", 'seeds: 2\n', "settings files are TOML (.toml) or JSON"),
-    (".json", '{"seeds": 2,', "not valid JSON"),
-    (".json", '[1, 2]', "must hold a table/object"),
-    (".toml", 'seeds = 0\n', "--seeds must be an integer >= 1"),
-    (".toml", 'sigma = [0.1, 0.1]\n', "--sigma lists 0.1 more than once"),
-    (".toml", '[task]\nhorizon = -3\n', "--env lqr: horizon must be a positive integer"),
-    (".toml", 'seeds = \n', "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "suffix, text, message",
+    [
+        (".json", '{"seeds": 2, "colour": "red"}', "unknown setting 'colour'"),
+        (".json", '{"seeds": "two"}', "--seeds must be an integer; got 'two'"),
+        (".json", '{"alpha": 1e999}', "--alpha must be a finite number"),
+        (".json", '{"explore": "boltzmann"}', "--explore must be one of 'none', 'action'"),
+        (".yaml", "seeds: 2\n", "settings files are TOML (.toml) or JSON"),
+        (".json", '{"seeds": 2,', "not valid JSON"),
+        (".json", "[1, 2]", "must hold a table/object"),
+        (".toml", "seeds = 0\n", "--seeds must be an integer >= 1"),
+        (".toml", "sigma = [0.1, 0.1]\n", "--sigma lists 0.1 more than once"),
+        (".toml", "[task]\nhorizon = -3\n", "--env lqr: horizon must be a positive integer"),
+        (".toml", "seeds = \n", "not valid TOML"),
+    ],
+)
 def test_bad_config_files_give_one_line(suffix, text, message, tmp_path, capsys):
     cfg = tmp_path / f"settings{suffix}"
     cfg.write_text(text)
@@ -143,8 +156,9 @@ def test_a_missing_config_file_gives_one_line(tmp_path):
 
 def test_config_files_set_defaults_and_flags_win(tmp_path):
     cfg = tmp_path / "s.toml"
-    cfg.write_text('env = "lqr"\nseeds = 3\nsigma = [0.05, 0.2]\nalpha = 1\nmax-samples = 100\n'
-                   '[task]\nstage_cost_scale = 0.5\n')
+    cfg.write_text(
+        'env = "lqr"\nseeds = 3\nsigma = [0.05, 0.2]\nalpha = 1\nmax-samples = 100\n[task]\nstage_cost_scale = 0.5\n'
+    )
     cli, args = train.parse_args(["--config", str(cfg), "--seeds", "2", "--logdir", str(tmp_path / "r")])
     assert (cli.env, args.seeds, args.sigma, args.alpha, args.max_samples) == ("lqr", 2, (0.05, 0.2), 1.0, 100)
     assert cli.task_options == {"stage_cost_scale": 0.5}
@@ -164,13 +178,16 @@ def test_a_config_sweep_table_merges_with_sweep_flags(tmp_path):
     assert args.sweep == {"noise_scale": ("absolute", "normalised"), "alpha": (0.1, 0.05)}
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda c: c.update(colour="red"), "config.json has unknown key(s) ['colour']"),
-    (lambda c: c.update(seeds=-3), "config.json: --seeds must be an integer >= 1; got -3"),
-    (lambda c: c.update(alpha="fast"), "config.json: --alpha must be a number or null; got 'fast'"),
-    (lambda c: c.update(sigma="nan"), "config.json: --sigma must be finite numbers >= 0"),
-    (lambda c: c.pop("env"), "config.json has no 'env'"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda c: c.update(colour="red"), "config.json has unknown key(s) ['colour']"),
+        (lambda c: c.update(seeds=-3), "config.json: --seeds must be an integer >= 1; got -3"),
+        (lambda c: c.update(alpha="fast"), "config.json: --alpha must be a number or null; got 'fast'"),
+        (lambda c: c.update(sigma="nan"), "config.json: --sigma must be finite numbers >= 0"),
+        (lambda c: c.pop("env"), "config.json has no 'env'"),
+    ],
+)
 def test_a_hand_edited_config_json_gives_one_line(edit, message, finished_run, tmp_path, capsys):
     run_dir = tmp_path / "run"
     shutil.copytree(finished_run, run_dir)
@@ -244,8 +261,13 @@ def test_resume_of_a_folder_it_cannot_write_gives_one_line(finished_run, tmp_pat
 
 def test_ctrl_c_during_start_up_gives_one_line_and_no_run_folder(tmp_path):
     logdir = tmp_path / "runs"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *TINY, "--logdir", str(logdir)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(0.7)  # importing torch takes longer than this
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
@@ -255,8 +277,9 @@ def test_ctrl_c_during_start_up_gives_one_line_and_no_run_folder(tmp_path):
     assert not logdir.exists() or not list(logdir.iterdir())
 
 
-def test_ctrl_c_in_the_exploitation_run_keeps_the_training_and_resume_finishes(finished_run, tmp_path,
-                                                                              monkeypatch, capsys):
+def test_ctrl_c_in_the_exploitation_run_keeps_the_training_and_resume_finishes(
+    finished_run, tmp_path, monkeypatch, capsys
+):
     from torch_mpcrl.training import LockstepQLearning
 
     real = LockstepQLearning.exploit
@@ -273,7 +296,8 @@ def test_ctrl_c_in_the_exploitation_run_keeps_the_training_and_resume_finishes(f
     reference = json.loads((finished_run / "results.json").read_text())
     assert partial["complete"] is False
     assert [a["exploration_cost"] for a in partial["agents"]] == pytest.approx(
-        [a["exploration_cost"] for a in reference["agents"]], abs=1e-12, rel=0)
+        [a["exploration_cost"] for a in reference["agents"]], abs=1e-12, rel=0
+    )
     assert all(a["exploitation_cost"] is None for a in partial["agents"])
 
     monkeypatch.setattr(LockstepQLearning, "exploit", real)

@@ -55,25 +55,34 @@ def test_the_docs_have_examples():
 def test_docs_example_runs(page, line, code, tmp_path):
     script = tmp_path / "example.py"
     script.write_text(code + "\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-           "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=300)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        "MPLBACKEND": "Agg",
+    }
+    proc = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, f"{page}:{line} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
 
 
 def test_results_tables_match_the_data():
-    proc = subprocess.run([sys.executable, str(DOCS / "make_tables.py"), "--check"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(DOCS / "make_tables.py"), "--check"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 def test_readme_keeps_the_two_set_up_commands():
     text = (ROOT / "README.md").read_text()
-    assert ("python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e . "
-            "&& python train.py --env cartpole --explore variance") in text
-    assert ('python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && '
-            'pip install -e ".[dev,ray]" && python -m pytest -q') in text
+    assert (
+        "python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e . "
+        "&& python train.py --env cartpole --explore variance"
+    ) in text
+    assert (
+        "python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && "
+        'pip install -e ".[dev,ray]" && python -m pytest -q'
+    ) in text
     assert len(text.splitlines()) <= 400
 
 
@@ -85,20 +94,38 @@ def test_snippet_includes_exist():
 
 
 def test_mkdocs_build_strict(tmp_path):
-    missing = [m for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx",
-                           "mathjax") if importlib.util.find_spec(m.split(".")[0]) is None
-               or importlib.util.find_spec(m) is None]
+    missing = [
+        m
+        for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx", "mathjax")
+        if importlib.util.find_spec(m.split(".")[0]) is None or importlib.util.find_spec(m) is None
+    ]
     if missing:
         pytest.skip(f"the docs extra is not installed ({', '.join(missing)}): pip install -e '.[docs]'")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-           "NO_MKDOCS_2_WARNING": "1"}
-    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        "NO_MKDOCS_2_WARNING": "1",
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     site = tmp_path / "site"
     api = (site / "api" / "index.html").read_text()
-    for name in ("torch_mpcrl.MPC", "torch_mpcrl.IDWVariance", "torch_mpcrl.train", "torch_mpcrl.Task",
-                 "torch_mpcrl.envs.make", "torch_mpcrl.envs.from_gymnasium", "torch_mpcrl.NativeQP"):
+    for name in (
+        "torch_mpcrl.MPC",
+        "torch_mpcrl.IDWVariance",
+        "torch_mpcrl.train",
+        "torch_mpcrl.Task",
+        "torch_mpcrl.envs.make",
+        "torch_mpcrl.envs.from_gymnasium",
+        "torch_mpcrl.NativeQP",
+    ):
         assert f'id="{name}"' in api, name
     assert (site / "assets" / "mathjax" / "tex-mml-chtml.js").is_file()
     concepts = (site / "concepts" / "index.html").read_text()

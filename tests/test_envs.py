@@ -1,4 +1,5 @@
 """Tests of torch_mpcrl.envs: the LQR (32)-(36) and cart-pendulum (37)-(41) tasks."""
+
 from __future__ import annotations
 
 import ast
@@ -12,7 +13,7 @@ import scipy.linalg
 import torch
 from scipy.integrate import solve_ivp
 
-from torch_mpcrl.envs import ENVS, CartPole, LQR, make
+from torch_mpcrl.envs import ENVS, LQR, CartPole, make
 from torch_mpcrl.envs import cartpole as cartpole_module
 from torch_mpcrl.envs import lqr as lqr_module
 
@@ -61,8 +62,10 @@ def test_lqr_stage_cost_by_hand():
     s = torch.tensor([[0.0, 0.0], [0.3, -0.1]], dtype=f64)
     a = torch.tensor([[0.0, 0.0], [1.0, 2.0]], dtype=f64)
     ar = [-0.02151827, -0.02630010]
-    hand = [0.5 * (0.01 + 0.01) + 0.5 * (ar[0] ** 2 + ar[1] ** 2),
-            0.5 * (0.2 ** 2 + 0.2 ** 2) + 0.5 * ((1 - ar[0]) ** 2 + (2 - ar[1]) ** 2)]
+    hand = [
+        0.5 * (0.01 + 0.01) + 0.5 * (ar[0] ** 2 + ar[1] ** 2),
+        0.5 * (0.2**2 + 0.2**2) + 0.5 * ((1 - ar[0]) ** 2 + (2 - ar[1]) ** 2),
+    ]
     np.testing.assert_allclose(task.stage_cost(s, a).numpy(), hand, rtol=1e-7)
 
 
@@ -122,8 +125,11 @@ def _lqr_mpc_problem(task):
     x_ref, u_ref, scale = th[:2], th[2:4], task.config.stage_cost_scale
     s = cp.Parameter(2)
     x, u = cp.Variable((2, N + 1)), cp.Variable((2, N))
-    obj = th[4] + g ** N * cp.quad_form(x[:, N] - x_ref, P) + sum(
-        g ** k * scale * (cp.sum_squares(x[:, k] - x_ref) + cp.sum_squares(u[:, k] - u_ref)) for k in range(N))
+    obj = (
+        th[4]
+        + g**N * cp.quad_form(x[:, N] - x_ref, P)
+        + sum(g**k * scale * (cp.sum_squares(x[:, k] - x_ref) + cp.sum_squares(u[:, k] - u_ref)) for k in range(N))
+    )
     cons = [x[:, 0] == s] + [x[:, k + 1] == A0 @ x[:, k] + B0 @ u[:, k] for k in range(N)]
     return cp.Problem(cp.Minimize(obj), cons), s, u
 
@@ -156,19 +162,24 @@ def _np_ode(x, u, M=2.4, m=0.23, g=9.81, l=0.36):
     """(37) with the upright sign, solved by numpy (independent of the module)."""
     z, zd, phi, phid = x
     H = np.array([[M + m, 0.5 * m * l * math.cos(phi)], [0.5 * m * l * math.cos(phi), m * l * l / 3]])
-    rhs = np.array([0.5 * m * l * phid ** 2 * math.sin(phi) + u, 0.5 * m * g * l * math.sin(phi)])
+    rhs = np.array([0.5 * m * l * phid**2 * math.sin(phi) + u, 0.5 * m * g * l * math.sin(phi)])
     zdd, phidd = np.linalg.solve(H, rhs)
     return np.array([zd, zdd, phid, phidd])
 
 
 def _energy(x, M=2.4, m=0.23, g=9.81, l=0.36):
     z, zd, phi, phid = x.unbind(-1)
-    return (0.5 * (M + m) * zd ** 2 + 0.5 * m * l * torch.cos(phi) * zd * phid
-            + m * l ** 2 * phid ** 2 / 6 + 0.5 * m * g * l * torch.cos(phi))
+    return (
+        0.5 * (M + m) * zd**2
+        + 0.5 * m * l * torch.cos(phi) * zd * phid
+        + m * l**2 * phid**2 / 6
+        + 0.5 * m * g * l * torch.cos(phi)
+    )
 
 
-STATES = torch.tensor([[0.0, 0.0, 0.1, 0.0], [-1.15, 0.5, -0.2, 1.0],
-                       [0.3, -1.0, 0.3, -2.0], [0.0, 0.0, 0.0, 0.0]], dtype=f64)
+STATES = torch.tensor(
+    [[0.0, 0.0, 0.1, 0.0], [-1.15, 0.5, -0.2, 1.0], [0.3, -1.0, 0.3, -2.0], [0.0, 0.0, 0.0, 0.0]], dtype=f64
+)
 ACTIONS = torch.tensor([[0.0], [7.0], [-7.0], [3.0]], dtype=f64)
 
 
@@ -185,8 +196,7 @@ def test_cartpole_continuous_linearisation():
     ev = np.sort_complex(np.linalg.eigvals(A))
     np.testing.assert_allclose(np.sort(ev.real), [-6.6139, 0, 0, 6.6139], atol=1e-4)
     # it is the Jacobian of the true (corrected) dynamics at the upright equilibrium
-    Jx, Ju = torch.autograd.functional.jacobian(task.ode, (torch.zeros(1, 4, dtype=f64),
-                                                           torch.zeros(1, 1, dtype=f64)))
+    Jx, Ju = torch.autograd.functional.jacobian(task.ode, (torch.zeros(1, 4, dtype=f64), torch.zeros(1, 1, dtype=f64)))
     np.testing.assert_allclose(Jx[0, :, 0, :].numpy(), A, atol=1e-12)
     np.testing.assert_allclose(Ju[0, :, 0, :].numpy(), B, atol=1e-12)
 
@@ -216,8 +226,7 @@ def test_cartpole_upright_is_an_unstable_equilibrium():
     assert nxt[0, 2] > 0.01 and nxt[0, 3] > 0  # falls away from upright
     assert nxt[0, 1] < 0  # the cart recoils
     hanging = torch.tensor([[0.0, 0.0, math.pi, 0.0]], dtype=f64)
-    np.testing.assert_allclose(task.step(hanging, torch.zeros(1, 1, dtype=f64)).numpy(), hanging.numpy(),
-                               atol=1e-14)
+    np.testing.assert_allclose(task.step(hanging, torch.zeros(1, 1, dtype=f64)).numpy(), hanging.numpy(), atol=1e-14)
 
 
 def test_cartpole_ode_matches_independent_numpy():
@@ -257,7 +266,7 @@ def test_cartpole_batched_step_equals_per_row_step():
     x = 0.3 * torch.randn(16, 4, generator=g, dtype=f64)
     u = 7.0 * torch.randn(16, 1, generator=g, dtype=f64)
     batched = task.step(x, u)
-    rows = torch.cat([task.step(x[i:i + 1], u[i:i + 1]) for i in range(16)])
+    rows = torch.cat([task.step(x[i : i + 1], u[i : i + 1]) for i in range(16)])
     torch.testing.assert_close(batched, rows, rtol=0, atol=1e-15)
 
 
@@ -282,8 +291,9 @@ def test_cartpole_compiled_step_equals_the_torch_step(dtype, tol):
 def test_cartpole_step_does_not_clip():
     task = CartPole()
     x = torch.zeros(1, 4, dtype=f64)
-    assert not torch.equal(task.step(x, torch.tensor([[20.0]], dtype=f64)),
-                           task.step(x, torch.tensor([[7.0]], dtype=f64)))
+    assert not torch.equal(
+        task.step(x, torch.tensor([[20.0]], dtype=f64)), task.step(x, torch.tensor([[7.0]], dtype=f64))
+    )
     assert task.action_low.tolist() == [-7.0] and task.action_high.tolist() == [7.0]
 
 
@@ -291,8 +301,9 @@ def test_cartpole_stage_cost_by_hand():
     task = CartPole()
     s = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, 2.0, 0.1, -1.0], [0.5, 0.0, 0.0, 0.0]], dtype=f64)
     a = torch.tensor([[2.0], [-3.0], [0.0]], dtype=f64)
-    np.testing.assert_allclose(task.stage_cost(s, a).numpy(), [0.25 + 0.04, 0.25 + 4 + 0.01 + 1 + 0.09, 0.0],
-                               rtol=1e-14)
+    np.testing.assert_allclose(
+        task.stage_cost(s, a).numpy(), [0.25 + 0.04, 0.25 + 4 + 0.01 + 1 + 0.09, 0.0], rtol=1e-14
+    )
 
 
 def test_cartpole_M_is_positive_definite_for_any_theta():
@@ -322,8 +333,9 @@ def test_cartpole_cost_at_theta0():
     task = CartPole()
     assert task.theta0.dtype == f64 and task.theta0.shape == (17,)
     cost = task.cost(task.theta0[None])
-    torch.testing.assert_close(cost.stage_weight[0], torch.diag(torch.tensor([1, 1, 1, 1, 0.01], dtype=f64)),
-                               rtol=0, atol=1e-14)
+    torch.testing.assert_close(
+        cost.stage_weight[0], torch.diag(torch.tensor([1, 1, 1, 1, 0.01], dtype=f64)), rtol=0, atol=1e-14
+    )
     assert cost.stage_ref.tolist() == [[0.0] * 5] and cost.terminal_ref.tolist() == [[0.0] * 4]
     assert cost.constant.tolist() == [0.0]
     np.testing.assert_allclose(cost.terminal_weight[0].numpy(), task.terminal_weight(), rtol=1e-15)
@@ -335,7 +347,7 @@ def test_cartpole_cost_at_theta0():
 
 def test_cartpole_cost_is_differentiable():
     task = CartPole()
-    theta = (task.theta0 + 0.1 * torch.randn(17, dtype=f64, generator=torch.Generator().manual_seed(5)))
+    theta = task.theta0 + 0.1 * torch.randn(17, dtype=f64, generator=torch.Generator().manual_seed(5))
     theta = theta.expand(2, 17).clone().requires_grad_(True)
 
     def f(th):
@@ -374,8 +386,9 @@ def _cartpole_closed_loop(task, theta_c, steps):
     ref = np.array([theta_c, 0, 0, 0])
     s_par = cp.Parameter(4)
     x, u = cp.Variable((4, N + 1)), cp.Variable((1, N))
-    obj = g ** N * cp.quad_form(x[:, N] - ref, P) + sum(
-        g ** k * (cp.sum_squares(x[:, k] - ref) + 0.01 * cp.sum_squares(u[:, k])) for k in range(N))
+    obj = g**N * cp.quad_form(x[:, N] - ref, P) + sum(
+        g**k * (cp.sum_squares(x[:, k] - ref) + 0.01 * cp.sum_squares(u[:, k])) for k in range(N)
+    )
     cons = [x[:, 0] == s_par] + [x[:, k + 1] == A @ x[:, k] + B @ u[:, k] for k in range(N)]
     cons += [u <= 7, u >= -7]
     prob = cp.Problem(cp.Minimize(obj), cons)
@@ -499,8 +512,11 @@ def test_mpc_property_matches_an_independent_solve(name):
     c = task.cost(task.theta0[None])
     W, zr, xr = c.stage_weight[0].numpy(), c.stage_ref[0].numpy(), c.terminal_ref[0].numpy()
     x, u = cp.Variable((n, N + 1)), cp.Variable((m, N))
-    obj = c.constant.item() + g ** N * cp.quad_form(x[:, N] - xr, P) + sum(
-        g ** k * cp.quad_form(cp.hstack([x[:, k], u[:, k]]) - zr, W) for k in range(N))
+    obj = (
+        c.constant.item()
+        + g**N * cp.quad_form(x[:, N] - xr, P)
+        + sum(g**k * cp.quad_form(cp.hstack([x[:, k], u[:, k]]) - zr, W) for k in range(N))
+    )
     cons = [x[:, 0] == s0[0].numpy()] + [x[:, k + 1] == A @ x[:, k] + B @ u[:, k] for k in range(N)]
     if name == "cartpole":
         cons += [u <= 7, u >= -7]

@@ -30,8 +30,7 @@ def test_each_saturation_reading_against_a_hand_computation():
 def test_the_bound_is_on_the_noise_scale_when_normalised():
     scale = torch.tensor([10.0, 1.0, 0.1], dtype=DT)
     # componentwise: |g_i| <= bound * scale_i
-    torch.testing.assert_close(saturate(G, 1.0, "componentwise", scale)[0],
-                               torch.tensor([3.0, -1.0, 0.1], dtype=DT))
+    torch.testing.assert_close(saturate(G, 1.0, "componentwise", scale)[0], torch.tensor([3.0, -1.0, 0.1], dtype=DT))
     # norm: g / scale = (0.3, -4, 5) has length sqrt(41.09), scaled back
     u = torch.tensor([0.3, -4.0, 5.0], dtype=DT)
     torch.testing.assert_close(saturate(G, 1.0, "norm", scale)[0], u / u.norm() * scale)
@@ -75,8 +74,10 @@ def _real_explorers(name_a, name_b, saturation, scale):
 
     def value(s, th):
         return (th**2).sum(1) * 3.0 + (s * th[:, :2]).sum(1)
-    return [make_explorer(n, 0.05, value=value, datasets=[ds], scale=scale, saturation=saturation)
-            for n in (name_a, name_b)]
+
+    return [
+        make_explorer(n, 0.05, value=value, datasets=[ds], scale=scale, saturation=saturation) for n in (name_a, name_b)
+    ]
 
 
 @pytest.mark.parametrize("saturation", ["componentwise", "norm", "max"])

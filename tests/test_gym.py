@@ -17,9 +17,14 @@ from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
 IDS = {"torch_mpcrl/LQR-v0": "lqr", "torch_mpcrl/CartPendulum-v0": "cartpole"}
 #: what check_env may say about the paper's spaces: unbounded states (both) and inputs (LQR has none)
-BOX_ADVICE = ("Box action space minimum value is -infinity", "Box action space maximum value is infinity",
-              "recommend using a symmetric and normalized space", "Box observation space minimum value is -infinity",
-              "Box observation space maximum value is infinity", "is different from the unwrapped version")
+BOX_ADVICE = (
+    "Box action space minimum value is -infinity",
+    "Box action space maximum value is infinity",
+    "recommend using a symmetric and normalized space",
+    "Box observation space minimum value is -infinity",
+    "Box observation space maximum value is infinity",
+    "is different from the unwrapped version",
+)
 
 
 @pytest.mark.parametrize("env_id", list(IDS))
@@ -94,10 +99,18 @@ def test_lqr_through_gymnasium_learns_what_the_builtin_task_learns(kind):
     if kind == "list":
         envs = [gymnasium.make("torch_mpcrl/LQR-v0") for _ in agents]
     else:
-        envs = gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=len(agents),
-                                  vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})
-    task = from_gymnasium(envs, lqr.mpc, batch_length=40, continuing=True, theta_bounds=lqr.theta_bounds(),
-                          state_bounds=lqr.state_bounds(), name="lqr-gym")
+        envs = gymnasium.make_vec(
+            "torch_mpcrl/LQR-v0", num_envs=len(agents), vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}
+        )
+    task = from_gymnasium(
+        envs,
+        lqr.mpc,
+        batch_length=40,
+        continuing=True,
+        theta_bounds=lqr.theta_bounds(),
+        state_bounds=lqr.state_bounds(),
+        name="lqr-gym",
+    )
     torch_mpcrl.check_task(task)
     kw = dict(alpha=0.1, batch_length=40, p=10, max_samples=500)
     ref, ref_cost = _direct(make("lqr"), agents, 2, **kw)
@@ -111,8 +124,14 @@ def test_episodic_cart_pendulum_through_gymnasium_matches_the_builtin_task():
     """One batch = one episode of the env (truncated at its end): the final state is kept, as built in."""
     cart = make("cartpole", episode_length=12, p_step=4, exploitation_steps=6)
     envs = [gymnasium.make("torch_mpcrl/CartPendulum-v0", episode_length=12)]
-    task = from_gymnasium(envs, cart.mpc, batch_length=12, theta_bounds=cart.theta_bounds(),
-                          state_bounds=cart.state_bounds(), name="cart-gym")
+    task = from_gymnasium(
+        envs,
+        cart.mpc,
+        batch_length=12,
+        theta_bounds=cart.theta_bounds(),
+        state_bounds=cart.state_bounds(),
+        name="cart-gym",
+    )
     assert task.continuing is False
     agents = [AgentSpec("param", 0, 0.01)]
     kw = dict(alpha=0.005, batch_length=12, p=4, max_samples=100, update="batch")
@@ -147,13 +166,20 @@ def _integrator_mpc():
         ref = torch.cat([theta[:, :1], torch.zeros_like(theta[:, :1])], 1)
         return torch_mpcrl.QuadraticCost(eye, ref, eye[:, :1, :1], theta[:, :1], theta[:, 1])
 
-    return torch_mpcrl.MPC([[1.0]], [[1.0]], horizon=3, cost=cost, theta0=[0.0, 0.0], gamma=0.9,
-                           u_min=[-1.0], u_max=[1.0])
+    return torch_mpcrl.MPC(
+        [[1.0]], [[1.0]], horizon=3, cost=cost, theta0=[0.0, 0.0], gamma=0.9, u_min=[-1.0], u_max=[1.0]
+    )
 
 
 def _ends_task(n=2, **kw):
-    return from_gymnasium([_Ends() for _ in range(n)], _integrator_mpc(), batch_length=kw.pop("batch_length", 8),
-                          theta_bounds=([-1, -1], [1, 1]), state_bounds=([-3], [3]), **kw)
+    return from_gymnasium(
+        [_Ends() for _ in range(n)],
+        _integrator_mpc(),
+        batch_length=kw.pop("batch_length", 8),
+        theta_bounds=([-1, -1], [1, 1]),
+        state_bounds=([-3], [3]),
+        **kw,
+    )
 
 
 def test_stage_cost_is_minus_reward_and_resets_are_seeded():
@@ -207,29 +233,69 @@ def test_a_state_other_than_the_envs_last_observation_is_refused():
 
 def test_builtin_envs_can_be_moved_to_a_state():
     lqr = make("lqr")
-    task = from_gymnasium([gymnasium.make("torch_mpcrl/LQR-v0")], lqr.mpc, batch_length=10, continuing=True,
-                          theta_bounds=lqr.theta_bounds(), state_bounds=lqr.state_bounds())
+    task = from_gymnasium(
+        [gymnasium.make("torch_mpcrl/LQR-v0")],
+        lqr.mpc,
+        batch_length=10,
+        continuing=True,
+        theta_bounds=lqr.theta_bounds(),
+        state_bounds=lqr.state_bounds(),
+    )
     task.initial_state(1)
     s = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
     a = torch.tensor([[0.1, 0.0]], dtype=torch.float64)
     torch.testing.assert_close(task.step(s, a), lqr.step(s, a), rtol=0, atol=1e-15)
 
 
-@pytest.mark.parametrize("build, error, message", [
-    (lambda: from_gymnasium(gymnasium.make("torch_mpcrl/CartPendulum-v0"), make("lqr").mpc, batch_length=5,
-                            theta_bounds=make("lqr").theta_bounds(), state_bounds=make("lqr").state_bounds()),
-     ValueError, "is not a Box of 2 entries"),
-    (lambda: from_gymnasium(gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=2), make("lqr").mpc, batch_length=5,
-                            theta_bounds=make("lqr").theta_bounds(), state_bounds=make("lqr").state_bounds()),
-     ValueError, "autoreset_mode"),
-    (lambda: from_gymnasium([], make("lqr").mpc, batch_length=5, theta_bounds=([0], [1]), state_bounds=([0], [1])),
-     TypeError, "non-empty list"),
-    (lambda: from_gymnasium([_Ends()], torch.nn.Linear(1, 1), batch_length=5, theta_bounds=([0], [1]),
-                            state_bounds=([0], [1])), TypeError, "torch_mpcrl.MPC"),
-    (lambda: _ends_task(batch_length=1), ValueError, "batch_length must be an integer >= 2"),
-    (lambda: from_gymnasium([_Ends()], _integrator_mpc(), batch_length=5, theta_bounds=([0], [1]),
-                            state_bounds=([0], [1])), ValueError, "theta_bounds[0] must have 2 entries"),
-])
+@pytest.mark.parametrize(
+    "build, error, message",
+    [
+        (
+            lambda: from_gymnasium(
+                gymnasium.make("torch_mpcrl/CartPendulum-v0"),
+                make("lqr").mpc,
+                batch_length=5,
+                theta_bounds=make("lqr").theta_bounds(),
+                state_bounds=make("lqr").state_bounds(),
+            ),
+            ValueError,
+            "is not a Box of 2 entries",
+        ),
+        (
+            lambda: from_gymnasium(
+                gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=2),
+                make("lqr").mpc,
+                batch_length=5,
+                theta_bounds=make("lqr").theta_bounds(),
+                state_bounds=make("lqr").state_bounds(),
+            ),
+            ValueError,
+            "autoreset_mode",
+        ),
+        (
+            lambda: from_gymnasium(
+                [], make("lqr").mpc, batch_length=5, theta_bounds=([0], [1]), state_bounds=([0], [1])
+            ),
+            TypeError,
+            "non-empty list",
+        ),
+        (
+            lambda: from_gymnasium(
+                [_Ends()], torch.nn.Linear(1, 1), batch_length=5, theta_bounds=([0], [1]), state_bounds=([0], [1])
+            ),
+            TypeError,
+            "torch_mpcrl.MPC",
+        ),
+        (lambda: _ends_task(batch_length=1), ValueError, "batch_length must be an integer >= 2"),
+        (
+            lambda: from_gymnasium(
+                [_Ends()], _integrator_mpc(), batch_length=5, theta_bounds=([0], [1]), state_bounds=([0], [1])
+            ),
+            ValueError,
+            "theta_bounds[0] must have 2 entries",
+        ),
+    ],
+)
 def test_from_gymnasium_refuses_what_it_cannot_use(build, error, message):
     with pytest.raises(error) as info:
         build()
@@ -243,13 +309,18 @@ def test_initial_state_needs_one_env_per_agent():
 
 def test_train_on_a_gymnasium_task_and_resume_exactly(tmp_path):
     """Episodic gymnasium task through torch_mpcrl.train: a run stopped after batch 1 resumes to the same result."""
+
     def task():
-        return _ends_task(n=2, batch_length=8, defaults=torch_mpcrl.TaskDefaults(
-            total_batches=3, exploitation_steps=4, p_step=3, alpha=0.05))
+        return _ends_task(
+            n=2,
+            batch_length=8,
+            defaults=torch_mpcrl.TaskDefaults(total_batches=3, exploitation_steps=4, p_step=3, alpha=0.05),
+        )
 
     full = torch_mpcrl.train(task(), explore="param", seeds=2, logdir=tmp_path / "a", progress=False)
-    part = torch_mpcrl.train(task(), explore="param", seeds=2, logdir=tmp_path / "b", progress=False,
-                             save_every=1, batches=1)
+    part = torch_mpcrl.train(
+        task(), explore="param", seeds=2, logdir=tmp_path / "b", progress=False, save_every=1, batches=1
+    )
     # continue the 1-batch run's checkpoint as a 3-batch run: same config but for batches
     import json
 
@@ -262,8 +333,9 @@ def test_train_on_a_gymnasium_task_and_resume_exactly(tmp_path):
     ckpt["args"] = cfg
     torch.save(ckpt, ckpt_path)
     ckpt_path.with_name(ckpt_path.name + ".sha256").unlink()  # edited by hand: its checksum no longer holds
-    resumed = torch_mpcrl.train(task(), explore="param", seeds=2, logdir=tmp_path / "b", progress=False,
-                                save_every=1, resume=part.run_dir)
+    resumed = torch_mpcrl.train(
+        task(), explore="param", seeds=2, logdir=tmp_path / "b", progress=False, save_every=1, resume=part.run_dir
+    )
     for a, b in zip(full.records, resumed.records):
         assert a["theta"] == pytest.approx(b["theta"], abs=1e-12, rel=0)
         assert a["exploration_cost"] == pytest.approx(b["exploration_cost"], abs=1e-12, rel=0)

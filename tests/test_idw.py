@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from torch_mpcrl.idw import IDWVariance, augment, squared_distances, rule_27, sums_27
+from torch_mpcrl.idw import IDWVariance, augment, rule_27, squared_distances, sums_27
 
 WEIGHTINGS = ["exp", "inverse"]
 

@@ -28,8 +28,17 @@ def _with_backend(task, backend):
         A, B = task.prediction_model()
         lo, hi = task.action_low, task.action_high  # the bounds the task's own MPC has (None: unbounded)
         bounds = {} if lo is None else dict(u_min=lo.numpy(), u_max=hi.numpy())
-        task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
-                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
+        task.__dict__["mpc"] = MPC(
+            A,
+            B,
+            horizon=task.horizon,
+            cost=task.cost,
+            theta0=task.theta0,
+            theta_names=task.theta_names,
+            gamma=task.gamma,
+            backend=backend,
+            **bounds,
+        )
     return task
 
 
@@ -96,8 +105,9 @@ def test_lqr_value_action_q_match_cvxpy(lqr):
         assert q[i].item() == pytest.approx(q_ref, rel=1e-7, abs=1e-9)
 
 
-FALLING = torch.tensor([[-1.0, 0.2, 0.12, 0.5], [0.5, -0.3, -0.12, -0.5], [-0.5, 0.0, 0.1, 0.5]],
-                       dtype=DT)  # states from which the MPC saturates |u| <= 7
+FALLING = torch.tensor(
+    [[-1.0, 0.2, 0.12, 0.5], [0.5, -0.3, -0.12, -0.5], [-0.5, 0.0, 0.1, 0.5]], dtype=DT
+)  # states from which the MPC saturates |u| <= 7
 
 
 @pytest.mark.parametrize("active", [False, True])
@@ -113,8 +123,7 @@ def test_cartpole_value_action_q_match_cvxpy(cartpole, active):
     active_case, active = active, 0
     for i in range(3):
         v_ref, u_ref = reference(cartpole, states[i].numpy(), thetas[i], u_min=-7.0, u_max=7.0)
-        q_ref, _ = reference(cartpole, states[i].numpy(), thetas[i], action=actions[i].numpy(),
-                             u_min=-7.0, u_max=7.0)
+        q_ref, _ = reference(cartpole, states[i].numpy(), thetas[i], action=actions[i].numpy(), u_min=-7.0, u_max=7.0)
         assert sol.value[i].item() == pytest.approx(v_ref, rel=1e-6)
         np.testing.assert_allclose(sol.action[i].detach().numpy(), u_ref, rtol=1e-5, atol=1e-6)
         assert q[i].item() == pytest.approx(q_ref, rel=1e-6)
@@ -141,14 +150,16 @@ def test_unconstrained_lqr_against_condensed_closed_form(lqr):
     W, z_ref, P, x_ref, V0 = (t[0].detach().numpy() for t in lqr.cost(theta[None]))
     # x_k = Phi_k s + Gam_k U: stack the weighted residuals as a least-squares problem
     Phi = [np.linalg.matrix_power(A, k) for k in range(N + 1)]
-    Gam = [np.hstack([np.linalg.matrix_power(A, k - 1 - j) @ B if j < k else np.zeros((n, m))
-                      for j in range(N)]) for k in range(N + 1)]
+    Gam = [
+        np.hstack([np.linalg.matrix_power(A, k - 1 - j) @ B if j < k else np.zeros((n, m)) for j in range(N)])
+        for k in range(N + 1)
+    ]
     Wh, Ph = np.linalg.cholesky(W).T, np.linalg.cholesky(P).T
     s = rng.normal(size=2)
     rows, rhs = [], []
     for k in range(N):
         Sel = np.zeros((m, N * m))
-        Sel[:, k * m:(k + 1) * m] = np.eye(m)
+        Sel[:, k * m : (k + 1) * m] = np.eye(m)
         Mk = np.vstack([Gam[k], Sel])
         rows.append(np.sqrt(g**k) * Wh @ Mk)
         rhs.append(np.sqrt(g**k) * Wh @ (z_ref - np.concatenate([Phi[k] @ s, np.zeros(m)])))
@@ -177,9 +188,16 @@ def test_batch_of_theta_rows_equals_single_solves(cartpole):
 def test_diffcp_backend_agrees_with_native(cartpole):
     rng = np.random.default_rng(5)
     states = cartpole_states(2, rng, 0.04)
-    ref = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
-              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              backend="diffcp")
+    ref = MPC(
+        *cartpole.prediction_model(),
+        horizon=cartpole.horizon,
+        cost=cartpole.cost,
+        theta0=cartpole.theta0,
+        gamma=cartpole.gamma,
+        u_min=[-7.0],
+        u_max=[7.0],
+        backend="diffcp",
+    )
     a = ref(states)
     b = cartpole.mpc(states)
     torch.testing.assert_close(a.value, b.value, rtol=1e-6, atol=1e-6)
@@ -212,7 +230,7 @@ def test_value_and_q_gradients_match_finite_differences(task_name, lqr, cartpole
     else:
         s = FALLING[0]  # bounds active
     theta = perturbed_theta(task, rng, 0.05).requires_grad_(True)
-    a = (mpc(s, theta=theta).action.detach() + 0.2)
+    a = mpc(s, theta=theta).action.detach() + 0.2
     if task_name == "cartpole":
         a = a.clamp(-6.9, 6.9)
     s_ = s.clone().requires_grad_(True)
@@ -235,15 +253,16 @@ def test_policy_gradient_matches_finite_differences(task_name, lqr, cartpole):
     task = lqr if task_name == "lqr" else cartpole
     mpc = task.mpc
     rng = np.random.default_rng(7)
-    s = (torch.tensor(rng.normal(scale=0.5, size=2), dtype=DT) if task_name == "lqr"
-         else cartpole_states(1, rng, 0.02)[0])
+    s = (
+        torch.tensor(rng.normal(scale=0.5, size=2), dtype=DT)
+        if task_name == "lqr"
+        else cartpole_states(1, rng, 0.02)[0]
+    )
     theta = perturbed_theta(task, rng, 0.05).requires_grad_(True)
     u0 = mpc.policy(s, theta=theta)
-    jac = torch.stack([torch.autograd.grad(u0[j], theta, retain_graph=True)[0]
-                       for j in range(u0.numel())])
+    jac = torch.stack([torch.autograd.grad(u0[j], theta, retain_graph=True)[0] for j in range(u0.numel())])
     th = theta.detach()
-    fd = torch.stack([central_difference(lambda t: mpc.policy(s, theta=t)[j], th, 1e-5)
-                      for j in range(u0.numel())])
+    fd = torch.stack([central_difference(lambda t: mpc.policy(s, theta=t)[j], th, 1e-5) for j in range(u0.numel())])
     assert_rel(jac, fd)
 
 
@@ -251,8 +270,7 @@ def test_value_gradcheck_float64(lqr):
     mpc = lqr.mpc
     s = torch.tensor([[0.3, -0.2], [0.1, 0.4]], dtype=DT, requires_grad=True)
     theta = lqr.theta0.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda t, x: mpc.value(x, theta=t), (theta, s),
-                                    eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(lambda t, x: mpc.value(x, theta=t), (theta, s), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
 # ---------------------------------------------------- soft constraints, errors
@@ -267,8 +285,7 @@ def test_soft_state_constraint_and_storage_term():
         return QuadraticCost(eye, z_ref, eye[:, :1, :1], theta[:, :1], torch.zeros(b, dtype=DT))
 
     soft = SoftConstraints(C=[[1.0]], D=[[0.0]], e=[0.2], psi=[3.0])
-    mpc = MPC(A, B, horizon=3, cost=cost, theta0=[1.0], gamma=0.9, soft=soft,
-              storage=lambda th, s: 0.5 * s[:, 0])
+    mpc = MPC(A, B, horizon=3, cost=cost, theta0=[1.0], gamma=0.9, soft=soft, storage=lambda th, s: 0.5 * s[:, 0])
     s = torch.tensor([[0.0]], dtype=DT)
     x, u, sig = cp.Variable(4), cp.Variable(3), cp.Variable(3, nonneg=True)
     obj = sum(0.9**k * (cp.square(x[k] - 1.0) + cp.square(u[k])) + 3.0 * sig[k] for k in range(3))
@@ -312,8 +329,10 @@ def test_array_likes_are_taken_and_other_types_refused(lqr):
     ref = mpc.value(torch.tensor([[0.1, -0.2]], dtype=DT))
     torch.testing.assert_close(mpc.value(np.array([[0.1, -0.2]])), ref)  # numpy
     torch.testing.assert_close(mpc.value([[0.1, -0.2]]), ref)  # nested lists
-    torch.testing.assert_close(mpc.q_value([0.1, -0.2], np.array([0.3, 0.0])),
-                               mpc.q_value(torch.tensor([0.1, -0.2], dtype=DT), torch.tensor([0.3, 0.0], dtype=DT)))
+    torch.testing.assert_close(
+        mpc.q_value([0.1, -0.2], np.array([0.3, 0.0])),
+        mpc.q_value(torch.tensor([0.1, -0.2], dtype=DT), torch.tensor([0.3, 0.0], dtype=DT)),
+    )
     for bad in ("0.1", None, np.array(["a", "b"]), {"s": 1}):
         with pytest.raises(TypeError, match="state must be a torch.Tensor or an array of numbers"):
             mpc(bad)
@@ -331,8 +350,13 @@ def test_not_positive_definite_stage_weight_raises():
     def cost(theta):
         b = theta.shape[0]
         W = torch.diag(torch.tensor([1.0, -1.0], dtype=DT)).expand(b, 2, 2)
-        return QuadraticCost(W, torch.zeros(b, 2, dtype=DT), torch.eye(1, dtype=DT).expand(b, 1, 1),
-                             torch.zeros(b, 1, dtype=DT), torch.zeros(b, dtype=DT))
+        return QuadraticCost(
+            W,
+            torch.zeros(b, 2, dtype=DT),
+            torch.eye(1, dtype=DT).expand(b, 1, 1),
+            torch.zeros(b, 1, dtype=DT),
+            torch.zeros(b, dtype=DT),
+        )
 
     mpc = MPC([[1.0]], [[1.0]], horizon=2, cost=cost, theta0=[0.0])
     with pytest.raises(ValueError, match=r"not positive definite in batch rows \[0\]"):
@@ -340,9 +364,16 @@ def test_not_positive_definite_stage_weight_raises():
 
 
 def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
-    mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
-              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"max_iter": 1, "active_set_iterations": 0, "fallback": "ipm"})
+    mpc = MPC(
+        *cartpole.prediction_model(),
+        horizon=cartpole.horizon,
+        cost=cartpole.cost,
+        theta0=cartpole.theta0,
+        gamma=cartpole.gamma,
+        u_min=[-7.0],
+        u_max=[7.0],
+        solver_options={"max_iter": 1, "active_set_iterations": 0, "fallback": "ipm"},
+    )
     near_upright = cartpole_states(2, np.random.default_rng(8), 0.01)
     states = torch.cat([near_upright, FALLING[:1]])  # only the falling row needs iterations
     with pytest.raises(MPCSolveError, match=r"batch rows 2 \(max_iter\)") as err:
@@ -354,9 +385,16 @@ def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
 
 
 def test_retry_with_a_larger_iteration_limit_recovers(cartpole):
-    mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
-              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"max_iter": 6, "active_set_iterations": 0, "fallback": "ipm"})
+    mpc = MPC(
+        *cartpole.prediction_model(),
+        horizon=cartpole.horizon,
+        cost=cartpole.cost,
+        theta0=cartpole.theta0,
+        gamma=cartpole.gamma,
+        u_min=[-7.0],
+        u_max=[7.0],
+        solver_options={"max_iter": 6, "active_set_iterations": 0, "fallback": "ipm"},
+    )
     sol = mpc(FALLING)  # the interior point needs more than 6 but at most 24 iterations
     ref = cartpole.mpc(FALLING)
     assert mpc.solver_stats == {"retries": 1, "failures": 0}

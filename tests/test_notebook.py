@@ -20,8 +20,14 @@ NOTEBOOK = ROOT / "notebooks" / "analysis.ipynb"
 
 def train(logdir: Path, *argv: str) -> Path:
     """One train.py run into an empty logdir; returns its run folder."""
-    subprocess.run([sys.executable, str(ROOT / "train.py"), "--env", "lqr", *argv, "--no-progress",
-                    "--logdir", str(logdir)], cwd=ROOT, check=True, capture_output=True, text=True, timeout=300)
+    subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--env", "lqr", *argv, "--no-progress", "--logdir", str(logdir)],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     (run_dir,) = logdir.iterdir()
     return run_dir
 
@@ -30,9 +36,15 @@ def pin_kernel(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Make kernel "python3" this interpreter: a kernelspec first on JUPYTER_PATH."""
     spec = tmp_path / "jupyter" / "kernels" / "python3"
     spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "Python 3 (test)", "language": "python"}))
+    (spec / "kernel.json").write_text(
+        json.dumps(
+            {
+                "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+                "display_name": "Python 3 (test)",
+                "language": "python",
+            }
+        )
+    )
     monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jupyter"))
 
 
@@ -42,8 +54,9 @@ def test_stored_notebook_is_generated_and_has_no_outputs():
     spec.loader.exec_module(make_analysis)
     stored = nbformat.read(NOTEBOOK, as_version=4)
     nbformat.validate(stored)
-    assert [c.source for c in stored.cells] == [c.source for c in make_analysis.build().cells], \
+    assert [c.source for c in stored.cells] == [c.source for c in make_analysis.build().cells], (
         "analysis.ipynb is stale: run python notebooks/make_analysis.py"
+    )
     assert all(not c.get("outputs") and c.get("execution_count") is None for c in stored.cells if c.cell_type == "code")
     first = stored.cells[0]
     assert first.cell_type == "code" and "RUN_DIRS" in first.source and "TORCH_MPCRL_RUNS" in first.source
@@ -57,8 +70,9 @@ def test_notebook_runs_on_short_runs(tmp_path, monkeypatch):
     monkeypatch.delenv("MPLBACKEND", raising=False)
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=240,
-                                     resources={"metadata": {"path": str(NOTEBOOK.parent)}})
+    client = nbclient.NotebookClient(
+        nb, kernel_name="python3", timeout=240, resources={"metadata": {"path": str(NOTEBOOK.parent)}}
+    )
     client.execute()  # raises CellExecutionError on the first failing cell
 
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
@@ -79,9 +93,23 @@ def test_notebook_draws_a_users_run_found_from_the_working_directory(tmp_path, m
     that working directory, not from notebooks/; what needs a built-in task is skipped with a note."""
     work = tmp_path / "work"
     work.mkdir()
-    subprocess.run([sys.executable, str(ROOT / "examples" / "mass_spring.py"), "--batches", "2",
-                    "--episode-length", "10", "--seeds", "1"], cwd=work, check=True, capture_output=True,
-                   text=True, timeout=600)
+    subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "mass_spring.py"),
+            "--batches",
+            "2",
+            "--episode-length",
+            "10",
+            "--seeds",
+            "1",
+        ],
+        cwd=work,
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     (run_dir,) = (work / "runs").iterdir()
     pin_kernel(tmp_path, monkeypatch)
     monkeypatch.setenv("TORCH_MPCRL_RUNS", "runs:nowhere")
@@ -89,8 +117,9 @@ def test_notebook_draws_a_users_run_found_from_the_working_directory(tmp_path, m
     monkeypatch.delenv("MPLBACKEND", raising=False)
 
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=240,
-                                     resources={"metadata": {"path": str(NOTEBOOK.parent)}})
+    client = nbclient.NotebookClient(
+        nb, kernel_name="python3", timeout=240, resources={"metadata": {"path": str(NOTEBOOK.parent)}}
+    )
     client.execute()
 
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]

@@ -52,8 +52,12 @@ def test_td_update_equals_a_hand_computation():
     s1 = task.step(s0, a0)
     delta = task.stage_cost(s0, a0) + task.gamma * mpc.value(s1, theta=th0) - mpc.q_value(s0, a0, theta=th0)
     eps = 1e-6
-    grad = torch.stack([(mpc.q_value(s0, a0, theta=th0 + eps * e) - mpc.q_value(s0, a0, theta=th0 - eps * e))[0]
-                        / (2 * eps) for e in torch.eye(th0.numel(), dtype=DT)])
+    grad = torch.stack(
+        [
+            (mpc.q_value(s0, a0, theta=th0 + eps * e) - mpc.q_value(s0, a0, theta=th0 - eps * e))[0] / (2 * eps)
+            for e in torch.eye(th0.numel(), dtype=DT)
+        ]
+    )
     expected = th0 + 0.1 * delta.detach()[0] * grad
     # run only the first step of the batch
     tr.b = 1
@@ -83,8 +87,13 @@ def test_variance_explorer_follows_the_saturated_idw_gradient():
     s_low, s_high = task.state_bounds()
     ds = IDWVariance(torch.cat([low, s_low]), torch.cat([high, s_high]))
     gen = torch.Generator().manual_seed(3)
-    pts = torch.cat([task.theta0 + 0.1 * torch.randn(20, 5, generator=gen, dtype=DT),
-                     0.2 * torch.randn(20, 2, generator=gen, dtype=DT)], 1)
+    pts = torch.cat(
+        [
+            task.theta0 + 0.1 * torch.randn(20, 5, generator=gen, dtype=DT),
+            0.2 * torch.randn(20, 2, generator=gen, dtype=DT),
+        ],
+        1,
+    )
     ds.add(pts, 5.0 * torch.rand(20, generator=gen, dtype=DT))
     sigma = 1.0  # the bound 2 sigma saturates some components, not all
     ex = VarianceExploration(sigma, lambda s, th: mpc.value(s, theta=th), [ds])
@@ -108,8 +117,16 @@ def test_variance_explorer_follows_the_saturated_idw_gradient():
 
 def test_an_agent_is_the_same_alone_and_in_lockstep():
     alone = short_trainer("lqr", [AgentSpec("variance", 1, 0.1)], alpha=0.1)
-    crowd = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("variance", 0, 0.1),
-                                  AgentSpec("variance", 1, 0.1), AgentSpec("action", 1, 0.1)], alpha=0.1)
+    crowd = short_trainer(
+        "lqr",
+        [
+            AgentSpec("param", 0, 0.1),
+            AgentSpec("variance", 0, 0.1),
+            AgentSpec("variance", 1, 0.1),
+            AgentSpec("action", 1, 0.1),
+        ],
+        alpha=0.1,
+    )
     for _ in range(3):
         alone.run_batch()
         crowd.run_batch()
@@ -163,7 +180,7 @@ def test_variance_gradient_over_the_previous_batch_states():
     tr.run_batch()
     assert tr.previous_states.shape == (1, 12, 4)
     tr.run_batch()
-    (ex, _), = tr.groups.values()
+    ((ex, _),) = tr.groups.values()
     assert ex.last_gradient is not None and bool((ex.last_gradient != 0).any())
 
 
@@ -193,8 +210,9 @@ def _hand_td_run(task, alpha, b, batches, update):
 
 @pytest.mark.parametrize("update", ["step", "batch"])
 def test_sgd_optimiser_is_equation_14(update):
-    tr = LockstepQLearning(make("lqr"), [AgentSpec("none", 0, 0.0)], alpha=0.05, batch_length=6, p=2,
-                           update=update, optimizer="sgd")
+    tr = LockstepQLearning(
+        make("lqr"), [AgentSpec("none", 0, 0.0)], alpha=0.05, batch_length=6, p=2, update=update, optimizer="sgd"
+    )
     for _ in range(3):
         tr.run_batch()
     expected = _hand_td_run(make("lqr"), 0.05, 6, 3, update)
@@ -204,34 +222,45 @@ def test_sgd_optimiser_is_equation_14(update):
 
 def test_gauss_newton_step_is_a_regularised_least_squares_solve():
     import numpy as np
+
     from torch_mpcrl.training.qlearning import gauss_newton_step
+
     gen = torch.Generator().manual_seed(0)
     grads, deltas = torch.randn(2, 9, 4, generator=gen, dtype=DT), torch.randn(2, 9, generator=gen, dtype=DT)
     d = gauss_newton_step(grads, deltas, 1e-3)
     for a in range(2):
         g = grads[a].numpy()
         lam = 1e-3 * np.trace(g.T @ g) / 4
-        ref = np.linalg.lstsq(np.vstack([g, math.sqrt(lam) * np.eye(4)]), np.r_[deltas[a].numpy(), np.zeros(4)],
-                              rcond=None)[0]
+        ref = np.linalg.lstsq(
+            np.vstack([g, math.sqrt(lam) * np.eye(4)]), np.r_[deltas[a].numpy(), np.zeros(4)], rcond=None
+        )[0]
         np.testing.assert_allclose(d[a].numpy(), ref, rtol=1e-10, atol=1e-12)
     # rank-deficient without regularisation: the minimum-norm solution
     low_rank = grads[:, :2]
     d0 = gauss_newton_step(low_rank, deltas[:, :2], 0.0)
-    np.testing.assert_allclose(d0[0].numpy(), np.linalg.lstsq(low_rank[0].numpy(), deltas[0, :2].numpy(),
-                                                              rcond=None)[0], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(
+        d0[0].numpy(), np.linalg.lstsq(low_rank[0].numpy(), deltas[0, :2].numpy(), rcond=None)[0], rtol=1e-8, atol=1e-10
+    )
 
 
 def test_trainer_gauss_newton_boundary_matches_lstsq():
     import numpy as np
-    tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("action", 1, 0.1)], alpha=0.5,
-                       update="gauss-newton", gn_regularisation=1e-4)
+
+    tr = short_trainer(
+        "lqr",
+        [AgentSpec("param", 0, 0.1), AgentSpec("action", 1, 0.1)],
+        alpha=0.5,
+        update="gauss-newton",
+        gn_regularisation=1e-4,
+    )
     th0 = tr.theta_tilde.clone()
     tr.run_batch()
     for a in range(2):
         g, delta = tr.last_grad_q[a].numpy(), tr.last_td[a].numpy()
         lam = 1e-4 * np.trace(g.T @ g) / g.shape[1]
-        d = np.linalg.lstsq(np.vstack([g, math.sqrt(lam) * np.eye(g.shape[1])]),
-                            np.r_[delta, np.zeros(g.shape[1])], rcond=None)[0]
+        d = np.linalg.lstsq(
+            np.vstack([g, math.sqrt(lam) * np.eye(g.shape[1])]), np.r_[delta, np.zeros(g.shape[1])], rcond=None
+        )[0]
         np.testing.assert_allclose(tr.theta_tilde[a].numpy(), th0[a].numpy() + 0.5 * d, rtol=1e-9, atol=1e-11)
 
 
@@ -239,8 +268,9 @@ def test_trainer_gauss_newton_boundary_matches_lstsq():
 def test_agents_stay_independent_under_per_element_optimisers(optimizer):
     kw = {"alpha": 0.01, "optimizer": optimizer}
     alone = short_trainer("lqr", [AgentSpec("param", 1, 0.1)], **kw)
-    crowd = short_trainer("lqr", [AgentSpec("action", 0, 0.1), AgentSpec("param", 1, 0.1),
-                                  AgentSpec("variance", 2, 0.1)], **kw)
+    crowd = short_trainer(
+        "lqr", [AgentSpec("action", 0, 0.1), AgentSpec("param", 1, 0.1), AgentSpec("variance", 2, 0.1)], **kw
+    )
     sgd = short_trainer("lqr", [AgentSpec("param", 1, 0.1)], alpha=0.01)
     for _ in range(3):
         alone.run_batch(), crowd.run_batch(), sgd.run_batch()
@@ -250,9 +280,14 @@ def test_agents_stay_independent_under_per_element_optimisers(optimizer):
 
 def test_optimiser_and_scheduler_state_resume_exactly():
     def make_trainer():
-        return short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("variance", 1, 0.1)], alpha=0.01,
-                             optimizer="adam",
-                             lr_scheduler=lambda opt: torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.5))
+        return short_trainer(
+            "lqr",
+            [AgentSpec("param", 0, 0.1), AgentSpec("variance", 1, 0.1)],
+            alpha=0.01,
+            optimizer="adam",
+            lr_scheduler=lambda opt: torch.optim.lr_scheduler.StepLR(opt, 1, gamma=0.5),
+        )
+
     tr = make_trainer()
     tr.run_batch(), tr.run_batch()
     sd = tr.state_dict()
@@ -290,8 +325,9 @@ def test_a_non_finite_step_update_stops_the_batch_and_restores_it(monkeypatch, p
     tests/test_sharp_edges.py.)"""
     from torch_mpcrl.training.steps import StepSolves
 
-    tr = short_trainer("lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.1)], update="step",
-                       project_bounds=project_bounds)
+    tr = short_trainer(
+        "lqr", [AgentSpec("param", 0, 0.1), AgentSpec("param", 1, 0.1)], update="step", project_bounds=project_bounds
+    )
     tr.run_batch()
     before = tr.theta_tilde.clone()
     real, calls = StepSolves.values, {"n": 0}

@@ -27,14 +27,12 @@ def random_qp(seed: int, n: int = 6, m_eq: int = 2, m_in: int = 5):
 
 def sample(rng, n=6, m_eq=2, m_in=5):
     F = rng.normal(size=(n, n))
-    return (F @ F.T + 0.5 * np.eye(n), rng.normal(size=n), rng.normal(size=m_eq),
-            rng.uniform(0.0, 1.0, size=m_in))
+    return (F @ F.T + 0.5 * np.eye(n), rng.normal(size=n), rng.normal(size=m_eq), rng.uniform(0.0, 1.0, size=m_in))
 
 
 def test_primal_and_duals_match_clarabel():
     prob, params, x, eq, ineq, rng = random_qp(0)
-    layer = CvxpyLayer(prob, params, [x, eq.dual_variables[0], ineq.dual_variables[0]],
-                       solver=NativeQP())
+    layer = CvxpyLayer(prob, params, [x, eq.dual_variables[0], ineq.dual_variables[0]], solver=NativeQP())
     values = [sample(rng) for _ in range(6)]
     batch = [torch.tensor(np.stack(v), dtype=DT) for v in zip(*values)]
     xs, ys, zs = layer(*batch)

@@ -52,8 +52,9 @@ def test_problem_without_constraints_matches_clarabel_and_finite_differences():
     assert status == "optimal"
     np.testing.assert_allclose(sol.numpy(), x.value, rtol=1e-7, atol=1e-9)
     Qt, ct = t(Q0).requires_grad_(True), t(c0).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda Q_, c_: layer((Q_ + Q_.T) / 2, c_)[0], (Qt, ct),
-                                    eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.gradcheck(
+        lambda Q_, c_: layer((Q_ + Q_.T) / 2, c_)[0], (Qt, ct), eps=1e-6, atol=1e-6, rtol=1e-4
+    )
 
 
 def test_singular_hessian_without_constraints_solved_or_unbounded():

@@ -21,14 +21,32 @@ ray = pytest.importorskip("ray")
 pytest.importorskip("ray.tune")
 
 import train  # noqa: E402
-from torch_mpcrl.training import OptionsError, TrainOptions  # noqa: E402
+from torch_mpcrl.training import (  # noqa: E402
+    AgentSpec,  # noqa: E402
+    OptionsError,
+    TrainOptions,
+)
 from torch_mpcrl.training.cluster import split_groups  # noqa: E402
-from torch_mpcrl.training import AgentSpec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 # 3 agents (the paper's explorers, one seed), 6 batches of 20 steps; groups of 2: g000 = variance, param; g001 = action
-ARGS = ["--env", "lqr", "--explore", "all", "--seeds", "1", "--batches", "6", "--task-option", "batch_length=20",
-        "--p", "5", "--save-every", "1", "--no-progress"]
+ARGS = [
+    "--env",
+    "lqr",
+    "--explore",
+    "all",
+    "--seeds",
+    "1",
+    "--batches",
+    "6",
+    "--task-option",
+    "batch_length=20",
+    "--p",
+    "5",
+    "--save-every",
+    "1",
+    "--no-progress",
+]
 GROUPS = ["--agents-per-worker", "2"]
 TIMEOUT = 240.0  # seconds any one wait may take
 
@@ -59,12 +77,16 @@ def assert_same_results(ref: Path, got: Path) -> None:
     a, b = results(ref), results(got)
     assert a.keys() == b.keys() and a["complete"] and b["complete"]
     assert (a["env"], a["theta_names"], a["settings"]) == (b["env"], b["theta_names"], b["settings"])
-    assert [r["name"] for r in a["agents"]] == [r["name"] for r in b["agents"]] == \
-        ["variance_seed0", "param_seed0", "action_seed0"]
+    assert (
+        [r["name"] for r in a["agents"]]
+        == [r["name"] for r in b["agents"]]
+        == ["variance_seed0", "param_seed0", "action_seed0"]
+    )
     for x, y in zip(a["agents"], b["agents"]):
         assert x.keys() == y.keys()
-        assert {k: v for k, v in x.items() if k not in ("theta", "exploration_cost", "exploitation_cost")} == \
-            {k: v for k, v in y.items() if k not in ("theta", "exploration_cost", "exploitation_cost")}
+        assert {k: v for k, v in x.items() if k not in ("theta", "exploration_cost", "exploitation_cost")} == {
+            k: v for k, v in y.items() if k not in ("theta", "exploration_cost", "exploitation_cost")
+        }
         # the batched MPC's last bits depend on the batch size (about 1e-16 here), nothing else may differ
         np.testing.assert_allclose(y["theta"], x["theta"], rtol=0, atol=1e-12)
         for key in ("exploration_cost", "exploitation_cost"):
@@ -80,8 +102,13 @@ def tensorboard_steps(run_dir: Path, agent: str) -> list[int]:
 
 
 def cli(*argv) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *argv],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_for(condition, proc: subprocess.Popen | None = None, timeout: float = TIMEOUT):
@@ -127,7 +154,9 @@ def test_split_and_option_checks():
     TrainOptions(ray="", agents_per_worker=3), TrainOptions(ray=None)
     with pytest.raises(OptionsError) as err:
         TrainOptions(ray="", agents_per_worker=0)
-    assert err.value.render(lambda n: "--" + n.replace("_", "-")) == "--agents-per-worker must be an integer >= 1; got 0"
+    assert (
+        err.value.render(lambda n: "--" + n.replace("_", "-")) == "--agents-per-worker must be an integer >= 1; got 0"
+    )
     assert train.parse_args(["--env", "lqr", "--ray", "--agents-per-worker", "3"])[1].ray == ""
     assert train.parse_args(["--env", "lqr", "--ray", "auto"])[1].ray == "auto"
     assert train.parse_args(["--env", "lqr"])[1].ray is None
@@ -208,10 +237,37 @@ def test_a_failing_group_stops_the_run_without_retries(address, tmp_path, capsys
 
 def test_a_sweep_of_open_choices_equals_one_local_run_per_choice(address, tmp_path, capsys):
     # variance, 2 seeds, alpha 0.1 and 0.05: 4 agents, groups of 2 never mix the choices
-    base = ["--env", "lqr", "--explore", "variance", "--seeds", "2", "--batches", "3", "--task-option",
-            "batch_length=20", "--p", "5", "--no-progress"]
-    assert train.main([*base, "--sweep", "alpha=0.1,0.05", "--agents-per-worker", "2",
-                       "--logdir", str(tmp_path / "ray"), "--ray", address]) == 0
+    base = [
+        "--env",
+        "lqr",
+        "--explore",
+        "variance",
+        "--seeds",
+        "2",
+        "--batches",
+        "3",
+        "--task-option",
+        "batch_length=20",
+        "--p",
+        "5",
+        "--no-progress",
+    ]
+    assert (
+        train.main(
+            [
+                *base,
+                "--sweep",
+                "alpha=0.1,0.05",
+                "--agents-per-worker",
+                "2",
+                "--logdir",
+                str(tmp_path / "ray"),
+                "--ray",
+                address,
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     (run_dir,) = (tmp_path / "ray").iterdir()
     got = results(run_dir)["agents"]
@@ -232,12 +288,15 @@ def test_a_sweep_of_open_choices_equals_one_local_run_per_choice(address, tmp_pa
 
 
 def test_sweep_option_checks(capsys):
-    assert train.parse_args(["--env", "lqr", "--ray", "--sweep", "saturation=norm,max", "--sweep", "alpha=0.1,0.05"]
-                            )[1].sweep == {"saturation": ("norm", "max"), "alpha": (0.1, 0.05)}
-    for argv, msg in ((["--sweep", "saturation=norm"], "add --ray"),
-                      (["--ray", "--sweep", "sigma=0.1,0.2"], "'sigma' cannot be swept"),
-                      (["--ray", "--sweep", "saturation=norm,norm"], "more than once"),
-                      (["--ray", "--sweep", "saturation=norm,bogus"], "--sweep (saturation=bogus): --saturation")):
+    assert train.parse_args(["--env", "lqr", "--ray", "--sweep", "saturation=norm,max", "--sweep", "alpha=0.1,0.05"])[
+        1
+    ].sweep == {"saturation": ("norm", "max"), "alpha": (0.1, 0.05)}
+    for argv, msg in (
+        (["--sweep", "saturation=norm"], "add --ray"),
+        (["--ray", "--sweep", "sigma=0.1,0.2"], "'sigma' cannot be swept"),
+        (["--ray", "--sweep", "saturation=norm,norm"], "more than once"),
+        (["--ray", "--sweep", "saturation=norm,bogus"], "--sweep (saturation=bogus): --saturation"),
+    ):
         with pytest.raises(SystemExit) as exc:
             train.parse_args(["--env", "lqr", *argv])
         assert exc.value.code == 2 and msg in capsys.readouterr().err

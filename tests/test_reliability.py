@@ -16,18 +16,24 @@ import torch
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
-ARGS = ["--env", "lqr", "--explore", "all", "--seeds", "1", "--batches", "5", "--save-every", "1",
-        "--no-progress"]
+ARGS = ["--env", "lqr", "--explore", "all", "--seeds", "1", "--batches", "5", "--save-every", "1", "--no-progress"]
 
 
 def cli(*argv, **kw):
-    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *argv],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def finish(*argv) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
 
 
 def results(run_dir: Path) -> list[dict]:
@@ -155,12 +161,26 @@ def test_injected_solver_failures_stop_cleanly(tmp_path, monkeypatch, capsys):
             if calls["n"] > 300:  # batch 1 (200 steps, one or two solves each) passes, batch 2 fails
                 raise MPCSolveError([1], ["max_iter"], "MPC solve failed: injected")
             return real(self, *args, **kwargs)
+
         return call
 
     monkeypatch.setattr(FixedThetaMPC, "solve", failing(FixedThetaMPC.solve))  # the trainer's structured path
     monkeypatch.setattr(MPC, "q_value", failing(MPC.q_value))  # the layer path
-    code = train.main(["--env", "lqr", "--explore", "param", "--seeds", "2", "--batches", "3",
-                       "--logdir", str(tmp_path), "--no-progress"])
+    code = train.main(
+        [
+            "--env",
+            "lqr",
+            "--explore",
+            "param",
+            "--seeds",
+            "2",
+            "--batches",
+            "3",
+            "--logdir",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 3, err
     (run_dir,) = tmp_path.iterdir()
@@ -191,11 +211,26 @@ def test_a_full_disk_at_a_checkpoint_does_not_cost_the_run(tmp_path, monkeypatch
         return real_save(obj, f, *a, **kw)
 
     monkeypatch.setattr(torch, "save", full_disk)
-    code = train.main(["--env", "lqr", "--explore", "param", "--batches", "3", "--save-every", "1",
-                       "--logdir", str(tmp_path), "--no-progress"])
+    code = train.main(
+        [
+            "--env",
+            "lqr",
+            "--explore",
+            "param",
+            "--batches",
+            "3",
+            "--save-every",
+            "1",
+            "--logdir",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     assert "not written" in capsys.readouterr().err
     (run_dir,) = tmp_path.iterdir()
     assert (run_dir / "results.json").exists() and not list(run_dir.glob("*.tmp"))
-    assert [p.name for p in sorted(run_dir.glob("checkpoint_*.pt"))] == ["checkpoint_00000200.pt",
-                                                                           "checkpoint_00000600.pt"]
+    assert [p.name for p in sorted(run_dir.glob("checkpoint_*.pt"))] == [
+        "checkpoint_00000200.pt",
+        "checkpoint_00000600.pt",
+    ]

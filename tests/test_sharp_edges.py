@@ -22,8 +22,9 @@ TINY = ["--env", "lqr", "--explore", "param", "--batches", "1", "--no-progress"]
 
 
 def run_cli(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
@@ -68,8 +69,7 @@ def test_resume_refuses_a_conflicting_env_in_one_line(finished, finished_run, tm
 
 
 def test_resume_accepts_flags_equal_to_the_runs_and_how_to_run_flags(finished_run, tmp_path):
-    proc = run_cli("--resume", str(finished_run), "--env", "lqr", "--explore", "param", "--progress",
-                   "--threads", "1")
+    proc = run_cli("--resume", str(finished_run), "--env", "lqr", "--explore", "param", "--progress", "--threads", "1")
     assert proc.returncode == 0 and "already finished" in proc.stderr, proc.stderr
     run_dir = unfinished(finished_run, tmp_path)
     proc = run_cli("--resume", str(run_dir), "--env", "lqr", "--no-progress", "--threads", "1")
@@ -81,8 +81,11 @@ def test_resume_accepts_flags_equal_to_the_runs_and_how_to_run_flags(finished_ru
 def test_training_twice_on_one_gymnasium_task_object_gives_the_same_theta(tmp_path):
     from test_gym import _ends_task
 
-    task = _ends_task(n=2, batch_length=8, defaults=torch_mpcrl.TaskDefaults(
-        total_batches=2, exploitation_steps=4, p_step=3, alpha=0.05))
+    task = _ends_task(
+        n=2,
+        batch_length=8,
+        defaults=torch_mpcrl.TaskDefaults(total_batches=2, exploitation_steps=4, p_step=3, alpha=0.05),
+    )
     first = torch_mpcrl.train(task, explore="param", seeds=2, logdir=tmp_path / "a", progress=False)
     second = torch_mpcrl.train(task, explore="param", seeds=2, logdir=tmp_path / "b", progress=False)
     assert [r["theta"] for r in first.records] == [r["theta"] for r in second.records]
@@ -125,9 +128,12 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
     T, n, m = 300_000, 2, 1
     explo_s, explo_a = torch.zeros(2, T, n), torch.zeros(2, T, m)
     ex_s, ex_a = torch.zeros(2, 21, n), torch.zeros(2, 20, m)
-    trainer = SimpleNamespace(mpc=SimpleNamespace(n_state=n, n_action=m), global_step=T,
-                              groups={("variance", 0.1): (None, torch.tensor([0, 1]))},
-                              agents=[SimpleNamespace(name="variance_seed0")])
+    trainer = SimpleNamespace(
+        mpc=SimpleNamespace(n_state=n, n_action=m),
+        global_step=T,
+        groups={("variance", 0.1): (None, torch.tensor([0, 1]))},
+        agents=[SimpleNamespace(name="variance_seed0")],
+    )
     task = SimpleNamespace(name="demo")
     figs = _captured(monkeypatch, logs)
     logs.figures(tmp_path, {"variance_seed0": _Writer()}, trainer, task, explo_s, explo_a, ex_s, ex_a)
@@ -136,10 +142,17 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
 
     figs = _captured(monkeypatch, cluster)
     records = [dict(explore="variance", sigma=0.1), dict(explore="variance", sigma=0.1)]
-    cluster._figures(tmp_path, task, records, dict(exploration_states=explo_s.numpy(),
-                                                   exploration_actions=explo_a.numpy(),
-                                                   exploitation_states=ex_s.numpy(),
-                                                   exploitation_actions=ex_a.numpy()))
+    cluster._figures(
+        tmp_path,
+        task,
+        records,
+        dict(
+            exploration_states=explo_s.numpy(),
+            exploration_actions=explo_a.numpy(),
+            exploitation_states=ex_s.numpy(),
+            exploitation_actions=ex_a.numpy(),
+        ),
+    )
     assert T * 0.99 <= _last_x(figs["exploration"]) < T
 
 
@@ -149,8 +162,9 @@ def test_a_logdir_that_cannot_be_made_exits_2_naming_logdir():
     assert line.startswith("train.py: error: --logdir /proc/forbidden"), line
 
 
-@pytest.mark.parametrize("option, name", [("horizon=abc", "horizon"), ("state_ref=abc", "state_ref"),
-                                          ("learn_model=3", "learn_model")])
+@pytest.mark.parametrize(
+    "option, name", [("horizon=abc", "horizon"), ("state_ref=abc", "state_ref"), ("learn_model=3", "learn_model")]
+)
 def test_a_task_option_of_the_wrong_kind_is_named(option, name, tmp_path):
     line = one_line_error(run_cli(*TINY, "--task-option", option, "--logdir", str(tmp_path)))
     assert f"--env lqr: {name} must be" in line, line
@@ -171,8 +185,13 @@ def test_a_next_step_vector_env_is_refused_with_how_to_make_a_same_step_one():
 
     lqr = make("lqr")
     with pytest.raises(ValueError) as info:
-        from_gymnasium(gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=2), lqr.mpc, batch_length=5,
-                       theta_bounds=lqr.theta_bounds(), state_bounds=lqr.state_bounds())
+        from_gymnasium(
+            gymnasium.make_vec("torch_mpcrl/LQR-v0", num_envs=2),
+            lqr.mpc,
+            batch_length=5,
+            theta_bounds=lqr.theta_bounds(),
+            state_bounds=lqr.state_bounds(),
+        )
     message = str(info.value)
     assert "gymnasium.make_vec(" in message and "NEXT_STEP" in message
     assert "vector_kwargs={'autoreset_mode': gymnasium.vector.AutoresetMode.SAME_STEP}" in message
@@ -184,11 +203,19 @@ def test_a_next_step_vector_env_is_refused_with_how_to_make_a_same_step_one():
 def test_the_glie_decay_follows_beta_a_exp_minus_omega_k(tmp_path):
     """variance-nograd perturbs by beta zeta_p / 2 with the same normals whatever beta: the ratio of the
     perturbation norms of two runs is beta_a exp(-omega k), k the global step at the batch start."""
+
     def norms(**glie):
         out = []
-        torch_mpcrl.train(torch_mpcrl.envs.make("lqr"), explore="variance-nograd", seeds=1, batches=3,
-                          progress=False, logdir=tmp_path / str(glie),
-                          on_batch=lambda trainer, log, run_dir: out.append(log.perturbation_norm.item()), **glie)
+        torch_mpcrl.train(
+            torch_mpcrl.envs.make("lqr"),
+            explore="variance-nograd",
+            seeds=1,
+            batches=3,
+            progress=False,
+            logdir=tmp_path / str(glie),
+            on_batch=lambda trainer, log, run_dir: out.append(log.perturbation_norm.item()),
+            **glie,
+        )
         return out
 
     plain, decayed = norms(), norms(beta_a=0.5, omega=1e-3)
@@ -274,10 +301,13 @@ class _BadSteps:
         return self._bad(s) if self.armed_at is not None and self.calls > self.armed_at else s
 
 
-@pytest.mark.parametrize("bad, what", [
-    (lambda s: s * float("nan"), "step(s, a) returned a non-finite value"),
-    (lambda s: s[:, :1], "step(s, a) returned shape (1, 1), expected (1, 2)"),
-])
+@pytest.mark.parametrize(
+    "bad, what",
+    [
+        (lambda s: s * float("nan"), "step(s, a) returned a non-finite value"),
+        (lambda s: s[:, :1], "step(s, a) returned shape (1, 1), expected (1, 2)"),
+    ],
+)
 def test_a_bad_value_from_the_tasks_step_is_named_and_leaves_the_batch_start_checkpoint(bad, what, tmp_path):
     task = _BadSteps(bad)
 

@@ -19,8 +19,15 @@ DT = torch.float64
 N, GAMMA = 4, 0.95
 A0 = np.array([[1.0, 0.25], [0.0, 1.0]])
 B0 = np.array([[0.03], [0.25]])
-SOFT = SoftConstraints(C=np.array([[1.0, 0.0]]), D=np.zeros((1, 1)), e=np.array([0.5]), psi=np.array([10.0]),
-                       C_N=np.array([[0.0, 1.0]]), e_N=np.array([0.4]), psi_N=np.array([5.0]))
+SOFT = SoftConstraints(
+    C=np.array([[1.0, 0.0]]),
+    D=np.zeros((1, 1)),
+    e=np.array([0.5]),
+    psi=np.array([10.0]),
+    C_N=np.array([[0.0, 1.0]]),
+    e_N=np.array([0.4]),
+    psi_N=np.array([5.0]),
+)
 # theta = [dA_11, B scale, c_1, u_max, e, e_N, x_ref_2]
 THETA = np.array([0.05, 0.2, 0.02, 0.35, 0.3, 0.02, 0.1])
 
@@ -47,8 +54,18 @@ def bounds(th):
 
 
 def make_mpc(**kw):
-    return MPC(A0, B0, horizon=N, cost=cost, theta0=THETA, gamma=GAMMA, u_min=[-1.0], u_max=[1.0], soft=SOFT,
-               **{"model": model, "bounds": bounds, **kw})
+    return MPC(
+        A0,
+        B0,
+        horizon=N,
+        cost=cost,
+        theta0=THETA,
+        gamma=GAMMA,
+        u_min=[-1.0],
+        u_max=[1.0],
+        soft=SOFT,
+        **{"model": model, "bounds": bounds, **kw},
+    )
 
 
 def cvxpy_reference(th, s, a=None):
@@ -122,8 +139,13 @@ def test_theta_gradients_equal_finite_differences(what):
         return mpc.policy(s, rows)[:, 0]
 
     rows = th.expand(len(s), -1).clone().requires_grad_(True)
-    out = mpc.value(s, rows) if what == "value" else mpc.q_value(s, a, rows) if what == "q_value" \
+    out = (
+        mpc.value(s, rows)
+        if what == "value"
+        else mpc.q_value(s, a, rows)
+        if what == "q_value"
         else mpc.policy(s, rows)[:, 0]
+    )
     (grad,) = torch.autograd.grad(out.sum(), rows)  # rows are independent: per-row gradients
     with torch.no_grad():
         fd = _fd(f, th)
@@ -169,8 +191,17 @@ def test_constant_model_function_equals_the_structured_path_on_cartpole():
         Bn = th.shape[0]
         return LinearModel(A.expand(Bn, *A.shape), Bm.expand(Bn, *Bm.shape), torch.zeros(Bn, A.shape[0], dtype=DT))
 
-    mpc = MPC(A.numpy(), Bm.numpy(), horizon=ref.horizon, cost=ref.cost, theta0=ref.theta.detach(),
-              gamma=ref.gamma, u_min=task.action_low.numpy(), u_max=u_max.numpy(), model=const_model)
+    mpc = MPC(
+        A.numpy(),
+        Bm.numpy(),
+        horizon=ref.horizon,
+        cost=ref.cost,
+        theta0=ref.theta.detach(),
+        gamma=ref.gamma,
+        u_min=task.action_low.numpy(),
+        u_max=u_max.numpy(),
+        model=const_model,
+    )
     assert mpc.backend == "sparse" and ref.backend == "native"
     gen = torch.Generator().manual_seed(3)
     s = task.initial_state(6).to(DT) + 0.1 * torch.randn(6, 4, generator=gen, dtype=DT)
@@ -196,8 +227,11 @@ def test_bad_model_and_bounds_give_clear_errors():
     lost_bound = make_mpc(bounds=lambda t: Bounds(u_min=torch.full((t.shape[0], 1), -np.inf, dtype=DT)))
     with pytest.raises(ValueError, match="finite exactly where"):
         lost_bound.value(s, th)
-    crossed = make_mpc(bounds=lambda t: Bounds(u_min=torch.full((t.shape[0], 1), 0.5, dtype=DT),
-                                               u_max=torch.full((t.shape[0], 1), 0.2, dtype=DT)))
+    crossed = make_mpc(
+        bounds=lambda t: Bounds(
+            u_min=torch.full((t.shape[0], 1), 0.5, dtype=DT), u_max=torch.full((t.shape[0], 1), 0.2, dtype=DT)
+        )
+    )
     with pytest.raises(ValueError, match="u_min > u_max"):
         crossed.value(s, th)
     with pytest.raises(ValueError, match="outside the input bounds"):
@@ -211,8 +245,9 @@ def test_training_with_a_learnable_model_moves_the_model_entries(tmp_path):
 
     task = make("lqr", learn_model=True, batch_length=20)
     assert task.mpc.backend == "sparse" and task.theta0.numel() == 15
-    res = torch_mpcrl.train(task, explore="all", seeds=1, batches=2, p=5, update="gauss-newton",
-                            logdir=tmp_path, progress=False)
+    res = torch_mpcrl.train(
+        task, explore="all", seeds=1, batches=2, p=5, update="gauss-newton", logdir=tmp_path, progress=False
+    )
     theta0 = task.theta0.numpy()
     for r in res.records:
         theta = np.array(r["theta"])
@@ -226,8 +261,11 @@ def test_a_requested_backend_is_used_or_refused_never_swapped():
     th = torch.as_tensor(THETA, dtype=DT)
     assert make_mpc().backend == "sparse" and not make_mpc().structured  # None: theta in model and bounds
     for backend in ("native", "native-layer", "diffcp"):
-        with pytest.raises(ValueError, match=r"needs constraints that do not depend on theta.*model and the bounds"
-                                             r".*backend='sparse'"):
+        with pytest.raises(
+            ValueError,
+            match=r"needs constraints that do not depend on theta.*model and the bounds"
+            r".*backend='sparse'",
+        ):
             make_mpc(backend=backend)
         with pytest.raises(ValueError, match=r"theta enters the bounds \(bounds=\)"):
             make_mpc(backend=backend, model=None)
@@ -245,8 +283,10 @@ def test_a_requested_backend_is_used_or_refused_never_swapped():
     for backend in ("native", "native-layer", "diffcp", "sparse"):  # each runs what was asked
         mpc = MPC(A0, B0, backend=backend, **plain)
         assert mpc.backend == backend and mpc.structured == (backend == "native")
-        np.testing.assert_allclose(mpc.value(s, th).detach().numpy(), hard.value(s, th).detach().numpy(),
-                                   rtol=1e-7, atol=1e-8)
+        np.testing.assert_allclose(
+            mpc.value(s, th).detach().numpy(), hard.value(s, th).detach().numpy(), rtol=1e-7, atol=1e-8
+        )
     sparse_soft = MPC(A0, B0, soft=SOFT, backend="sparse", **plain)
-    np.testing.assert_allclose(sparse_soft.value(s, th).detach().numpy(), soft.value(s, th).detach().numpy(),
-                               rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(
+        sparse_soft.value(s, th).detach().numpy(), soft.value(s, th).detach().numpy(), rtol=1e-7, atol=1e-8
+    )

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
-from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, QuadraticCost, SoftConstraints
+from torch_mpcrl.mpc import fixed as fixed_module
 from torch_mpcrl.mpc.structured import program, set_warm_start
 from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
@@ -50,7 +50,7 @@ def _rows(task, n, seed):
     with torch.no_grad():
         u = task.mpc(states, theta=thetas).action
     lo, hi = task.action_low, task.action_high
-    actions = (u + torch.tensor(rng.normal(scale=0.3, size=u.shape), dtype=DT))
+    actions = u + torch.tensor(rng.normal(scale=0.3, size=u.shape), dtype=DT)
     if lo is not None:
         actions = torch.maximum(torch.minimum(actions, hi.to(DT)), lo.to(DT))
     return states, actions, thetas
@@ -64,8 +64,7 @@ def test_mixed_v_and_q_rows_match_cvxpy(name, lqr, cartpole):
     sol = task.mpc(states, actions, theta=thetas, fixed=fixed)
     bounds = {} if name == "lqr" else dict(u_min=[-7.0], u_max=[7.0])
     for i in range(6):
-        v, u0 = reference(task, states[i].numpy(), thetas[i], action=actions[i].numpy() if fixed[i] else None,
-                          **bounds)
+        v, u0 = reference(task, states[i].numpy(), thetas[i], action=actions[i].numpy() if fixed[i] else None, **bounds)
         assert sol.value[i].item() == pytest.approx(v, rel=1e-7, abs=1e-8)
         np.testing.assert_allclose(sol.action[i].numpy(), u0, rtol=1e-5, atol=1e-6)
 
@@ -182,8 +181,7 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
         return qc._replace(stage_weight=qc.stage_weight * (2.0 + 0.1 * theta[:, 4])[:, None, None])
 
     A, B = lqr.prediction_model()
-    scaled = MPC(A, B, horizon=lqr.horizon, cost=weight_in_theta, theta0=lqr.theta0, gamma=lqr.gamma,
-                 cost_affine=True)
+    scaled = MPC(A, B, horizon=lqr.horizon, cost=weight_in_theta, theta0=lqr.theta0, gamma=lqr.gamma, cost_affine=True)
     at = scaled.at(thetas)
     at.update(new)
     assert not at.maps_references
@@ -196,8 +194,9 @@ def test_an_affine_cost_keeps_its_jacobian_through_updates_and_a_wrong_claim_is_
         qc = lqr.cost(theta)
         return qc._replace(constant=theta[:, 0] ** 2)
 
-    wrong = MPC(A, B, horizon=lqr.horizon, cost=quadratic_in_theta, theta0=lqr.theta0, gamma=lqr.gamma,
-                cost_affine=True)
+    wrong = MPC(
+        A, B, horizon=lqr.horizon, cost=quadratic_in_theta, theta0=lqr.theta0, gamma=lqr.gamma, cost_affine=True
+    )
     with pytest.raises(ValueError, match="cost_affine=True, but"):
         wrong.at(thetas)
 
@@ -207,9 +206,16 @@ def test_wrong_warm_start_and_the_cold_fallbacks_give_the_optimum(cartpole, fall
     """A warm start that is wrong everywhere, and no active-set updates at all (straight to the
     cold solver: DAQP or the interior point), end at the Clarabel optimum."""
     states, actions, thetas = _rows(cartpole, 6, 7)
-    mpc = MPC(*cartpole.prediction_model(), horizon=cartpole.horizon, cost=cartpole.cost,
-              theta0=cartpole.theta0, gamma=cartpole.gamma, u_min=[-7.0], u_max=[7.0],
-              solver_options={"active_set_iterations": 0, "fallback": fallback})
+    mpc = MPC(
+        *cartpole.prediction_model(),
+        horizon=cartpole.horizon,
+        cost=cartpole.cost,
+        theta0=cartpole.theta0,
+        gamma=cartpole.gamma,
+        u_min=[-7.0],
+        u_max=[7.0],
+        solver_options={"active_set_iterations": 0, "fallback": fallback},
+    )
     refs = [reference(cartpole, states[i].numpy(), thetas[i], u_min=[-7.0], u_max=[7.0])[0] for i in range(6)]
     k = program(mpc, DT, torch.device("cpu")).k
     for warm in (torch.ones(6, k, dtype=torch.bool), torch.zeros(6, k, dtype=torch.bool)):
@@ -238,8 +244,14 @@ def test_bad_inputs_of_fixed_theta_are_refused(lqr, cartpole):
         at.solve(torch.zeros(2, 4, dtype=DT), torch.full((2, 1), 8.0, dtype=DT))
     with pytest.raises(ValueError, match="fixed must be a bool tensor"):
         at.solve(torch.zeros(2, 4, dtype=DT), torch.zeros(2, 1, dtype=DT), torch.zeros(2))
-    soft = MPC([[1.0]], [[1.0]], horizon=2, cost=_unit_cost, theta0=[0.0],
-               soft=SoftConstraints(C=[[1.0]], D=[[0.0]], e=[1.0], psi=[1.0]))
+    soft = MPC(
+        [[1.0]],
+        [[1.0]],
+        horizon=2,
+        cost=_unit_cost,
+        theta0=[0.0],
+        soft=SoftConstraints(C=[[1.0]], D=[[0.0]], e=[1.0], psi=[1.0]),
+    )
     assert soft.backend == "native-layer"  # the slacks have no curvature: the layer path solves it
     with pytest.raises(ValueError, match="structured native backend"):
         soft.at(torch.zeros(1, 1, dtype=DT))
@@ -247,6 +259,7 @@ def test_bad_inputs_of_fixed_theta_are_refused(lqr, cartpole):
 
 def _unit_cost(theta):
     from torch_mpcrl.mpc import QuadraticCost
+
     b = theta.shape[0]
     eye = torch.eye(2, dtype=theta.dtype).expand(b, 2, 2)
     return QuadraticCost(eye, torch.zeros(b, 2, dtype=theta.dtype), eye[:, :1, :1], theta[:, :1], theta[:, 0])
@@ -260,11 +273,26 @@ def test_training_is_the_same_on_the_structured_and_the_layer_backend(name, upda
         task = make(name) if name == "lqr" else make(name, episode_length=40)
         A, B = task.prediction_model()
         bounds = {} if name == "lqr" else dict(u_min=[-7.0], u_max=[7.0])
-        task.__dict__["mpc"] = MPC(A, B, horizon=task.horizon, cost=task.cost, theta0=task.theta0,
-                                   theta_names=task.theta_names, gamma=task.gamma, backend=backend, **bounds)
+        task.__dict__["mpc"] = MPC(
+            A,
+            B,
+            horizon=task.horizon,
+            cost=task.cost,
+            theta0=task.theta0,
+            theta_names=task.theta_names,
+            gamma=task.gamma,
+            backend=backend,
+            **bounds,
+        )
         agents = [AgentSpec("variance", 0, 0.1), AgentSpec("param", 1, 0.1), AgentSpec("action", 2, 0.1)]
-        tr = LockstepQLearning(task, agents, alpha=task.alpha, batch_length=task.batch_length,
-                               p=min(task.p_step, task.batch_length - 1), update=update)
+        tr = LockstepQLearning(
+            task,
+            agents,
+            alpha=task.alpha,
+            batch_length=task.batch_length,
+            p=min(task.p_step, task.batch_length - 1),
+            update=update,
+        )
         for _ in range(2):
             tr.run_batch()
         thetas[backend] = tr.theta_tilde
@@ -290,14 +318,16 @@ def _generic_cost(n, m):
     def cost(theta):  # theta = [V0 / weight scale, x_ref (n)]
         b = theta.shape[0]
         W = torch.eye(n + m, dtype=theta.dtype).expand(b, -1, -1) * (1 + theta[:, :1, None] ** 2)
-        z_ref = torch.cat([theta[:, 1:1 + n], torch.zeros(b, m, dtype=theta.dtype)], 1)
+        z_ref = torch.cat([theta[:, 1 : 1 + n], torch.zeros(b, m, dtype=theta.dtype)], 1)
         P = 2 * torch.eye(n, dtype=theta.dtype).expand(b, -1, -1)
         return QuadraticCost(W, z_ref, P, z_ref[:, :n], theta[:, 0])
+
     return cost
 
 
 def _clarabel(A, B, N, gamma, qc, s, a, u_min, u_max):
     import cvxpy as cp
+
     W, z_ref, P, x_ref, V0 = (t[0].numpy() for t in qc)
     n, m = B.shape
     x, u = cp.Variable((N + 1, n)), cp.Variable((N, m))
@@ -315,17 +345,19 @@ def _clarabel(A, B, N, gamma, qc, s, a, u_min, u_max):
     return prob.value
 
 
-@pytest.mark.parametrize("n,m,N,u_min,u_max", [
-    (3, 2, 1, [-0.1, -np.inf], [0.1, np.inf]),   # horizon 1, one input bounded
-    (2, 2, 4, [-0.05, -0.05], [0.05, 0.05]),     # tight bounds: many active
-    (2, 1, 5, [-np.inf], [np.inf]),              # no inequality at all
-])
+@pytest.mark.parametrize(
+    "n,m,N,u_min,u_max",
+    [
+        (3, 2, 1, [-0.1, -np.inf], [0.1, np.inf]),  # horizon 1, one input bounded
+        (2, 2, 4, [-0.05, -0.05], [0.05, 0.05]),  # tight bounds: many active
+        (2, 1, 5, [-np.inf], [np.inf]),  # no inequality at all
+    ],
+)
 def test_other_shapes_and_an_action_on_its_bound_match_cvxpy(n, m, N, u_min, u_max):
     rng = np.random.default_rng(n + 10 * m + 100 * N)
     A = np.eye(n) + 0.1 * rng.normal(size=(n, n))
     B = rng.normal(size=(n, m))
-    mpc = MPC(A, B, horizon=N, cost=_generic_cost(n, m), theta0=np.zeros(1 + n), gamma=0.9,
-              u_min=u_min, u_max=u_max)
+    mpc = MPC(A, B, horizon=N, cost=_generic_cost(n, m), theta0=np.zeros(1 + n), gamma=0.9, u_min=u_min, u_max=u_max)
     states = torch.tensor(rng.normal(size=(5, n)), dtype=DT)
     thetas = torch.tensor(0.3 * rng.normal(size=(5, 1 + n)), dtype=DT)
     actions = torch.tensor(np.clip(rng.normal(size=(5, m)), u_min, u_max), dtype=DT)
@@ -334,8 +366,17 @@ def test_other_shapes_and_an_action_on_its_bound_match_cvxpy(n, m, N, u_min, u_m
     value = mpc(states, actions, theta=thetas, fixed=fixed).value
     at_value, _, _ = mpc.at(thetas).solve(states, actions, fixed)
     for i in range(5):
-        ref = _clarabel(A, B, N, 0.9, mpc.cost(thetas[i:i + 1]), states[i].numpy(),
-                        actions[i].numpy() if fixed[i] else None, u_min, u_max)
+        ref = _clarabel(
+            A,
+            B,
+            N,
+            0.9,
+            mpc.cost(thetas[i : i + 1]),
+            states[i].numpy(),
+            actions[i].numpy() if fixed[i] else None,
+            u_min,
+            u_max,
+        )
         assert value[i].item() == pytest.approx(ref, rel=1e-8, abs=1e-9)
     torch.testing.assert_close(at_value, value.detach(), rtol=1e-12, atol=1e-12)
 
@@ -349,9 +390,11 @@ def test_a_float32_mpc_solves_in_float32_on_both_paths(lqr, solve_path):
     mpc32 = MPC(A, B, horizon=lqr.horizon, cost=cost, theta0=lqr.theta0, gamma=lqr.gamma, dtype=torch.float32)
     fixed = torch.tensor([False, True])
     value, u0, grad = mpc32.at(lqr.theta0.float().expand(2, -1)).solve(
-        torch.full((2, 2), 0.3), torch.zeros(2, 2), fixed, theta_gradient=True)
+        torch.full((2, 2), 0.3), torch.zeros(2, 2), fixed, theta_gradient=True
+    )
     assert value.dtype == u0.dtype == grad.dtype == torch.float32
     v64, _, g64 = lqr.mpc.at(lqr.theta0.expand(2, -1)).solve(
-        torch.full((2, 2), 0.3, dtype=DT), torch.zeros(2, 2, dtype=DT), fixed, theta_gradient=True)
+        torch.full((2, 2), 0.3, dtype=DT), torch.zeros(2, 2, dtype=DT), fixed, theta_gradient=True
+    )
     torch.testing.assert_close(value.double(), v64, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(grad.double(), g64, rtol=1e-4, atol=1e-4)

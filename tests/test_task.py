@@ -30,8 +30,9 @@ class _UserTask:
             ref = torch.cat([theta[:, :1], torch.zeros_like(theta[:, :1])], 1)
             return torch_mpcrl.QuadraticCost(eye, ref, eye[:, :1, :1], theta[:, :1], theta[:, 1])
 
-        self.mpc = torch_mpcrl.MPC([[1.0]], [[1.0]], horizon=4, cost=cost, theta0=[0.0, 0.0], gamma=0.9,
-                                   u_min=[-1.0], u_max=[1.0])
+        self.mpc = torch_mpcrl.MPC(
+            [[1.0]], [[1.0]], horizon=4, cost=cost, theta0=[0.0, 0.0], gamma=0.9, u_min=[-1.0], u_max=[1.0]
+        )
         self.action_low = torch.tensor([-1.0], dtype=torch.float64)
         self.action_high = torch.tensor([1.0], dtype=torch.float64)
 
@@ -58,8 +59,7 @@ def test_builtin_tasks_implement_the_protocol(name):
     check_task(task)
     cfg = task.config
     d = task.defaults
-    assert (d.alpha, d.p_step, d.total_batches, d.q_update) == (cfg.alpha, cfg.p_step, cfg.total_batches,
-                                                                 cfg.q_update)
+    assert (d.alpha, d.p_step, d.total_batches, d.q_update) == (cfg.alpha, cfg.p_step, cfg.total_batches, cfg.q_update)
     assert (d.action_noise_std, d.parameter_noise_std) == (cfg.action_noise_std, cfg.parameter_noise_std)
 
 
@@ -82,8 +82,17 @@ def test_check_task_names_every_missing_and_ill_typed_member():
         check_task(Partial())
     msg = str(info.value)
     assert msg.startswith("Partial is not a torch_mpcrl.Task: missing ")
-    for member in ("batch_length", "action_low", "action_high", "defaults", "mpc", "initial_state()",
-                   "stage_cost()", "theta_bounds()", "state_bounds()"):
+    for member in (
+        "batch_length",
+        "action_low",
+        "action_high",
+        "defaults",
+        "mpc",
+        "initial_state()",
+        "stage_cost()",
+        "theta_bounds()",
+        "state_bounds()",
+    ):
         assert member in msg, member
     assert "step()" not in msg.replace("stage_cost()", "")
     assert "name must be a str, got int" in msg and "continuing must be a bool, got str" in msg
@@ -97,17 +106,25 @@ def test_check_task_rejects_an_mpc_that_is_not_ours():
         check_task(task)
 
 
-@pytest.mark.parametrize("patch, message", [
-    (lambda t: setattr(t, "gamma", 1.5), "gamma must lie in (0, 1]"),
-    (lambda t: setattr(t, "batch_length", 1), "batch_length must be >= 2"),
-    (lambda t: setattr(t, "action_low", torch.zeros(2)), "action_low must have shape (1,)"),
-    (lambda t: setattr(t, "theta_bounds", lambda: (torch.zeros(3), torch.ones(3))),
-     "theta_bounds()[0] must return shape (2,), got (3,)"),
-    (lambda t: setattr(t, "state_bounds", lambda: (torch.ones(1), torch.zeros(1))), "low < high"),
-    (lambda t: setattr(t, "initial_state", lambda b: torch.zeros(b, 3)), "initial_state(2) must return shape (2, 1)"),
-    (lambda t: setattr(t, "stage_cost", lambda s, a: s), "stage_cost(state, action) must return shape (2,)"),
-    (lambda t: setattr(t, "step", lambda s, a: [s]), "step(state, action) must return a torch.Tensor, got list"),
-])
+@pytest.mark.parametrize(
+    "patch, message",
+    [
+        (lambda t: setattr(t, "gamma", 1.5), "gamma must lie in (0, 1]"),
+        (lambda t: setattr(t, "batch_length", 1), "batch_length must be >= 2"),
+        (lambda t: setattr(t, "action_low", torch.zeros(2)), "action_low must have shape (1,)"),
+        (
+            lambda t: setattr(t, "theta_bounds", lambda: (torch.zeros(3), torch.ones(3))),
+            "theta_bounds()[0] must return shape (2,), got (3,)",
+        ),
+        (lambda t: setattr(t, "state_bounds", lambda: (torch.ones(1), torch.zeros(1))), "low < high"),
+        (
+            lambda t: setattr(t, "initial_state", lambda b: torch.zeros(b, 3)),
+            "initial_state(2) must return shape (2, 1)",
+        ),
+        (lambda t: setattr(t, "stage_cost", lambda s, a: s), "stage_cost(state, action) must return shape (2,)"),
+        (lambda t: setattr(t, "step", lambda s, a: [s]), "step(state, action) must return a torch.Tensor, got list"),
+    ],
+)
 def test_check_task_reports_bad_values_and_shapes(patch, message):
     task = _UserTask()
     patch(task)
@@ -116,10 +133,19 @@ def test_check_task_reports_bad_values_and_shapes(patch, message):
     assert message in str(info.value)
 
 
-@pytest.mark.parametrize("field, value", [("alpha", 0.0), ("alpha", float("nan")), ("p_step", 0),
-                                          ("total_batches", 1.5), ("action_noise_std", -1.0),
-                                          ("parameter_noise_std", float("inf")), ("q_update", "episode"),
-                                          ("idw_max_points", True)])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("alpha", 0.0),
+        ("alpha", float("nan")),
+        ("p_step", 0),
+        ("total_batches", 1.5),
+        ("action_noise_std", -1.0),
+        ("parameter_noise_std", float("inf")),
+        ("q_update", "episode"),
+        ("idw_max_points", True),
+    ],
+)
 def test_task_defaults_reject_bad_values(field, value):
     with pytest.raises(ValueError, match=f"TaskDefaults.{field}"):
         TaskDefaults(**{field: value})

@@ -15,13 +15,31 @@ from torch_mpcrl.envs import ENVS
 from torch_mpcrl.explore import EXPLORERS
 
 ROOT = Path(__file__).resolve().parents[1]
-ALLOWED_PREFIXES = {"charts", "losses", "theta", "params", "cost", "idw", "explore", "eval", "rollout", "solver",
-                    "figures", "hparam"}
+ALLOWED_PREFIXES = {
+    "charts",
+    "losses",
+    "theta",
+    "params",
+    "cost",
+    "idw",
+    "explore",
+    "eval",
+    "rollout",
+    "solver",
+    "figures",
+    "hparam",
+}
 
 
 def run_cli(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True,
-                          text=True, check=check, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=check,
+        timeout=600,
+    )
 
 
 def test_registries_match_the_cli_choices():
@@ -39,8 +57,9 @@ def test_registries_match_the_cli_choices():
 @pytest.fixture(scope="module")
 def lqr_run(tmp_path_factory):
     logdir = tmp_path_factory.mktemp("runs")
-    proc = run_cli("--env", "lqr", "--explore", "all", "--seeds", "2", "--batches", "2",
-                   "--logdir", str(logdir), "--no-progress")
+    proc = run_cli(
+        "--env", "lqr", "--explore", "all", "--seeds", "2", "--batches", "2", "--logdir", str(logdir), "--no-progress"
+    )
     (run_dir,) = logdir.iterdir()
     return run_dir, proc.stdout
 
@@ -49,8 +68,9 @@ def test_results_json_matches_the_printed_table(lqr_run):
     run_dir, stdout = lqr_run
     results = json.loads((run_dir / "results.json").read_text())
     agents = results["agents"]
-    assert {(a["explore"], a["seed"]) for a in agents} == {(e, s) for e in ("variance", "param", "action")
-                                                           for s in (0, 1)}
+    assert {(a["explore"], a["seed"]) for a in agents} == {
+        (e, s) for e in ("variance", "param", "action") for s in (0, 1)
+    }
     for a in agents:
         assert a["steps"] == 400 and a["sigma"] == 0.1 and a["exploitation_steps"] == 20
     for explore in ("variance", "param", "action"):
@@ -70,9 +90,18 @@ def test_tensorboard_tags(lqr_run):
     acc = EventAccumulator(str(run_dir / "variance_seed0"))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for tag in ("idw/variance_mean", "idw/variance_std", "params/update_norm", "cost/batch",
-                "losses/td_error", "theta/x_ref_0", "theta/V0", "rollout/state_0_mean", "charts/SPS",
-                "eval/exploitation_cost"):
+    for tag in (
+        "idw/variance_mean",
+        "idw/variance_std",
+        "params/update_norm",
+        "cost/batch",
+        "losses/td_error",
+        "theta/x_ref_0",
+        "theta/V0",
+        "rollout/state_0_mean",
+        "charts/SPS",
+        "eval/exploitation_cost",
+    ):
         assert tag in tags, tag
     assert [e.step for e in acc.Scalars("cost/batch")] == [200, 400]
     # the values are the run's: the last theta/V0 is the final theta (float32 in the event file)
@@ -93,29 +122,46 @@ def test_tensorboard_tags(lqr_run):
     assert "idw/variance_mean" not in EventAccumulator(str(run_dir / "param_seed0")).Reload().Tags()["scalars"]
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--env", "pong"], "expected one of ['cartpole', 'lqr'] or package.module:factory"),
-    (["--explore", "boltzmann"], "invalid choice"),
-    (["--sigma", "-1"], "--sigma must be finite numbers >= 0"),
-    (["--sigma", "0.1,abc"], "--sigma must be finite numbers >= 0"),
-    (["--env", "lqr", "--p", "200"], "--p must satisfy"),
-    (["--max-samples", "0"], "--max-samples must be an integer >= 1"),
-    (["--seeds", "0"], "--seeds must be an integer >= 1"),
-    (["--logdir", "{file}/runs"], "not a writable folder"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "pong"], "expected one of ['cartpole', 'lqr'] or package.module:factory"),
+        (["--explore", "boltzmann"], "invalid choice"),
+        (["--sigma", "-1"], "--sigma must be finite numbers >= 0"),
+        (["--sigma", "0.1,abc"], "--sigma must be finite numbers >= 0"),
+        (["--env", "lqr", "--p", "200"], "--p must satisfy"),
+        (["--max-samples", "0"], "--max-samples must be an integer >= 1"),
+        (["--seeds", "0"], "--seeds must be an integer >= 1"),
+        (["--logdir", "{file}/runs"], "not a writable folder"),
+    ],
+)
 def test_bad_arguments_exit_with_code_2(argv, message, tmp_path, capsys):
     """In-process (tests/test_cli_validation.py runs such cases through a subprocess too)."""
     (tmp_path / "file").write_text("not a folder")
-    code = train.main([*[a.format(file=tmp_path / "file") for a in argv], "--logdir", str(tmp_path / "runs")]
-                      if "--logdir" not in argv else [a.format(file=tmp_path / "file") for a in argv])
+    code = train.main(
+        [*[a.format(file=tmp_path / "file") for a in argv], "--logdir", str(tmp_path / "runs")]
+        if "--logdir" not in argv
+        else [a.format(file=tmp_path / "file") for a in argv]
+    )
     assert code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
 
 
 def test_sigma_sweep_marks_the_best_sigma(tmp_path):
-    proc = run_cli("--env", "lqr", "--explore", "param", "--sigma", "0.05,0.2", "--batches", "1",
-                   "--logdir", str(tmp_path), "--no-progress")
+    proc = run_cli(
+        "--env",
+        "lqr",
+        "--explore",
+        "param",
+        "--sigma",
+        "0.05,0.2",
+        "--batches",
+        "1",
+        "--logdir",
+        str(tmp_path),
+        "--no-progress",
+    )
     (run_dir,) = tmp_path.iterdir()
     agents = json.loads((run_dir / "results.json").read_text())["agents"]
     assert sorted(a["name"] for a in agents) == ["param_sigma0.05_seed0", "param_sigma0.2_seed0"]
@@ -147,8 +193,9 @@ def test_cli_results_equal_a_directly_driven_trainer(lqr_run):
 
 
 def test_python_api_trains_a_users_task_and_resume_of_a_finished_run_changes_nothing(tmp_path):
-    import torch_mpcrl
     from test_task import _UserTask
+
+    import torch_mpcrl
 
     result = torch_mpcrl.train(_UserTask(), explore="all", seeds=2, logdir=tmp_path, progress=False)
     assert isinstance(result, torch_mpcrl.TrainResult) and not result.already_finished
@@ -160,19 +207,20 @@ def test_python_api_trains_a_users_task_and_resume_of_a_finished_run_changes_not
     config = json.loads((result.run_dir / "config.json").read_text())
     assert config["env"] == "integrator" and config["explore"] == "all"
     before = {p: p.stat().st_mtime_ns for p in result.run_dir.rglob("*") if p.is_file()}
-    again = torch_mpcrl.train(_UserTask(), explore="all", seeds=2, logdir=tmp_path, progress=False,
-                              resume=result.run_dir)
+    again = torch_mpcrl.train(
+        _UserTask(), explore="all", seeds=2, logdir=tmp_path, progress=False, resume=result.run_dir
+    )
     assert again.already_finished and again.trainer is None and again.records == saved["agents"]
     after = {p: p.stat().st_mtime_ns for p in result.run_dir.rglob("*") if p.is_file()}
     assert after == before  # no rewritten results, no new TensorBoard event file
     with pytest.raises(ValueError, match="another configuration"):
-        torch_mpcrl.train(_UserTask(), explore="param", seeds=2, logdir=tmp_path, progress=False,
-                          resume=result.run_dir)
+        torch_mpcrl.train(_UserTask(), explore="param", seeds=2, logdir=tmp_path, progress=False, resume=result.run_dir)
 
 
 def test_python_api_refuses_bad_options_with_every_problem(tmp_path):
-    import torch_mpcrl
     from test_task import _UserTask
+
+    import torch_mpcrl
 
     with pytest.raises(ValueError) as info:
         torch_mpcrl.train(_UserTask(), seeds=0, sigma=[0.1, 0.1], alpha=float("nan"), logdir=tmp_path)
@@ -198,19 +246,48 @@ def test_the_example_env_passes_check_env():
 def test_the_example_trains_from_python_and_through_train_py(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    ex = subprocess.run([sys.executable, str(ROOT / "examples" / "mass_spring.py"), "--batches", "2",
-                         "--episode-length", "10", "--seeds", "1", "--logdir", str(tmp_path / "py")],
-                        cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    ex = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "mass_spring.py"),
+            "--batches",
+            "2",
+            "--episode-length",
+            "10",
+            "--seeds",
+            "1",
+            "--logdir",
+            str(tmp_path / "py"),
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert ex.returncode == 0, ex.stderr
     (run_dir,) = (tmp_path / "py").iterdir()
     results = json.loads((run_dir / "results.json").read_text())
     assert results["complete"] and [a["name"] for a in results["agents"]] == [
-        "variance_seed0", "param_seed0", "action_seed0"]
+        "variance_seed0",
+        "param_seed0",
+        "action_seed0",
+    ]
     assert results["theta_names"] == ["x_ref", "u_ref", "V0"]
 
     logdir = tmp_path / "cli"
-    proc = run_cli("--env", "examples.mass_spring:make_task", "--task-option", "episode_length=10",
-                   "--explore", "variance", "--batches", "2", "--logdir", str(logdir), "--no-progress")
+    proc = run_cli(
+        "--env",
+        "examples.mass_spring:make_task",
+        "--task-option",
+        "episode_length=10",
+        "--explore",
+        "variance",
+        "--batches",
+        "2",
+        "--logdir",
+        str(logdir),
+        "--no-progress",
+    )
     (run_dir,) = logdir.iterdir()
     assert run_dir.name.startswith("mass_spring-variance-")
     assert f"run folder: {run_dir}" in proc.stdout
@@ -227,9 +304,25 @@ def test_cartpole_cli_results_equal_a_directly_driven_trainer(tmp_path):
     from torch_mpcrl.envs import make
     from torch_mpcrl.training import AgentSpec, LockstepQLearning
 
-    run_cli("--env", "cartpole", "--explore", "param", "--seeds", "2", "--batches", "2", "--p", "5",
-            "--task-option", "episode_length=15", "--exploitation-steps", "10", "--logdir", str(tmp_path),
-            "--no-progress")
+    run_cli(
+        "--env",
+        "cartpole",
+        "--explore",
+        "param",
+        "--seeds",
+        "2",
+        "--batches",
+        "2",
+        "--p",
+        "5",
+        "--task-option",
+        "episode_length=15",
+        "--exploitation-steps",
+        "10",
+        "--logdir",
+        str(tmp_path),
+        "--no-progress",
+    )
     (run_dir,) = tmp_path.iterdir()
     records = json.loads((run_dir / "results.json").read_text())["agents"]
     task = make("cartpole", episode_length=15)
@@ -249,8 +342,19 @@ def test_a_users_task_interrupted_through_the_cli_resumes_exactly(tmp_path, monk
 
     from torch_mpcrl.training import LockstepQLearning
 
-    argv = ["--env", "examples.mass_spring:make_task", "--task-option", "episode_length=10", "--explore", "all",
-            "--batches", "3", "--save-every", "1", "--no-progress"]
+    argv = [
+        "--env",
+        "examples.mass_spring:make_task",
+        "--task-option",
+        "episode_length=10",
+        "--explore",
+        "all",
+        "--batches",
+        "3",
+        "--save-every",
+        "1",
+        "--no-progress",
+    ]
     assert train.main([*argv, "--logdir", str(tmp_path / "full")]) == 0
     real = LockstepQLearning.run_batch
 

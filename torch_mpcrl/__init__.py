@@ -24,22 +24,56 @@ __version__ = "0.1.0"
 
 #: public name -> the module that defines it
 _EXPORTS = {
-    "MPC": "torch_mpcrl.mpc", "MPCSolution": "torch_mpcrl.mpc", "MPCSolveError": "torch_mpcrl.mpc",
-    "QuadraticCost": "torch_mpcrl.mpc", "SoftConstraints": "torch_mpcrl.mpc", "LinearModel": "torch_mpcrl.mpc",
-    "Bounds": "torch_mpcrl.mpc", "NativeQP": "torch_mpcrl.qp", "QPSolveError": "torch_mpcrl.qp",
-    "IDWVariance": "torch_mpcrl.idw", "Task": "torch_mpcrl.task", "TaskDefaults": "torch_mpcrl.task",
-    "check_task": "torch_mpcrl.task", "train": "torch_mpcrl.training", "TrainOptions": "torch_mpcrl.training",
-    "TrainResult": "torch_mpcrl.training", "OptionsError": "torch_mpcrl.training",
-    "TrainingError": "torch_mpcrl.training", "RunFolderError": "torch_mpcrl.training",
-    "Interrupted": "torch_mpcrl.training", "LockstepQLearning": "torch_mpcrl.training",
+    "MPC": "torch_mpcrl.mpc",
+    "MPCSolution": "torch_mpcrl.mpc",
+    "MPCSolveError": "torch_mpcrl.mpc",
+    "QuadraticCost": "torch_mpcrl.mpc",
+    "SoftConstraints": "torch_mpcrl.mpc",
+    "LinearModel": "torch_mpcrl.mpc",
+    "Bounds": "torch_mpcrl.mpc",
+    "NativeQP": "torch_mpcrl.qp",
+    "QPSolveError": "torch_mpcrl.qp",
+    "IDWVariance": "torch_mpcrl.idw",
+    "Task": "torch_mpcrl.task",
+    "TaskDefaults": "torch_mpcrl.task",
+    "check_task": "torch_mpcrl.task",
+    "train": "torch_mpcrl.training",
+    "TrainOptions": "torch_mpcrl.training",
+    "TrainResult": "torch_mpcrl.training",
+    "OptionsError": "torch_mpcrl.training",
+    "TrainingError": "torch_mpcrl.training",
+    "RunFolderError": "torch_mpcrl.training",
+    "Interrupted": "torch_mpcrl.training",
+    "LockstepQLearning": "torch_mpcrl.training",
     "AgentSpec": "torch_mpcrl.training",
 }
 _SUBPACKAGES = ("envs", "explore", "idw", "mpc", "qp", "task", "training")
 
-__all__ = ["MPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints", "LinearModel", "Bounds",
-           "NativeQP", "QPSolveError", "IDWVariance", "Task", "TaskDefaults", "check_task", "train", "TrainOptions",
-           "TrainResult", "OptionsError", "TrainingError", "RunFolderError", "Interrupted", "LockstepQLearning",
-           "AgentSpec", "envs"]  # the names of _EXPORTS and envs (tests/test_architecture.py checks)
+__all__ = [
+    "MPC",
+    "MPCSolution",
+    "MPCSolveError",
+    "QuadraticCost",
+    "SoftConstraints",
+    "LinearModel",
+    "Bounds",
+    "NativeQP",
+    "QPSolveError",
+    "IDWVariance",
+    "Task",
+    "TaskDefaults",
+    "check_task",
+    "train",
+    "TrainOptions",
+    "TrainResult",
+    "OptionsError",
+    "TrainingError",
+    "RunFolderError",
+    "Interrupted",
+    "LockstepQLearning",
+    "AgentSpec",
+    "envs",
+]  # the names of _EXPORTS and envs (tests/test_architecture.py checks)
 
 if TYPE_CHECKING:  # what type checkers and the API reference see
     from torch_mpcrl import envs
@@ -47,8 +81,17 @@ if TYPE_CHECKING:  # what type checkers and the API reference see
     from torch_mpcrl.mpc import MPC, Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
     from torch_mpcrl.qp import NativeQP, QPSolveError
     from torch_mpcrl.task import Task, TaskDefaults, check_task
-    from torch_mpcrl.training import (AgentSpec, Interrupted, LockstepQLearning, OptionsError, RunFolderError,
-                                      TrainingError, TrainOptions, TrainResult, train)
+    from torch_mpcrl.training import (
+        AgentSpec,
+        Interrupted,
+        LockstepQLearning,
+        OptionsError,
+        RunFolderError,
+        TrainingError,
+        TrainOptions,
+        TrainResult,
+        train,
+    )
 
 
 def __getattr__(name: str) -> Any:

@@ -59,8 +59,9 @@ class Explorer(Protocol):
     name: str
     sigma: float
 
-    def perturb(self, theta: torch.Tensor, state: torch.Tensor,
-                generators: Sequence[torch.Generator], step: int) -> torch.Tensor:
+    def perturb(
+        self, theta: torch.Tensor, state: torch.Tensor, generators: Sequence[torch.Generator], step: int
+    ) -> torch.Tensor:
         """theta (A, p) -> theta_bar (A, p) at a batch start."""
         ...
 
@@ -75,8 +76,9 @@ def gaussian(shape: tuple[int, ...], generators: Sequence[torch.Generator], like
     return torch.stack(rows).to(like.device)
 
 
-def gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator],
-                   like: torch.Tensor) -> torch.Tensor:
+def gaussian_steps(
+    steps: int, shape: tuple[int, ...], generators: Sequence[torch.Generator], like: torch.Tensor
+) -> torch.Tensor:
     """The rows of ``steps`` successive :func:`gaussian` calls at once, (A, steps, *shape).
 
     Equal to the bit to drawing them step by step: torch draws fewer than 16 normals
@@ -88,8 +90,10 @@ def gaussian_steps(steps: int, shape: tuple[int, ...], generators: Sequence[torc
     out = []
     for g in generators:
         chunk = max(1, 15 // per) if g.device.type == "cpu" else 1
-        parts = [torch.randn((min(chunk, steps - i), *shape), generator=g, dtype=like.dtype, device=g.device)
-                 for i in range(0, steps, chunk)]
+        parts = [
+            torch.randn((min(chunk, steps - i), *shape), generator=g, dtype=like.dtype, device=g.device)
+            for i in range(0, steps, chunk)
+        ]
         out.append(torch.cat(parts))
     return torch.stack(out).to(like.device)
 
@@ -122,8 +126,7 @@ class ActionNoise(NoExploration):
 
     name = "action"
 
-    def __init__(self, sigma: float, low: torch.Tensor | None = None,
-                 high: torch.Tensor | None = None) -> None:
+    def __init__(self, sigma: float, low: torch.Tensor | None = None, high: torch.Tensor | None = None) -> None:
         if not sigma >= 0:
             raise ValueError(f"sigma must be >= 0; got {sigma}")
         self.sigma = float(sigma)
@@ -176,8 +179,9 @@ SATURATIONS = ("componentwise", "norm", "max")
 """Readings of the bound sat(., -2 sigma_p, 2 sigma_p) of (30), see :func:`saturate`."""
 
 
-def saturate(grad: torch.Tensor, bound: float, saturation: str = "componentwise",
-             scale: torch.Tensor | None = None) -> torch.Tensor:
+def saturate(
+    grad: torch.Tensor, bound: float, saturation: str = "componentwise", scale: torch.Tensor | None = None
+) -> torch.Tensor:
     """The saturation of (30), ``sat(grad, -bound, bound)``, row by row, in one of three readings.
 
     Parameters
@@ -259,10 +263,18 @@ class VarianceExploration(ParameterNoise):
 
     name = "variance"
 
-    def __init__(self, sigma: float, value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-                 datasets: Sequence[IDWVariance], scale: torch.Tensor | None = None,
-                 beta_a: float = 1.0, omega: float = 0.0, use_gradient: bool = True,
-                 saturation: str = "componentwise", direction: str = "gradient") -> None:
+    def __init__(
+        self,
+        sigma: float,
+        value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        datasets: Sequence[IDWVariance],
+        scale: torch.Tensor | None = None,
+        beta_a: float = 1.0,
+        omega: float = 0.0,
+        use_gradient: bool = True,
+        saturation: str = "componentwise",
+        direction: str = "gradient",
+    ) -> None:
         super().__init__(sigma, scale)
         if omega < 0:
             raise ValueError(f"omega must be >= 0; got {omega}")
@@ -294,15 +306,19 @@ class VarianceExploration(ParameterNoise):
         with torch.enable_grad():
             rows = theta[:, None, :].expand(A, K, -1)
             v_hat = self.value(states.reshape(A * K, n), rows.reshape(A * K, -1)).reshape(A, K)
-            r2 = [ds(torch.cat([rows[i], states[i]], dim=1), v_hat[i]).mean()
-                  for i, ds in enumerate(self.datasets) if ds.n_points]
+            r2 = [
+                ds(torch.cat([rows[i], states[i]], dim=1), v_hat[i]).mean()
+                for i, ds in enumerate(self.datasets)
+                if ds.n_points
+            ]
             if not r2:
                 return torch.zeros_like(theta.detach())
             (grad,) = torch.autograd.grad(torch.stack(r2).sum(), theta)
         return grad
 
-    def gradient_term(self, theta: torch.Tensor, state: torch.Tensor,
-                      generators: Sequence[torch.Generator]) -> torch.Tensor:
+    def gradient_term(
+        self, theta: torch.Tensor, state: torch.Tensor, generators: Sequence[torch.Generator]
+    ) -> torch.Tensor:
         """The first term of (29): sat(grad r^2) of (30), or its random-direction replacement."""
         if not self.use_gradient:
             return torch.zeros_like(theta)
@@ -334,9 +350,19 @@ EXPLORERS: dict[str, type] = {
 ``variance-randdir`` is ``VarianceExploration(direction="random")``."""
 
 
-def make_explorer(name: str, sigma: float, *, action_low=None, action_high=None, scale=None,
-                  value=None, datasets=(), beta_a: float = 1.0, omega: float = 0.0,
-                  saturation: Literal["componentwise", "norm", "max"] = "componentwise") -> Explorer:
+def make_explorer(
+    name: str,
+    sigma: float,
+    *,
+    action_low=None,
+    action_high=None,
+    scale=None,
+    value=None,
+    datasets=(),
+    beta_a: float = 1.0,
+    omega: float = 0.0,
+    saturation: Literal["componentwise", "norm", "max"] = "componentwise",
+) -> Explorer:
     """Build the explorer ``name`` of :data:`EXPLORERS` with its noise level ``sigma``.
 
     ``saturation`` is the reading of the bound (30) for the variance explorers
@@ -352,6 +378,14 @@ def make_explorer(name: str, sigma: float, *, action_low=None, action_high=None,
         return ActionNoise(sigma, action_low, action_high)
     if name == "param":
         return ParameterNoise(sigma, scale)
-    return VarianceExploration(sigma, value, datasets, scale, beta_a, omega,
-                               use_gradient=(name != "variance-nograd"), saturation=saturation,
-                               direction="random" if name == "variance-randdir" else "gradient")
+    return VarianceExploration(
+        sigma,
+        value,
+        datasets,
+        scale,
+        beta_a,
+        omega,
+        use_gradient=(name != "variance-nograd"),
+        saturation=saturation,
+        direction="random" if name == "variance-randdir" else "gradient",
+    )

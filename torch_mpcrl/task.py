@@ -185,8 +185,11 @@ def check_task(task: Any, probe: bool = True) -> None:
     for name, (types, what) in _ATTRIBUTES.items():
         if not hasattr(task, name):
             missing.append(name)
-        elif not isinstance(getattr(task, name), types) or (name == "gamma" and isinstance(task.gamma, bool)) \
-                or (name == "batch_length" and isinstance(task.batch_length, bool)):
+        elif (
+            not isinstance(getattr(task, name), types)
+            or (name == "gamma" and isinstance(task.gamma, bool))
+            or (name == "batch_length" and isinstance(task.batch_length, bool))
+        ):
             typed.append(f"{name} must be {what}, got {type(getattr(task, name)).__name__}")
     if not hasattr(task, "mpc"):
         missing.append("mpc")

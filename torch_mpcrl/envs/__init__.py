@@ -20,6 +20,7 @@ Examples
 >>> task.cost(task.theta0[None]).stage_weight.shape
 torch.Size([1, 4, 4])
 """
+
 from __future__ import annotations
 
 from torch_mpcrl.envs.cartpole import CartPole

@@ -51,8 +51,7 @@ def _rk4_scalars(h: float, a: float, b: float, d: float, g: float, dtype: np.dty
     """The Python scalars of RK4 and of :func:`ode` in ``dtype``, as NumPy takes them for arrays of it:
     the stage coefficients (h/2, h/2, h, 0), (b, d, a, a d, b g) and h / 6 (made once per dtype)."""
     f = dtype.type
-    return (tuple(f(c) for c in (0.5 * h, 0.5 * h, h, 0.0)), tuple(f(c) for c in (b, d, a, a * d, b * g)),
-            f(h / 6.0))
+    return (tuple(f(c) for c in (0.5 * h, 0.5 * h, h, 0.0)), tuple(f(c) for c in (b, d, a, a * d, b * g)), f(h / 6.0))
 
 
 def rk4_step(state: torch.Tensor, u: torch.Tensor, h: float, a: float, b: float, d: float, g: float) -> torch.Tensor:
@@ -66,8 +65,17 @@ def rk4_step(state: torch.Tensor, u: torch.Tensor, h: float, a: float, b: float,
         coefs, consts, h6 = _rk4_scalars(h, a, b, d, g, x.dtype)
         for i in range(4):
             phi = y[i][:, 2]
-            _rk4_stage(x, y[i], np.cos(phi), np.sin(phi), un, coefs[i], *consts, k[i],  # type: ignore[call-arg]
-                       y[(i + 1) % 4])
+            _rk4_stage(
+                x,
+                y[i],
+                np.cos(phi),
+                np.sin(phi),
+                un,
+                coefs[i],
+                *consts,
+                k[i],  # type: ignore[call-arg]
+                y[(i + 1) % 4],
+            )
         return torch.from_numpy(_rk4_combine(x, k, h6))
     k1 = ode(state, u, a, b, d, g)
     k2 = ode(state + 0.5 * h * k1, u, a, b, d, g)
@@ -76,8 +84,9 @@ def rk4_step(state: torch.Tensor, u: torch.Tensor, h: float, a: float, b: float,
     return state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def stage_cost(state: torch.Tensor, action: torch.Tensor, s_ref: torch.Tensor, q: torch.Tensor,
-               action_weight: float) -> torch.Tensor:
+def stage_cost(
+    state: torch.Tensor, action: torch.Tensor, s_ref: torch.Tensor, q: torch.Tensor, action_weight: float
+) -> torch.Tensor:
     """(39): L = (s - s_ref)' diag(q) (s - s_ref) + action_weight a^2; (B,)."""
     if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
         # compiled (NumPy for mixed dtypes): the same arithmetic, equal to the bit, without

@@ -13,6 +13,7 @@ def _check_types(cfg) -> None:
     """Each field of a built-in task's ``Config`` holds a value of its declared kind (int, float, bool, str,
     a tuple of numbers), else a ValueError naming the field: a task option from the command line or a file
     (``--task-option horizon=abc``) is named, not a bare ``int()`` error."""
+
     def real(v):  # a number: a float, an int, a NumPy or 0-d torch scalar; not a bool or a string
         if isinstance(v, (bool, str, bytes)) or type(v).__name__ in ("bool", "bool_"):
             return False
@@ -21,15 +22,16 @@ def _check_types(cfg) -> None:
         except (TypeError, ValueError, RuntimeError):
             return False
 
-    kinds = {"int": (lambda v: real(v) and float(v).is_integer(), "an integer"),
-             "float": (real, "a number"),
-             "bool": (lambda v: isinstance(v, bool) or type(v).__name__ in ("bool", "bool_"), "true or false"),
-             "str": (lambda v: isinstance(v, str), "a string")}
+    kinds = {
+        "int": (lambda v: real(v) and float(v).is_integer(), "an integer"),
+        "float": (real, "a number"),
+        "bool": (lambda v: isinstance(v, bool) or type(v).__name__ in ("bool", "bool_"), "true or false"),
+        "str": (lambda v: isinstance(v, str), "a string"),
+    }
     for f in dataclasses.fields(cfg):
         value, kind = getattr(cfg, f.name), str(f.type)
         if kind.startswith("tuple"):
-            ok = (not isinstance(value, (str, bytes)) and hasattr(value, "__iter__")
-                  and all(real(v) for v in value))
+            ok = not isinstance(value, (str, bytes)) and hasattr(value, "__iter__") and all(real(v) for v in value)
             what = f"a list of {kind.count(',') + 1} numbers"
         elif kind in kinds:
             check, what = kinds[kind]
@@ -53,9 +55,13 @@ def _check_pair(state: torch.Tensor, action: torch.Tensor, n: int, m: int) -> No
         raise ValueError(f"state and action batch sizes differ: {state.shape[0]} vs {action.shape[0]}")
 
 
-def _initial_state(initial: tuple[float, ...], noise_std: float, batch_size: int,
-                   generator: torch.Generator | None,
-                   device: torch.device | str | None) -> torch.Tensor:
+def _initial_state(
+    initial: tuple[float, ...],
+    noise_std: float,
+    batch_size: int,
+    generator: torch.Generator | None,
+    device: torch.device | str | None,
+) -> torch.Tensor:
     if isinstance(batch_size, bool) or int(batch_size) != batch_size or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer; got {batch_size}")
     if device is None:
@@ -75,7 +81,13 @@ def _theta_bounds(theta0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _task_defaults(cfg):
     """The training defaults of a built-in task's ``Config`` as a ``TaskDefaults``."""
-    return TaskDefaults(total_batches=int(cfg.total_batches), exploitation_steps=int(cfg.exploitation_steps),
-                        alpha=float(cfg.alpha), p_step=int(cfg.p_step), idw_max_points=int(cfg.idw_max_points),
-                        action_noise_std=float(cfg.action_noise_std),
-                        parameter_noise_std=float(cfg.parameter_noise_std), q_update=cfg.q_update)
+    return TaskDefaults(
+        total_batches=int(cfg.total_batches),
+        exploitation_steps=int(cfg.exploitation_steps),
+        alpha=float(cfg.alpha),
+        p_step=int(cfg.p_step),
+        idw_max_points=int(cfg.idw_max_points),
+        action_noise_std=float(cfg.action_noise_std),
+        parameter_noise_std=float(cfg.parameter_noise_std),
+        q_update=cfg.q_update,
+    )

@@ -81,6 +81,7 @@ Choices the paper leaves open, and what this module does
   learns steadily (theta_c = 0.41 / 0.35 / 0.25 after 12 episodes, episode cost
   93 -> 55). ``train.py --alpha 0.5 --update step`` runs the literal setting.
 """
+
 from __future__ import annotations
 
 import functools
@@ -91,8 +92,14 @@ import scipy.linalg
 import torch
 
 from torch_mpcrl.envs._cartpole_dynamics import continuous_linearisation, ode, rk4_step, stage_cost
-from torch_mpcrl.envs._common import (_check_batch, _check_pair, _check_types, _initial_state, _task_defaults,
-                                      _theta_bounds)
+from torch_mpcrl.envs._common import (
+    _check_batch,
+    _check_pair,
+    _check_types,
+    _initial_state,
+    _task_defaults,
+    _theta_bounds,
+)
 from torch_mpcrl.mpc import MPC, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
@@ -168,8 +175,7 @@ class Config:
                 raise ValueError(f"{name} must be positive; got {getattr(self, name)}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must lie in (0, 1]; got {self.gamma}")
-        for name in ("horizon", "episode_length", "total_batches", "exploitation_steps", "p_step",
-                     "idw_max_points"):
+        for name in ("horizon", "episode_length", "total_batches", "exploitation_steps", "p_step", "idw_max_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer; got {getattr(self, name)}")
         weights = self.state_weight + (self.action_weight,)
@@ -245,7 +251,7 @@ class CartPole:
         # coefficients of the 2x2 mass matrix [[a, b cos], [b cos, d]] of (37)
         self._a = cfg.cart_mass + cfg.pole_mass
         self._b = 0.5 * cfg.pole_mass * cfg.pole_length
-        self._d = cfg.pole_mass * cfg.pole_length ** 2 / 3.0
+        self._d = cfg.pole_mass * cfg.pole_length**2 / 3.0
         self._g = cfg.gravity
 
         self._Ac, self._Bc = continuous_linearisation(self._a, self._b, self._d, self._g)
@@ -262,9 +268,8 @@ class CartPole:
         M0 = np.diag(cfg.state_weight + (cfg.action_weight,))
         L0 = np.linalg.cholesky(M0 - cfg.m_eps * np.eye(5))
         rows, cols = self._tril.numpy()
-        self.theta0 = torch.tensor(np.concatenate([[0.0], L0[rows, cols], [cfg.theta_c0]]),
-                                   dtype=torch.float64)
-        self.theta_names = (["V0"] + [f"L_{i}_{j}" for i, j in zip(rows, cols)] + ["theta_c"])
+        self.theta0 = torch.tensor(np.concatenate([[0.0], L0[rows, cols], [cfg.theta_c0]]), dtype=torch.float64)
+        self.theta_names = ["V0"] + [f"L_{i}_{j}" for i, j in zip(rows, cols)] + ["theta_c"]
 
     state_names = ["z", "z_dot", "phi", "phi_dot"]
     """Labels of the state entries (figures)."""
@@ -287,8 +292,9 @@ class CartPole:
         _check_pair(state, action, 4, 1)
         return ode(state, action[:, 0].to(state.dtype), self._a, self._b, self._d, self._g)
 
-    def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
-                      device: torch.device | str | None = None) -> torch.Tensor:
+    def initial_state(
+        self, batch_size: int, generator: torch.Generator | None = None, device: torch.device | str | None = None
+    ) -> torch.Tensor:
         """Initial states s0 = ``config.initial_state`` ([-1.15, 0, 0, 0]), plus optional noise.
 
         Parameters
@@ -357,8 +363,11 @@ class CartPole:
         _check_pair(state, action, 4, 1)
         key = (state.dtype, state.device)
         if getattr(self, "_cost_data", (None,))[0] != key:
-            self._cost_data = (key, torch.tensor(self.config.state_ref, dtype=state.dtype, device=state.device),
-                               torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device))
+            self._cost_data = (
+                key,
+                torch.tensor(self.config.state_ref, dtype=state.dtype, device=state.device),
+                torch.tensor(self.config.state_weight, dtype=state.dtype, device=state.device),
+            )
         _, s_ref, q = self._cost_data
         return stage_cost(state, action, s_ref, q, self.config.action_weight)
 
@@ -429,8 +438,10 @@ class CartPole:
         low, high : torch.Tensor, shape (4,), float64
             Default [-2, -2, -0.3, -2] and [2, 2, 0.3, 2].
         """
-        return (torch.tensor(self.config.state_low, dtype=torch.float64),
-                torch.tensor(self.config.state_high, dtype=torch.float64))
+        return (
+            torch.tensor(self.config.state_low, dtype=torch.float64),
+            torch.tensor(self.config.state_high, dtype=torch.float64),
+        )
 
     def cost(self, theta: torch.Tensor):
         """The MPC cost (40a)-(41) for a batch of parameter rows.
@@ -457,7 +468,9 @@ class CartPole:
         b = theta.shape[0]
         theta_c = theta[:, 16:17]
         z_ref = torch.cat([theta_c, theta.new_zeros(b, 4)], dim=1)
-        P = torch.tensor(self._P, dtype=theta.dtype, device=theta.device).expand(b, 4, 4)  # a copy: Ray may unpickle _P read-only
+        P = torch.tensor(self._P, dtype=theta.dtype, device=theta.device).expand(
+            b, 4, 4
+        )  # a copy: Ray may unpickle _P read-only
         return QuadraticCost(
             stage_weight=W,
             stage_ref=z_ref,
@@ -471,9 +484,18 @@ class CartPole:
         """The parametric MPC (40) as a ``torch_mpcrl.mpc.MPC`` (built once, cached)."""
         A, B = self.prediction_model()
         u_max = [self.config.action_max]
-        return MPC(A, B, horizon=self.horizon, cost=self.cost, theta0=self.theta0,
-                   theta_names=self.theta_names, gamma=self.gamma,
-                   u_min=[-u for u in u_max], u_max=u_max, c=None)
+        return MPC(
+            A,
+            B,
+            horizon=self.horizon,
+            cost=self.cost,
+            theta0=self.theta0,
+            theta_names=self.theta_names,
+            gamma=self.gamma,
+            u_min=[-u for u in u_max],
+            u_max=u_max,
+            c=None,
+        )
 
     def __repr__(self) -> str:
         return f"CartPole({self.config!r})"

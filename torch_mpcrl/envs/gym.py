@@ -87,8 +87,24 @@ def _reset_seed(seed: int, env: int, k: int) -> int:
 class GymnasiumTask:
     """A :class:`~torch_mpcrl.Task` over gymnasium envs, one per agent (see :func:`from_gymnasium`)."""
 
-    def __init__(self, envs, mpc, *, cost, gamma, batch_length, theta_bounds, state_bounds, continuing,
-                 defaults, name, seed, action_low, action_high, state_from_observation) -> None:
+    def __init__(
+        self,
+        envs,
+        mpc,
+        *,
+        cost,
+        gamma,
+        batch_length,
+        theta_bounds,
+        state_bounds,
+        continuing,
+        defaults,
+        name,
+        seed,
+        action_low,
+        action_high,
+        state_from_observation,
+    ) -> None:
         self.mpc = mpc
         self.gamma = float(gamma)
         self.batch_length = int(batch_length)
@@ -126,9 +142,11 @@ class GymnasiumTask:
                 e.close()
             self._envs = [self._make() for _ in range(int(batch_size))]  # one env per agent
         if batch_size != self._count():
-            raise ValueError(f"this task has {self._count()} gymnasium env(s), one per agent; it cannot give "
-                             f"{batch_size} initial states (pass as many envs as agents: explorers x sigmas "
-                             "x seeds)")
+            raise ValueError(
+                f"this task has {self._count()} gymnasium env(s), one per agent; it cannot give "
+                f"{batch_size} initial states (pass as many envs as agents: explorers x sigmas "
+                "x seeds)"
+            )
         seeds = [_reset_seed(self.seed, i, self._resets) for i in range(self._count())]
         self._resets += 1
         if self._vector:
@@ -213,16 +231,23 @@ class GymnasiumTask:
             obs = np.stack(out)
         self._obs = self._state(obs)
         cost = -torch.as_tensor(np.asarray(reward, dtype=np.float64), **self._like)
-        self._pending = {"s": state.detach().clone(), "a": action.detach().clone(), "next": self._obs,
-                         "cost": cost, "used": {use}}
+        self._pending = {
+            "s": state.detach().clone(),
+            "a": action.detach().clone(),
+            "next": self._obs,
+            "cost": cost,
+            "used": {use},
+        }
         return self._pending
 
     def _set_state(self, state: torch.Tensor) -> None:
         envs: list[Any] = [] if self._vector else [getattr(e.unwrapped, "set_state", None) for e in self._envs]
         if not envs or not all(callable(f) for f in envs):
-            raise ValueError("step(state, action): state is not the gymnasium envs' last observation, and the "
-                             "envs have no set_state(state) method to move them there (a continuing gymnasium "
-                             "task cannot be resumed from a checkpoint unless its envs have one)")
+            raise ValueError(
+                "step(state, action): state is not the gymnasium envs' last observation, and the "
+                "envs have no set_state(state) method to move them there (a continuing gymnasium "
+                "task cannot be resumed from a checkpoint unless its envs have one)"
+            )
         for f, s in zip(envs, state.detach().to(torch.float64).cpu().numpy()):
             f(s)
         self._obs = state.detach().to(**self._like).clone()
@@ -239,14 +264,23 @@ def _bounds(x, size: int, what: str) -> torch.Tensor:
     return t
 
 
-def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[gymnasium.Env]
-                   | gymnasium.vector.VectorEnv, mpc, *,
-                   batch_length: int, theta_bounds: tuple[Any, Any], state_bounds: tuple[Any, Any],
-                   cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
-                   gamma: float | None = None, continuing: bool = False,
-                   defaults: TaskDefaults | None = None, name: str = "gym", seed: int = 0,
-                   action_low: Any = None, action_high: Any = None,
-                   state_from_observation: Callable[[np.ndarray], np.ndarray] | None = None) -> GymnasiumTask:
+def from_gymnasium(
+    envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[gymnasium.Env] | gymnasium.vector.VectorEnv,
+    mpc,
+    *,
+    batch_length: int,
+    theta_bounds: tuple[Any, Any],
+    state_bounds: tuple[Any, Any],
+    cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    gamma: float | None = None,
+    continuing: bool = False,
+    defaults: TaskDefaults | None = None,
+    name: str = "gym",
+    seed: int = 0,
+    action_low: Any = None,
+    action_high: Any = None,
+    state_from_observation: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> GymnasiumTask:
     """A :class:`~torch_mpcrl.Task` from gymnasium envs and a user's MPC.
 
     Parameters
@@ -305,11 +339,13 @@ def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[
     elif isinstance(envs, gymnasium.vector.VectorEnv):
         mode = envs.metadata.get("autoreset_mode", gymnasium.vector.AutoresetMode.NEXT_STEP)
         if mode == gymnasium.vector.AutoresetMode.NEXT_STEP:
-            raise ValueError("a VectorEnv with autoreset_mode NEXT_STEP (gymnasium.make_vec's default) resets a "
-                             "sub-env on the step after it ends, which skips an action of the agent; make it with "
-                             "gymnasium.make_vec(env_id, num_envs=..., vectorization_mode='sync', "
-                             "vector_kwargs={'autoreset_mode': gymnasium.vector.AutoresetMode.SAME_STEP}) "
-                             "(or DISABLED), or pass an env factory")
+            raise ValueError(
+                "a VectorEnv with autoreset_mode NEXT_STEP (gymnasium.make_vec's default) resets a "
+                "sub-env on the step after it ends, which skips an action of the agent; make it with "
+                "gymnasium.make_vec(env_id, num_envs=..., vectorization_mode='sync', "
+                "vector_kwargs={'autoreset_mode': gymnasium.vector.AutoresetMode.SAME_STEP}) "
+                "(or DISABLED), or pass an env factory"
+            )
         single_obs, single_act = envs.single_observation_space, envs.single_action_space
     else:
         envs = list(envs)
@@ -319,8 +355,10 @@ def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[
     n, m, p = mpc.n_state, mpc.n_action, mpc.theta.numel()
     if state_from_observation is None:
         if not isinstance(single_obs, spaces.Box) or int(np.prod(single_obs.shape)) != n:
-            raise ValueError(f"the observation space {single_obs} is not a Box of {n} entries (mpc.n_state); "
-                             "pass state_from_observation")
+            raise ValueError(
+                f"the observation space {single_obs} is not a Box of {n} entries (mpc.n_state); "
+                "pass state_from_observation"
+            )
     if isinstance(single_act, spaces.Box):
         if int(np.prod(single_act.shape)) != m:
             raise ValueError(f"the action space {single_act} does not have {m} entries (mpc.n_action)")
@@ -338,10 +376,22 @@ def from_gymnasium(envs: Callable[[], gymnasium.Env] | gymnasium.Env | Sequence[
         raise ValueError(f"gamma must lie in (0, 1]; got {gamma}")
     tb = (_bounds(theta_bounds[0], p, "theta_bounds[0]"), _bounds(theta_bounds[1], p, "theta_bounds[1]"))
     sb = (_bounds(state_bounds[0], n, "state_bounds[0]"), _bounds(state_bounds[1], n, "state_bounds[1]"))
-    return GymnasiumTask(envs, mpc, cost=cost, gamma=gamma, batch_length=int(batch_length), theta_bounds=tb,
-                         state_bounds=sb, continuing=continuing, defaults=defaults or TaskDefaults(), name=name,
-                         seed=seed, action_low=_bounds(low, m, "action_low"),
-                         action_high=_bounds(high, m, "action_high"), state_from_observation=state_from_observation)
+    return GymnasiumTask(
+        envs,
+        mpc,
+        cost=cost,
+        gamma=gamma,
+        batch_length=int(batch_length),
+        theta_bounds=tb,
+        state_bounds=sb,
+        continuing=continuing,
+        defaults=defaults or TaskDefaults(),
+        name=name,
+        seed=seed,
+        action_low=_bounds(low, m, "action_low"),
+        action_high=_bounds(high, m, "action_high"),
+        state_from_observation=state_from_observation,
+    )
 
 
 # ---------------------------------------------------------------------------- to gymnasium
@@ -350,7 +400,8 @@ class TaskEnv(gymnasium.Env):
 
     Observation: the state, float64 (n,). Action: (m,) within the task's bounds
     (clipped). Reward: -L(s, a). Never terminates; an episodic task truncates
-    after its ``episode_length`` steps (cart pendulum: 300), a continuing one never. ``reset(seed=...)`` seeds the initial-state
+    after its ``episode_length`` steps (cart pendulum: 300), a continuing one never.
+    ``reset(seed=...)`` seeds the initial-state
     noise (``Config.initial_state_noise``, 0 by default). ``set_state(s)`` moves
     the env to a state (what :func:`from_gymnasium` uses to resume).
     """
@@ -361,8 +412,9 @@ class TaskEnv(gymnasium.Env):
         self.task = make(task, **config) if isinstance(task, str) else task
         n, m = self.task.n_state, self.task.n_action
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
-        self.action_space = spaces.Box(self.task.action_low.numpy(), self.task.action_high.numpy(), shape=(m,),
-                                       dtype=np.float64)
+        self.action_space = spaces.Box(
+            self.task.action_low.numpy(), self.task.action_high.numpy(), shape=(m,), dtype=np.float64
+        )
         self._state: torch.Tensor | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

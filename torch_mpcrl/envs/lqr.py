@@ -55,6 +55,7 @@ Choices the paper leaves open, and what this module does
 * **Episode attributes.** The task is continuing: ``episode_length`` is the
   batch length (200) and the state is not reset at batch boundaries.
 """
+
 from __future__ import annotations
 
 import functools
@@ -66,8 +67,14 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from torch_mpcrl.envs._common import (_check_batch, _check_pair, _check_types, _initial_state, _task_defaults,
-                                      _theta_bounds)
+from torch_mpcrl.envs._common import (
+    _check_batch,
+    _check_pair,
+    _check_types,
+    _initial_state,
+    _task_defaults,
+    _theta_bounds,
+)
 from torch_mpcrl.mpc import MPC, LinearModel, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
@@ -135,15 +142,16 @@ class Config:
             raise ValueError(f"b_diag and b0_diag must be nonzero; got {self.b_diag}, {self.b0_diag}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"gamma must lie in (0, 1]; got {self.gamma}")
-        for name in ("horizon", "batch_length", "total_batches", "exploitation_steps", "p_step",
-                     "idw_max_points"):
+        for name in ("horizon", "batch_length", "total_batches", "exploitation_steps", "p_step", "idw_max_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive integer; got {getattr(self, name)}")
         if not (math.isfinite(self.stage_cost_scale) and self.stage_cost_scale > 0.0):
             raise ValueError(f"stage_cost_scale must be a finite number > 0; got {self.stage_cost_scale}")
         if self.initial_state_noise < 0.0 or self.state_radius <= 0.0:
-            raise ValueError("initial_state_noise must be >= 0 and state_radius > 0; "
-                             f"got {self.initial_state_noise}, {self.state_radius}")
+            raise ValueError(
+                "initial_state_noise must be >= 0 and state_radius > 0; "
+                f"got {self.initial_state_noise}, {self.state_radius}"
+            )
 
 
 def symmetric_matrix(kappa: float, beta_deg: float) -> np.ndarray:
@@ -235,15 +243,17 @@ class LQR:
         self._s_ref = s_ref
         self._a_ref = np.linalg.solve(self._B, (np.eye(2) - self._A) @ s_ref)
         u_ref0 = np.linalg.solve(self._B0, (np.eye(2) - self._A0) @ s_ref)
-        self._P = cfg.stage_cost_scale * scipy.linalg.solve_discrete_are(
-            self._A0, self._B0, np.eye(2), np.eye(2))
+        self._P = cfg.stage_cost_scale * scipy.linalg.solve_discrete_are(self._A0, self._B0, np.eye(2), np.eye(2))
 
         theta0: list[Any] = [s_ref, u_ref0, [0.0]]
         self.theta_names = ["x_ref_0", "x_ref_1", "u_ref_0", "u_ref_1", "V0"]
         if cfg.learn_model:
             theta0 += [self._A0.reshape(-1), self._B0.reshape(-1), np.zeros(2)]
-            self.theta_names += ([f"A_{i}{j}" for i in range(2) for j in range(2)]
-                                 + [f"B_{i}{j}" for i in range(2) for j in range(2)] + ["c_0", "c_1"])
+            self.theta_names += (
+                [f"A_{i}{j}" for i in range(2) for j in range(2)]
+                + [f"B_{i}{j}" for i in range(2) for j in range(2)]
+                + ["c_0", "c_1"]
+            )
         self.theta0 = torch.tensor(np.concatenate(theta0), dtype=torch.float64)
 
     state_names = ["s0", "s1"]
@@ -275,8 +285,9 @@ class LQR:
         """a_ref = B^{-1} (I - A) s_ref of (34), shape (2,), float64."""
         return torch.tensor(self._a_ref, dtype=torch.float64)
 
-    def initial_state(self, batch_size: int, generator: torch.Generator | None = None,
-                      device: torch.device | str | None = None) -> torch.Tensor:
+    def initial_state(
+        self, batch_size: int, generator: torch.Generator | None = None, device: torch.device | str | None = None
+    ) -> torch.Tensor:
         """Initial states s0 (``Config.initial_state``, default 0), plus optional noise.
 
         Parameters
@@ -355,8 +366,13 @@ class LQR:
         cached = getattr(self, "_tensor_cache", None)
         if cached is None or cached[0] != key:
             t = lambda a: torch.as_tensor(a, dtype=like.dtype, device=like.device)  # noqa: E731
-            self._tensor_cache = (key, t(self._A).T.contiguous(), t(self._B).T.contiguous(),
-                                  t(self._s_ref), t(self._a_ref))
+            self._tensor_cache = (
+                key,
+                t(self._A).T.contiguous(),
+                t(self._B).T.contiguous(),
+                t(self._s_ref),
+                t(self._a_ref),
+            )
         return self._tensor_cache
 
     # ------------------------------------------------------------------ MPC ingredients
@@ -429,8 +445,11 @@ class LQR:
         key = (theta.dtype, theta.device)
         if getattr(self, "_weights", (None,))[0] != key:  # made once per dtype and device
             kw: dict[str, Any] = dict(dtype=theta.dtype, device=theta.device)
-            self._weights = (key, self.config.stage_cost_scale * torch.eye(4, **kw),
-                             torch.tensor(self._P, **kw))  # a copy: Ray may unpickle _P read-only
+            self._weights = (
+                key,
+                self.config.stage_cost_scale * torch.eye(4, **kw),
+                torch.tensor(self._P, **kw),
+            )  # a copy: Ray may unpickle _P read-only
         _, W, P = self._weights
         return QuadraticCost(
             stage_weight=W.expand(b, 4, 4),
@@ -444,10 +463,20 @@ class LQR:
     def mpc(self):
         """The parametric MPC (36) as a ``torch_mpcrl.mpc.MPC`` (built once, cached)."""
         A0, B0 = self.prediction_model()
-        return MPC(A0, B0, horizon=self.horizon, cost=self.cost, theta0=self.theta0,
-                   theta_names=self.theta_names, gamma=self.gamma, u_min=None, u_max=None, c=None,
-                   model=self.model if self.config.learn_model else None,
-                   cost_affine=True)  # (36a): theta enters as x_ref, u_ref and V0
+        return MPC(
+            A0,
+            B0,
+            horizon=self.horizon,
+            cost=self.cost,
+            theta0=self.theta0,
+            theta_names=self.theta_names,
+            gamma=self.gamma,
+            u_min=None,
+            u_max=None,
+            c=None,
+            model=self.model if self.config.learn_model else None,
+            cost_affine=True,
+        )  # (36a): theta enters as x_ref, u_ref and V0
 
     def model(self, theta: torch.Tensor):
         """The learnable prediction model of ``config.learn_model``: A, B, c from theta[:, 5:15].

@@ -11,8 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["D2_FLOOR", "augment", "expanded_rows", "squared_distances", "relative_weights", "host_sums",
-           "HOST_BLOCK"]
+__all__ = ["D2_FLOOR", "augment", "expanded_rows", "squared_distances", "relative_weights", "host_sums", "HOST_BLOCK"]
 
 D2_FLOOR = 1e-30
 """Floor on the scaled squared distance d^2 (see the package docstring, Numerics)."""
@@ -94,8 +93,8 @@ def host_sums(a: Tensor, pts: Tensor, t_pow: Tensor, weighting: str) -> tuple[Te
     """The sums ``[s_0, s_1, s_2]`` (Q, 3) of ``IDWVariance._sums`` and ``k`` (Q,), without autograd.
 
     ``a`` (Q, q): the scaled queries relative to the points' origin; ``pts`` (q + 2, M) and ``t_pow``
-    (M, 3) the data set's columns and ``[1, t_i, t_i^2]``. The operations of :func:`relative_weights` on ``HOST_BLOCK`` query rows at a
-    time, so that the (rows, M) arrays stay in the cache (a batch's statistics, 300
+    (M, 3) the data set's columns and ``[1, t_i, t_i^2]``. The operations of :func:`relative_weights` on
+    ``HOST_BLOCK`` query rows at a time, so that the (rows, M) arrays stay in the cache (a batch's statistics, 300
     queries x 5000 points, make 12 MB arrays; each pass over them costs as much as
     its arithmetic): the expanded form (19) by one GEMM, then :func:`_refine`
     (Numba) for the cancellation zone (recomputed in difference form), ``k`` and

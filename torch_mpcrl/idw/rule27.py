@@ -42,6 +42,7 @@ def replace_27(ds: IDWVariance, new: Tensor, x: Tensor, v: Tensor) -> int:
         ds.eta_data[slots], ds.v_data[slots] = x[rows], v[rows]
     return n_rep
 
+
 # ------------------------------------------------------------------ IDW
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional, Union
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -13,7 +13,7 @@ from torch_mpcrl.idw.rule27 import replace_27
 
 __all__ = ["IDWVariance"]
 
-ArrayLike = Union[Tensor, np.ndarray, list, tuple, float]
+ArrayLike = Tensor | np.ndarray | list | tuple | float
 
 
 class IDWVariance(torch.nn.Module):
@@ -69,7 +69,7 @@ class IDWVariance(torch.nn.Module):
         weighting: Literal["exp", "inverse"] = "exp",
         max_samples: int = 5000,
         dtype: torch.dtype = torch.float64,
-        device: Optional[Union[torch.device, str]] = None,
+        device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
@@ -208,7 +208,6 @@ class IDWVariance(torch.nn.Module):
         self._refresh_cache()  # O(M q): new _origin and target mean
         return n_add, n_rep
 
-
     def _prepare(self, eta: ArrayLike) -> tuple[Tensor, bool]:
         if self.n_points == 0:
             raise RuntimeError("IDWVariance has no stored points; call add() before evaluating.")
@@ -223,8 +222,7 @@ class IDWVariance(torch.nn.Module):
             raise ValueError("eta must be finite. Expected: finite values. Got: nan/inf.")
         return e, single
 
-
-    def _sums(self, eta: Tensor, v_hat: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _sums(self, eta: Tensor, v_hat: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Sums for (22)-(24): ``s_j = sum_{i != k} u_i t_i^j`` (j = 0, 1, 2) and ``t_k``.
 
         ``t_i = V_t,i - mean(V_t)`` (centred for accuracy); the k-th term, ``u_k = 1``,
@@ -235,15 +233,16 @@ class IDWVariance(torch.nn.Module):
         t_pow = self._t_pow[: self.n_points]  # [1, t_i, t_i^2]
         needs_grad = torch.is_grad_enabled() and (eta.requires_grad or (v_hat is not None and v_hat.requires_grad))
         if self.host_path and not needs_grad and eta.device.type == "cpu":
-            sums, k = host_sums(self.scale(eta.detach()) - self._origin, self._phi_aug[:, : self.n_points], t_pow,
-                                self.weighting)
+            sums, k = host_sums(
+                self.scale(eta.detach()) - self._origin, self._phi_aug[:, : self.n_points], t_pow, self.weighting
+            )
             s0, s1, s2 = sums.unbind(-1)
             return s0, s1, s2, t_pow[k, 1]
-        r, c, k = relative_weights(self.scale(eta) - self._origin, self._phi_aug[:, : self.n_points], self.dim,
-                                   self.weighting)
+        r, c, k = relative_weights(
+            self.scale(eta) - self._origin, self._phi_aug[:, : self.n_points], self.dim, self.weighting
+        )
         s0, s1, s2 = (c * (r @ t_pow)).unbind(-1)
         return s0, s1, s2, t_pow[k[:, 0], 1]
-
 
     def selection(self, eta: ArrayLike) -> Tensor:
         """Selection function ``v_i(eta)`` of eq. (22) with weights (20) or (21).
@@ -258,8 +257,9 @@ class IDWVariance(torch.nn.Module):
             Nonnegative, summing to one; one-hot at a stored point.
         """
         e, single = self._prepare(eta)
-        r, c, k = relative_weights(self.scale(e) - self._origin, self._phi_aug[:, : self.n_points], self.dim,
-                                   self.weighting)
+        r, c, k = relative_weights(
+            self.scale(e) - self._origin, self._phi_aug[:, : self.n_points], self.dim, self.weighting
+        )
         u = (c * r).scatter(-1, k, 1.0)
         v = u / u.sum(-1, keepdim=True)
         return v[0] if single else v

@@ -36,5 +36,14 @@ from torch_mpcrl.mpc.problem import (
     one_thread,
 )
 
-__all__ = ["MPC", "FixedThetaMPC", "MPCSolution", "MPCSolveError", "QuadraticCost", "SoftConstraints",
-           "LinearModel", "Bounds", "one_thread"]
+__all__ = [
+    "MPC",
+    "FixedThetaMPC",
+    "MPCSolution",
+    "MPCSolveError",
+    "QuadraticCost",
+    "SoftConstraints",
+    "LinearModel",
+    "Bounds",
+    "one_thread",
+]

@@ -18,9 +18,23 @@ __all__: list[str] = []
 
 
 @numba.njit(cache=True, nogil=True)
-def statistics(xi: np.ndarray, W: np.ndarray, z_ref: np.ndarray, P: np.ndarray, x_ref: np.ndarray,  # pragma: no cover
-               cw: np.ndarray, disc_N: np.ndarray, disc_last: float, n: int, m: int, nx: int, J: np.ndarray,
-               stats: np.ndarray, value: np.ndarray, grad: np.ndarray) -> None:
+def statistics(
+    xi: np.ndarray,
+    W: np.ndarray,
+    z_ref: np.ndarray,
+    P: np.ndarray,
+    x_ref: np.ndarray,  # pragma: no cover
+    cw: np.ndarray,
+    disc_N: np.ndarray,
+    disc_last: float,
+    n: int,
+    m: int,
+    nx: int,
+    J: np.ndarray,
+    stats: np.ndarray,
+    value: np.ndarray,
+    grad: np.ndarray,
+) -> None:
     """Envelope statistics (R, O) of the solutions xi (R, n_xi), the values (R,) and, if J
     (R, O, p) has rows, d value / d theta = statistics . J (R, p), written into the outputs.
 

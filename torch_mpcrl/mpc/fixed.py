@@ -46,13 +46,24 @@ the host form off (the tests and benchmarks/host_path.py compare the two forms t
 _Array: TypeAlias = Any  # an array of the solve's namespace: a torch.Tensor, or an np.ndarray on the host path
 
 _identity = lambda t: t  # noqa: E731
-_TORCH_OPS = SimpleNamespace(xp=torch, array=_identity, tensor=_identity, baddbmm=torch.baddbmm,
-                             take=lambda x, i: torch.gather(x, 1, i), equal=torch.equal,
-                             quiet=contextlib.nullcontext)
-_HOST_OPS = SimpleNamespace(xp=np, array=lambda t: t.numpy(),
-                            tensor=lambda a: None if a is None else torch.from_numpy(a),
-                            baddbmm=lambda c, a, b: c + a @ b, take=lambda x, i: x[np.arange(len(x))[:, None], i],
-                            equal=np.array_equal, quiet=lambda: np.errstate(over="ignore", invalid="ignore"))
+_TORCH_OPS = SimpleNamespace(
+    xp=torch,
+    array=_identity,
+    tensor=_identity,
+    baddbmm=torch.baddbmm,
+    take=lambda x, i: torch.gather(x, 1, i),
+    equal=torch.equal,
+    quiet=contextlib.nullcontext,
+)
+_HOST_OPS = SimpleNamespace(
+    xp=np,
+    array=lambda t: t.numpy(),
+    tensor=lambda a: None if a is None else torch.from_numpy(a),
+    baddbmm=lambda c, a, b: c + a @ b,
+    take=lambda x, i: x[np.arange(len(x))[:, None], i],
+    equal=np.array_equal,
+    quiet=lambda: np.errstate(over="ignore", invalid="ignore"),
+)
 
 
 class FixedThetaMPC:
@@ -98,9 +109,11 @@ class FixedThetaMPC:
 
     def _build(self, mpc: MPC, theta: torch.Tensor) -> None:
         if not mpc.structured:
-            raise ValueError("MPC.at needs the structured native backend (MPC.structured is False): this MPC "
-                             f"uses backend {mpc.backend!r}; build it with backend='native' (no soft constraints, "
-                             "theta only in the cost)")
+            raise ValueError(
+                "MPC.at needs the structured native backend (MPC.structured is False): this MPC "
+                f"uses backend {mpc.backend!r}; build it with backend='native' (no soft constraints, "
+                "theta only in the cost)"
+            )
         theta = _as_batch(theta, "theta", mpc.theta.numel(), mpc.theta.dtype)
         R = theta.shape[0]
         self.mpc, self.rows = mpc, R
@@ -128,8 +141,10 @@ class FixedThetaMPC:
         with torch.enable_grad():
             J2 = _cost_jacobian(self.mpc._cost(other, self.rows, check_weights=False), other)
         if not torch.allclose(J, J2, rtol=1e-12, atol=1e-12):
-            raise ValueError("cost_affine=True, but d cost(theta) / d theta changes with theta "
-                             f"(by up to {float((J - J2).abs().max()):.3g}); leave cost_affine False")
+            raise ValueError(
+                "cost_affine=True, but d cost(theta) / d theta changes with theta "
+                f"(by up to {float((J - J2).abs().max()):.3g}); leave cost_affine False"
+            )
 
     def _set_theta(self, theta: torch.Tensor, check: bool = True) -> None:
         """Everything that depends on theta: the weights' factorisations and the offsets.
@@ -169,8 +184,7 @@ class FixedThetaMPC:
             raise ValueError(f"the reduced Hessian of the MPC is not positive definite in batch rows {rows}")
         self.W, self.P = W, P  # only now: the comparison above must see the weights H was formed from
         self._ref_maps = None
-        self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]],
-                                    device=W.device)
+        self._v0_col = torch.tensor([W[0].numel() + z_ref.shape[1] + P[0].numel() + x_ref.shape[1]], device=W.device)
         self.H, self.L = H, L
         disc, N, k, m = prog.disc, prog.N, prog.k, prog.m
         R = self.rows
@@ -203,16 +217,20 @@ class FixedThetaMPC:
         prog = self.prog
         if getattr(self, "_ref_maps", None) is None:
             c_ref = -2.0 * torch.cat([self.WZ.sum(1), self.PZ], 1)  # kg = kg_c + ref @ c_ref
-            kg_c = 2.0 * (torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ)
-                          + torch.einsum("i,bia->ba", prog.xic_N, self.PZ))
+            kg_c = 2.0 * (
+                torch.einsum("ki,bkia->ba", prog.xic_z, self.WZ) + torch.einsum("i,bia->ba", prog.xic_N, self.PZ)
+            )
             Hi_ref = -torch.cholesky_solve(c_ref.mT, self.L).mT  # kw = kw_c + ref @ Hi_ref
             kw_c = -torch.cholesky_solve(kg_c.unsqueeze(-1), self.L).squeeze(-1)
             const = torch.cat([prog.h0, -prog.F_c])
             self._kg_maps = (kg_c, c_ref)
             self._ref_maps = (
-                (prog.xi_c + kw_c @ prog.Z.T).unsqueeze(1), Hi_ref @ prog.Z.T,  # x0 = x0_c + ref @ X_ref
-                (kw_c @ prog.C.T - const).unsqueeze(1), Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
-                _cost_vector(self.W, self.z_ref, self.P, self.x_ref, torch.zeros_like(self.V0)))
+                (prog.xi_c + kw_c @ prog.Z.T).unsqueeze(1),
+                Hi_ref @ prog.Z.T,  # x0 = x0_c + ref @ X_ref
+                (kw_c @ prog.C.T - const).unsqueeze(1),
+                Hi_ref @ prog.C.T,  # t0 = t0_c + ref @ T_ref
+                _cost_vector(self.W, self.z_ref, self.P, self.x_ref, torch.zeros_like(self.V0)),
+            )
             # the solve's form of the maps (NumPy views on the host path; X and T C-ordered, copied once per H)
             host = self._ref_maps + (self.X, self.T) if self._host else ()
             self._maps = tuple(np.ascontiguousarray(t.numpy()) for t in host) or self._ref_maps + (self.X, self.T)
@@ -280,9 +298,14 @@ class FixedThetaMPC:
             self._J = _cost_jacobian(cast(QuadraticCost, self.qc), self.theta)  # qc: None only once _J is formed
         return self._J
 
-    def solve(self, state: torch.Tensor, action: torch.Tensor | None = None,
-              fixed: torch.Tensor | None = None, theta_gradient: bool = False, validate: bool = True
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def solve(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor | None = None,
+        fixed: torch.Tensor | None = None,
+        theta_gradient: bool = False,
+        validate: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """V (5) and Q (7) rows at the fixed theta rows.
 
         Parameters
@@ -328,12 +351,14 @@ class FixedThetaMPC:
             if validate:
                 a = _as_batch(a, "action", m, self.W.dtype).expand(R, m)
                 if fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
-                    raise ValueError(f"fixed must be a bool tensor of shape ({R},); "
-                                     f"got {fixed.dtype} {tuple(fixed.shape)}")
+                    raise ValueError(
+                        f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}"
+                    )
                 outside = ((a < mpc._u_min - 1e-9) | (a > mpc._u_max + 1e-9)).any(1) & fixed
                 if bool(outside.any()):
-                    raise ValueError("action outside the input bounds in batch rows "
-                                     f"{torch.nonzero(outside).flatten().tolist()}")
+                    raise ValueError(
+                        f"action outside the input bounds in batch rows {torch.nonzero(outside).flatten().tolist()}"
+                    )
         else:
             a, fixed = s.new_zeros(R, m), torch.zeros(R, dtype=torch.bool, device=s.device)
         ops = self._ops
@@ -343,8 +368,11 @@ class FixedThetaMPC:
         if theta_gradient and self._vjp:
             assert self.qc is not None  # _vjp: updated without cost_affine, so the cost was evaluated
             flat = torch.cat([t.reshape(R, -1) for t in self.qc], 1)
-            grad = (torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
-                    if flat.requires_grad else torch.zeros_like(self.theta))
+            grad = (
+                torch.autograd.grad(flat, self.theta, stats, retain_graph=True)[0]
+                if flat.requires_grad
+                else torch.zeros_like(self.theta)
+            )
         if mpc.storage is not None:
             theta = self.theta if self.theta.requires_grad else self.theta.detach().requires_grad_(True)
             with torch.enable_grad():
@@ -389,8 +417,9 @@ def _factorise(at: FixedThetaMPC, act: torch.Tensor) -> tuple[_Array, ...]:
     return tuple(np.ascontiguousarray(t.numpy()) for t in parts) if at._host else parts
 
 
-def _solve_rows(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Tensor, J: torch.Tensor | None = None
-                ) -> tuple[_Array, _Array, _Array, _Array | None]:
+def _solve_rows(
+    at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Tensor, J: torch.Tensor | None = None
+) -> tuple[_Array, _Array, _Array, _Array | None]:
     """(value, u_0, envelope statistics, d value / d theta = statistics . J or None) for
     validated, detached inputs.
 
@@ -454,8 +483,9 @@ def _solve_rows(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torc
         stats, value = np.empty(d.cw.shape, dtype=dt), np.empty(R, dtype=dt)
         grad = np.empty((R, Jh.shape[2]), dtype=dt) if J is not None else np.empty((0, 0), dtype=dt)
         h = prog.host
-        _host.statistics(xi, d.W, d.z_ref, d.P, d.x_ref, d.cw, h.disc_N, h.disc_last, h.n, h.m, h.nx,
-                         Jh, stats, value, grad)
+        _host.statistics(
+            xi, d.W, d.z_ref, d.P, d.x_ref, d.cw, h.disc_N, h.disc_last, h.n, h.m, h.nx, Jh, stats, value, grad
+        )
         grad = grad if J is not None else None
     else:
         stats = _envelope_statistics(prog, xi, d.W, d.z_ref, d.P, d.x_ref)
@@ -464,11 +494,20 @@ def _solve_rows(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torc
     if not bool(xp.isfinite(value).all()):  # NaN anywhere in xi reaches the value
         rows = torch.nonzero(~torch.isfinite(ops.tensor(value))).flatten().tolist()
         raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
-    return value, xi[:, prog.nx: prog.nx + m], stats, grad
+    return value, xi[:, prog.nx : prog.nx + m], stats, grad
 
 
-def _repair(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Tensor, ok: torch.Tensor,
-            xi: torch.Tensor, act_G: torch.Tensor, free: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _repair(
+    at: FixedThetaMPC,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    fixed: torch.Tensor,
+    ok: torch.Tensor,
+    xi: torch.Tensor,
+    act_G: torch.Tensor,
+    free: torch.Tensor,
+    tol: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows whose warm-started active set failed the KKT check: active-set iteration, fallback."""
     mpc, prog = at.mpc, at.prog
     rows = torch.nonzero(~ok).flatten()
@@ -481,8 +520,18 @@ def _repair(at: FixedThetaMPC, s: torch.Tensor, a: torch.Tensor, fixed: torch.Te
     exclude = ~free[rows]
     H = at.H[rows]
     w, lam, nu, act, ok_r = solve_active_set(
-        H, g, prog.G, h, act_G[rows], prog.F, f, fr, exclude, tol=tol,
-        iterations=int(mpc.solver_options.get("active_set_iterations", 8)))
+        H,
+        g,
+        prog.G,
+        h,
+        act_G[rows],
+        prog.F,
+        f,
+        fr,
+        exclude,
+        tol=tol,
+        iterations=int(mpc.solver_options.get("active_set_iterations", 8)),
+    )
     if not bool(ok_r.all()):
         w, lam, nu, act = _fallback(mpc, prog, H, g, h, f, fr, exclude, ok_r, w, lam, nu, act, tol)
     xi, act_G = xi.clone(), act_G.clone()

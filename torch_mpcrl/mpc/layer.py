@@ -24,13 +24,21 @@ if TYPE_CHECKING:  # annotations only
 __all__: list[str] = []
 
 
-def solve_layer(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torch.Tensor | None,
-                fixed: torch.Tensor | None, qc: QuadraticCost, differentiable_action: bool) -> MPCSolution:
+def solve_layer(
+    mpc: MPC,
+    state: torch.Tensor,
+    theta: torch.Tensor,
+    action: torch.Tensor | None,
+    fixed: torch.Tensor | None,
+    qc: QuadraticCost,
+    differentiable_action: bool,
+) -> MPCSolution:
     """V (5) or Q (7) for a batch through the MPC's ``CvxpyLayer`` (module docstring)."""
     N, dtype, B = mpc.horizon, theta.dtype, state.shape[0]
     if fixed is not None and not bool(fixed.all()):
-        raise ValueError("mixed V and Q rows (fixed) need the structured native backend; "
-                         f"this MPC uses {mpc.backend!r}")
+        raise ValueError(
+            f"mixed V and Q rows (fixed) need the structured native backend; this MPC uses {mpc.backend!r}"
+        )
     W, z_ref, P, x_ref, V0 = qc
 
     layer, n_out = cvxpy_layer(mpc, action is not None)
@@ -43,8 +51,11 @@ def solve_layer(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torc
     params = [*weights, w_lin, p_lin, state] + ([action] if action is not None else [])
     if not differentiable_action:
         params = [p.detach() for p in params]
-    solver_args = {"mode": "dense"} if (mpc.backend == "diffcp" and torch.is_grad_enabled()
-                                        and any(p.requires_grad for p in params)) else {}
+    solver_args = (
+        {"mode": "dense"}
+        if (mpc.backend == "diffcp" and torch.is_grad_enabled() and any(p.requires_grad for p in params))
+        else {}
+    )
     out = _call_layer(mpc, layer, params, solver_args, B)
     x, u, nu_s = out[0], out[1], out[2]
     _check_solution(mpc, x, u, state, action)
@@ -69,8 +80,9 @@ def solve_layer(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torc
     return MPCSolution(value, u[:, 0], x, u)
 
 
-def _call_layer(mpc: MPC, layer: CvxpyLayer, params: list[torch.Tensor], solver_args: dict[str, Any],
-                B: int) -> tuple[torch.Tensor, ...]:
+def _call_layer(
+    mpc: MPC, layer: CvxpyLayer, params: list[torch.Tensor], solver_args: dict[str, Any], B: int
+) -> tuple[torch.Tensor, ...]:
     """Solve; on an iteration-limit failure retry once with 4x the limit (the retry policy)."""
     solve = native_layer_call if mpc.backend != "diffcp" else _layer_call
     try:
@@ -102,8 +114,9 @@ def _soft_penalty(mpc: MPC, dtype: torch.dtype, device: torch.device) -> torch.T
     return torch.as_tensor(psi, dtype=dtype, device=device)
 
 
-def _check_solution(mpc: MPC, x: torch.Tensor, u: torch.Tensor, state: torch.Tensor,
-                    action: torch.Tensor | None) -> None:
+def _check_solution(
+    mpc: MPC, x: torch.Tensor, u: torch.Tensor, state: torch.Tensor, action: torch.Tensor | None
+) -> None:
     """Independent check of every row: finite, x_0 = s, dynamics and bounds hold."""
     with torch.no_grad():
         x, u = x.detach(), u.detach()
@@ -117,8 +130,9 @@ def _check_solution(mpc: MPC, x: torch.Tensor, u: torch.Tensor, state: torch.Ten
         bad |= (err > 1e-6 * scale) | (viol > 1e-6 * (1 + u.abs().amax(dim=(1, 2))))
         if bool(bad.any()):
             rows = torch.nonzero(bad).flatten().tolist()
-            raise MPCSolveError(rows, ["inaccurate"] * len(rows),
-                                f"MPC solution violates its constraints in batch rows {rows}")
+            raise MPCSolveError(
+                rows, ["inaccurate"] * len(rows), f"MPC solution violates its constraints in batch rows {rows}"
+            )
 
 
 def cvxpy_layer(mpc: MPC, with_action: bool) -> tuple[CvxpyLayer, int]:
@@ -173,11 +187,11 @@ def _build(mpc: MPC, with_action: bool) -> tuple[CvxpyLayer, int]:
         n_cN = 0 if sf.C_N is None else sf.C_N.shape[0]
         sig = cp.Variable(N * n_c + n_cN, nonneg=True)
         for k in range(N):
-            cons.append(sf.C @ x[k] + sf.D @ u[k] <= sf.e + sig[k * n_c:(k + 1) * n_c])
+            cons.append(sf.C @ x[k] + sf.D @ u[k] <= sf.e + sig[k * n_c : (k + 1) * n_c])
         obj += sf.psi @ cp.reshape(sig[: N * n_c], (n_c, N), order="F") @ np.ones(N)
         if n_cN:
-            cons.append(sf.C_N @ x[N] <= sf.e_N + sig[N * n_c:])
-            obj += sf.psi_N @ sig[N * n_c:]
+            cons.append(sf.C_N @ x[N] <= sf.e_N + sig[N * n_c :])
+            obj += sf.psi_N @ sig[N * n_c :]
         variables.append(sig)
     prob = cp.Problem(cp.Minimize(obj), cons)
     solver = NativeQP(**{k: v for k, v in mpc.solver_options.items() if k in ("tol", "max_iter")}) if native else None

@@ -192,8 +192,9 @@ class MPC(torch.nn.Module):
     ) -> None:
         super().__init__()
         self.cost_affine = bool(cost_affine)
-        A, B, c, u_min, u_max, theta0_t, names, soft = _check_problem(A, B, horizon, gamma, c, u_min, u_max, theta0,
-                                                                      theta_names, soft, dtype)
+        A, B, c, u_min, u_max, theta0_t, names, soft = _check_problem(
+            A, B, horizon, gamma, c, u_min, u_max, theta0, theta_names, soft, dtype
+        )
         n, m = B.shape
         self.n_state, self.n_action, self.horizon, self.gamma = n, m, int(horizon), float(gamma)
         self.solver_options = dict(solver_options or {})
@@ -282,9 +283,7 @@ class MPC(torch.nn.Module):
         """
         return self._solve(state, None, theta, differentiable_action=False).value
 
-    def q_value(
-        self, state: torch.Tensor, action: torch.Tensor, theta: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def q_value(self, state: torch.Tensor, action: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
         """Q_theta(s, a) of (7), (B,), with exact gradients in theta, s and a (envelope theorem).
 
         ``state``, ``action`` and ``theta`` as in :meth:`forward`. Raises as :meth:`forward`.
@@ -315,8 +314,14 @@ class MPC(torch.nn.Module):
         return FixedThetaMPC(self, theta)
 
     # ---------------------------------------------------------------- private
-    def _solve(self, state: torch.Tensor, action: torch.Tensor | None, theta: torch.Tensor | None,
-               differentiable_action: bool, fixed: torch.Tensor | None = None) -> MPCSolution:
+    def _solve(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor | None,
+        theta: torch.Tensor | None,
+        differentiable_action: bool,
+        fixed: torch.Tensor | None = None,
+    ) -> MPCSolution:
         with one_thread():
             state, action, theta, fixed, B, unbatched = _batch_inputs(self, state, action, theta, fixed)
             qc = self._cost(theta, B)
@@ -330,7 +335,8 @@ class MPC(torch.nn.Module):
                 sol = solve_layer(self, state, theta, action, fixed, qc, differentiable_action)
             return MPCSolution(*(t[0] for t in sol)) if unbatched and B == 1 else sol
 
-    def _cost(self, theta: torch.Tensor, B: int, check_weights: bool = True,
-              check_finite: bool = True) -> QuadraticCost:
+    def _cost(
+        self, theta: torch.Tensor, B: int, check_weights: bool = True, check_finite: bool = True
+    ) -> QuadraticCost:
         """``cost(theta)`` checked (:func:`torch_mpcrl.mpc.problem._evaluate_cost`)."""
         return _evaluate_cost(self.cost, theta, B, self.n_state, self.n_action, check_weights, check_finite)

@@ -19,8 +19,7 @@ import torch
 if TYPE_CHECKING:  # only for annotations; the solve paths get the MPC as an argument
     from torch_mpcrl.mpc.module import MPC
 
-__all__ = ["QuadraticCost", "SoftConstraints", "LinearModel", "Bounds", "MPCSolution", "MPCSolveError",
-           "one_thread"]
+__all__ = ["QuadraticCost", "SoftConstraints", "LinearModel", "Bounds", "MPCSolution", "MPCSolveError", "one_thread"]
 
 
 class QuadraticCost(NamedTuple):
@@ -142,8 +141,11 @@ def _check_finite(value: torch.Tensor) -> None:
     bad = ~torch.isfinite(value.detach())
     if bool(bad.any()):
         rows = torch.nonzero(bad).flatten().tolist()
-        raise MPCSolveError(rows, ["non_finite"] * len(rows),
-                            f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)")
+        raise MPCSolveError(
+            rows,
+            ["non_finite"] * len(rows),
+            f"MPC value is not finite in batch rows {rows} (inputs too large for float64?)",
+        )
 
 
 def _discounts(gamma: float, N: int, dtype: torch.dtype) -> torch.Tensor:
@@ -192,8 +194,10 @@ def _check_soft(soft: SoftConstraints, n: int, m: int) -> SoftConstraints:
     e, psi = np.asarray(soft.e, float).reshape(-1), np.asarray(soft.psi, float).reshape(-1)
     n_c = C.shape[0]
     if C.shape != (n_c, n) or D.shape != (n_c, m) or e.shape != (n_c,) or psi.shape != (n_c,):
-        raise ValueError(f"soft constraints must have C ({n_c}, {n}), D ({n_c}, {m}), e and psi ({n_c},); "
-                         f"got {C.shape}, {D.shape}, {e.shape}, {psi.shape}")
+        raise ValueError(
+            f"soft constraints must have C ({n_c}, {n}), D ({n_c}, {m}), e and psi ({n_c},); "
+            f"got {C.shape}, {D.shape}, {e.shape}, {psi.shape}"
+        )
     if np.any(psi < 0):
         raise ValueError("soft-constraint penalties psi must be >= 0")
     if soft.C_N is None:
@@ -210,8 +214,9 @@ def _check_soft(soft: SoftConstraints, n: int, m: int) -> SoftConstraints:
 BACKENDS = ("native", "native-layer", "diffcp", "sparse")
 
 
-def _choose_backend(backend: str | None, soft: SoftConstraints | None, model: ModelFn | None,
-                    bounds: BoundsFn | None) -> str:
+def _choose_backend(
+    backend: str | None, soft: SoftConstraints | None, model: ModelFn | None, bounds: BoundsFn | None
+) -> str:
     """The backend that solves (5): the requested one, or a ValueError that says why not.
 
     ``None`` chooses: ``"sparse"`` when theta enters the model or the bounds (the
@@ -225,21 +230,33 @@ def _choose_backend(backend: str | None, soft: SoftConstraints | None, model: Mo
     if backend not in BACKENDS:
         raise ValueError(f"backend must be 'native', 'native-layer', 'diffcp', 'sparse' or None; got {backend!r}")
     if varying and backend != "sparse":
-        raise ValueError(f"backend {backend!r} needs constraints that do not depend on theta, but theta enters "
-                         f"the {' and the '.join(varying)} ({'=, '.join(varying)}=); use backend='sparse' "
-                         "(or None to choose)")
+        raise ValueError(
+            f"backend {backend!r} needs constraints that do not depend on theta, but theta enters "
+            f"the {' and the '.join(varying)} ({'=, '.join(varying)}=); use backend='sparse' "
+            "(or None to choose)"
+        )
     if backend == "native" and soft is not None:
-        raise ValueError("backend 'native' (the structured reduction) cannot solve soft constraints: the slacks "
-                         "have no curvature and its reduced Hessian would be singular; use backend='native-layer' "
-                         "(or 'diffcp', 'sparse', or None to choose)")
+        raise ValueError(
+            "backend 'native' (the structured reduction) cannot solve soft constraints: the slacks "
+            "have no curvature and its reduced Hessian would be singular; use backend='native-layer' "
+            "(or 'diffcp', 'sparse', or None to choose)"
+        )
     return backend
 
 
-def _check_problem(A: np.typing.ArrayLike, B: np.typing.ArrayLike, horizon: int, gamma: float,
-                   c: np.typing.ArrayLike | None, u_min: np.typing.ArrayLike | None, u_max: np.typing.ArrayLike | None,
-                   theta0: np.typing.ArrayLike, theta_names: Sequence[str] | None, soft: SoftConstraints | None,
-                   dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                torch.Tensor, list[str], SoftConstraints | None]:
+def _check_problem(
+    A: np.typing.ArrayLike,
+    B: np.typing.ArrayLike,
+    horizon: int,
+    gamma: float,
+    c: np.typing.ArrayLike | None,
+    u_min: np.typing.ArrayLike | None,
+    u_max: np.typing.ArrayLike | None,
+    theta0: np.typing.ArrayLike,
+    theta_names: Sequence[str] | None,
+    soft: SoftConstraints | None,
+    dtype: torch.dtype,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, torch.Tensor, list[str], SoftConstraints | None]:
     """The constant data of (5) checked and normalised: (A, B, c, u_min, u_max, theta0, names, soft)."""
     A = np.atleast_2d(np.asarray(A, dtype=float))
     B = np.atleast_2d(np.asarray(B, dtype=float))
@@ -278,9 +295,9 @@ def _check_solver_options(options: dict[str, Any]) -> None:
         raise ValueError(f"solver_options['fallback'] must be 'daqp' or 'ipm'; got {options['fallback']!r}")
 
 
-def _batch_inputs(mpc: MPC, state: torch.Tensor, action: torch.Tensor | None, theta: torch.Tensor | None,
-                  fixed: torch.Tensor | None
-                  ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None, int, bool]:
+def _batch_inputs(
+    mpc: MPC, state: torch.Tensor, action: torch.Tensor | None, theta: torch.Tensor | None, fixed: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None, int, bool]:
     """The inputs of one solve checked and broadcast: (state, action, theta, fixed, B, unbatched)."""
     n, m = mpc.n_state, mpc.n_action
     dtype = mpc.theta.dtype
@@ -317,12 +334,18 @@ def _batch_inputs(mpc: MPC, state: torch.Tensor, action: torch.Tensor | None, th
     return state, action, theta, fixed, B, unbatched
 
 
-def _evaluate_cost(cost: Callable, theta: torch.Tensor, B: int, n: int, m: int, check_weights: bool = True,
-                   check_finite: bool = True) -> QuadraticCost:
+def _evaluate_cost(
+    cost: Callable, theta: torch.Tensor, B: int, n: int, m: int, check_weights: bool = True, check_finite: bool = True
+) -> QuadraticCost:
     """``cost(theta)`` as a :class:`QuadraticCost`, its shapes (and finiteness, weights) checked."""
     qc = QuadraticCost(*cost(theta))
-    expected = {"stage_weight": (B, n + m, n + m), "stage_ref": (B, n + m),
-                "terminal_weight": (B, n, n), "terminal_ref": (B, n), "constant": (B,)}
+    expected = {
+        "stage_weight": (B, n + m, n + m),
+        "stage_ref": (B, n + m),
+        "terminal_weight": (B, n, n),
+        "terminal_ref": (B, n),
+        "constant": (B,),
+    }
     for name, shape in expected.items():
         t = getattr(qc, name)
         if tuple(t.shape) != shape:

@@ -27,8 +27,9 @@ if TYPE_CHECKING:  # annotations only
 __all__: list[str] = []
 
 
-def _envelope_statistics(prog: _Program, xi: torch.Tensor, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor,
-                         x_ref: torch.Tensor) -> torch.Tensor:
+def _envelope_statistics(
+    prog: _Program, xi: torch.Tensor, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor
+) -> torch.Tensor:
     """d (5a) / d (W, z_ref, P, x_ref, V0) at the solution xi, flattened per row (R, O).
 
     The objective is linear in these cost data at a fixed solution, so the value is
@@ -38,13 +39,21 @@ def _envelope_statistics(prog: _Program, xi: torch.Tensor, W: torch.Tensor, z_re
     """
     R, N, n = xi.shape[0], prog.N, prog.n
     x = xi[:, : prog.nx].reshape(R, N + 1, n)  # xi = [x_0..x_N, u_0..u_{N-1}]
-    zz = torch.cat([x[:, :N], xi[:, prog.nx:].reshape(R, N, prog.m)], 2) - z_ref[:, None]  # (R, N, n+m)
+    zz = torch.cat([x[:, :N], xi[:, prog.nx :].reshape(R, N, prog.m)], 2) - z_ref[:, None]  # (R, N, n+m)
     zd = zz * prog.sqrt_disc  # sqrt(gamma^k) z_k
     s1 = prog.disc_N @ zz  # sum_k gamma^k z_k, (R, n+m)
     eN = (x[:, N] - x_ref)[:, :, None]  # (R, n, 1)
     gN = prog.disc_last * eN
-    return torch.cat([(zd.mT @ zd).reshape(R, -1), -2.0 * (W @ s1[:, :, None])[:, :, 0],
-                      (gN @ eN.mT).reshape(R, -1), -2.0 * (P @ gN)[:, :, 0], prog.ones[:1].expand(R, 1)], 1)
+    return torch.cat(
+        [
+            (zd.mT @ zd).reshape(R, -1),
+            -2.0 * (W @ s1[:, :, None])[:, :, 0],
+            (gN @ eN.mT).reshape(R, -1),
+            -2.0 * (P @ gN)[:, :, 0],
+            prog.ones[:1].expand(R, 1),
+        ],
+        1,
+    )
 
 
 def _cost_jacobian(qc: QuadraticCost, theta: torch.Tensor) -> torch.Tensor:
@@ -60,12 +69,14 @@ def _cost_jacobian(qc: QuadraticCost, theta: torch.Tensor) -> torch.Tensor:
     return flat.new_zeros(R, n_o, p) if J is None else J.permute(1, 0, 2).contiguous()
 
 
-def _cost_vector(W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
-                 V0: torch.Tensor) -> torch.Tensor:
+def _cost_vector(
+    W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor, V0: torch.Tensor
+) -> torch.Tensor:
     """[W, 0, P, 0, V0] flattened per row: (5a) = statistics . this vector."""
     R = W.shape[0]
-    return torch.cat([W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1), torch.zeros_like(x_ref),
-                      V0[:, None]], 1)
+    return torch.cat(
+        [W.reshape(R, -1), torch.zeros_like(z_ref), P.reshape(R, -1), torch.zeros_like(x_ref), V0[:, None]], 1
+    )
 
 
 class _EnvelopeValue(torch.autograd.Function):
@@ -79,8 +90,12 @@ class _EnvelopeValue(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, value, stats, dV_ds, dV_da, theta, state, action, cost):  # noqa: D102
-        ctx.save_for_backward(stats, theta, dV_ds if dV_ds is not None else stats.new_zeros(0),
-                              dV_da if dV_da is not None else stats.new_zeros(0))
+        ctx.save_for_backward(
+            stats,
+            theta,
+            dV_ds if dV_ds is not None else stats.new_zeros(0),
+            dV_da if dV_da is not None else stats.new_zeros(0),
+        )
         ctx.cost = cost
         return value.clone()
 

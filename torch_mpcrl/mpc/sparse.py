@@ -64,8 +64,12 @@ def _model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bound
                 raise ValueError(f"model(theta).{name} is not finite")
     given = Bounds(*mpc._bounds_fn(theta)) if mpc._bounds_fn is not None else Bounds()
     soft = mpc._soft
-    shapes = {"u_min": (B, m), "u_max": (B, m), "e": (B, 0 if soft is None else soft.C.shape[0]),
-              "e_N": (B, 0 if soft is None or soft.C_N is None else soft.C_N.shape[0])}
+    shapes = {
+        "u_min": (B, m),
+        "u_max": (B, m),
+        "e": (B, 0 if soft is None else soft.C.shape[0]),
+        "e_N": (B, 0 if soft is None or soft.C_N is None else soft.C_N.shape[0]),
+    }
     for name, shape in shapes.items():
         t = getattr(given, name)
         if t is None:
@@ -80,8 +84,10 @@ def _model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bound
         if const is None and not bool(finite.all()):
             raise ValueError(f"bounds(theta).{name} is not finite")
         if const is not None and not bool((finite == torch.isfinite(const)).all()):
-            raise ValueError(f"bounds(theta).{name} must be finite exactly where the MPC's {name} is "
-                             f"({torch.isfinite(const).tolist()})")
+            raise ValueError(
+                f"bounds(theta).{name} must be finite exactly where the MPC's {name} is "
+                f"({torch.isfinite(const).tolist()})"
+            )
     u_min = mpc._u_min.expand(B, m) if given.u_min is None else given.u_min
     u_max = mpc._u_max.expand(B, m) if given.u_max is None else given.u_max
     if bool((u_min.detach() > u_max.detach()).any()):
@@ -90,8 +96,15 @@ def _model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bound
     return model, Bounds(u_min, u_max, given.e, given.e_N)
 
 
-def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torch.Tensor | None,
-                 fixed: torch.Tensor | None, qc: QuadraticCost, differentiable_action: bool) -> MPCSolution:
+def solve_sparse(
+    mpc: MPC,
+    state: torch.Tensor,
+    theta: torch.Tensor,
+    action: torch.Tensor | None,
+    fixed: torch.Tensor | None,
+    qc: QuadraticCost,
+    differentiable_action: bool,
+) -> MPCSolution:
     """V (5) and Q (7) rows with theta in the model or bounds: (5) per row in sparse form (module docstring)."""
     n, m, N = mpc.n_state, mpc.n_action, mpc.horizon
     B = state.shape[0]
@@ -117,9 +130,17 @@ def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: tor
         if rows.numel() == 0:
             continue
         pick = lambda t: None if t is None else t[rows]  # noqa: E731
-        qp = _sparse_qp(LinearModel(*(t[rows] for t in model)), QuadraticCost(*(t[rows] for t in qc)),
-                               Bounds(*map(pick, bounds)), mpc._soft, mpc._discount, state[rows],
-                               action[rows] if with_action and action is not None else None, finite_min, finite_max)
+        qp = _sparse_qp(
+            LinearModel(*(t[rows] for t in model)),
+            QuadraticCost(*(t[rows] for t in qc)),
+            Bounds(*map(pick, bounds)),
+            mpc._soft,
+            mpc._discount,
+            state[rows],
+            action[rows] if with_action and action is not None else None,
+            finite_min,
+            finite_max,
+        )
         xi, z, s, nu, ok, retried = _solve_qp(qp, tol, max_iter)
         mpc.solver_stats["retries"] += int(retried)
         with torch.no_grad():  # the solution's own check: finite, equalities and inequalities hold
@@ -140,7 +161,7 @@ def solve_sparse(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: tor
         xi_all = xi_all.index_put((rows,), xi)
     xi_all = cast(torch.Tensor, xi_all)  # None only for an empty batch, which fails here as before
     x = xi_all[:, : n * (N + 1)].reshape(B, N + 1, n)
-    u = xi_all[:, n * (N + 1): n * (N + 1) + N * m].reshape(B, N, m)
+    u = xi_all[:, n * (N + 1) : n * (N + 1) + N * m].reshape(B, N, m)
     if mpc.storage is not None:
         value = value - mpc.storage(theta, state)
     _check_finite(value)
@@ -159,9 +180,17 @@ class _SparseQP(NamedTuple):
     h: torch.Tensor  #: (B, k)
 
 
-def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: SoftConstraints | None,
-               discount: torch.Tensor, state: torch.Tensor, action: torch.Tensor | None, finite_min: torch.Tensor,
-               finite_max: torch.Tensor) -> _SparseQP:
+def _sparse_qp(
+    model: LinearModel,
+    cost: QuadraticCost,
+    bounds: Bounds,
+    soft: SoftConstraints | None,
+    discount: torch.Tensor,
+    state: torch.Tensor,
+    action: torch.Tensor | None,
+    finite_min: torch.Tensor,
+    finite_max: torch.Tensor,
+) -> _SparseQP:
     """The QP (5) (or (7) with ``action``) of each row in the variables xi.
 
     ``cost`` is a batched :class:`~torch_mpcrl.mpc.QuadraticCost`; ``bounds`` has
@@ -187,14 +216,27 @@ def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: So
     blocks = 2.0 * discount[:N, None, None, None] * W[None]  # (N, B, n+m, n+m)
     xN = x_at(N)
     flat = torch.cat([rows_i * D + cols_i, (xN[:, None] * D + xN[None, :]).reshape(-1)])
-    H = torch.zeros(Bsz, D * D, **like).index_add(
-        1, flat, torch.cat([blocks.permute(1, 0, 2, 3).reshape(Bsz, -1), (2.0 * discount[N] * P).reshape(Bsz, -1)], 1)
-    ).reshape(Bsz, D, D)
+    H = (
+        torch.zeros(Bsz, D * D, **like)
+        .index_add(
+            1,
+            flat,
+            torch.cat([blocks.permute(1, 0, 2, 3).reshape(Bsz, -1), (2.0 * discount[N] * P).reshape(Bsz, -1)], 1),
+        )
+        .reshape(Bsz, D, D)
+    )
     Wz = -2.0 * bmv(W, z_ref)
     g = torch.zeros(Bsz, D, **like).index_add(
-        1, torch.cat([zk.reshape(-1), xN]),
-        torch.cat([(discount[:N, None, None] * Wz[None]).permute(1, 0, 2).reshape(Bsz, -1),
-                   -2.0 * discount[N] * bmv(P, x_ref)], 1))
+        1,
+        torch.cat([zk.reshape(-1), xN]),
+        torch.cat(
+            [
+                (discount[:N, None, None] * Wz[None]).permute(1, 0, 2).reshape(Bsz, -1),
+                -2.0 * discount[N] * bmv(P, x_ref),
+            ],
+            1,
+        ),
+    )
     const = V0 + discount[:N].sum() * (z_ref * bmv(W, z_ref)).sum(1) + discount[N] * (x_ref * bmv(P, x_ref)).sum(1)
     # equalities: x_0 = s, x_{k+1} - A x_k - B u_k = c, (7) u_0 = a
     n_eq = nx + (0 if action is None else m)
@@ -203,12 +245,12 @@ def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: So
     F[:, :n, :n] = eye_n
     for k in range(N):
         r = slice((k + 1) * n, (k + 2) * n)
-        F[:, r, (k + 1) * n:(k + 2) * n] = eye_n
-        F[:, r, k * n:(k + 1) * n] = -A
-        F[:, r, nx + k * m:nx + (k + 1) * m] = -Bm
+        F[:, r, (k + 1) * n : (k + 2) * n] = eye_n
+        F[:, r, k * n : (k + 1) * n] = -A
+        F[:, r, nx + k * m : nx + (k + 1) * m] = -Bm
     f = torch.cat([state, c.repeat(1, N)] + ([] if action is None else [action]), 1)
     if action is not None:
-        F[:, nx:, nx:nx + m] = torch.eye(m, **like)
+        F[:, nx:, nx : nx + m] = torch.eye(m, **like)
     # inequalities (constant G): soft constraints (5c), sigma >= 0 (5d), input bounds (5d)
     G_rows: list[torch.Tensor] = []
     h_rows: list[torch.Tensor] = []
@@ -220,15 +262,15 @@ def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: So
         psi_all = [psi.repeat(N)]
         for k in range(N):
             Gk = torch.zeros(n_c, D, **like)
-            Gk[:, k * n:(k + 1) * n], Gk[:, nx + k * m:nx + (k + 1) * m] = C, Dm
-            Gk[:, nx + nu + k * n_c:nx + nu + (k + 1) * n_c] = -torch.eye(n_c, **like)
+            Gk[:, k * n : (k + 1) * n], Gk[:, nx + k * m : nx + (k + 1) * m] = C, Dm
+            Gk[:, nx + nu + k * n_c : nx + nu + (k + 1) * n_c] = -torch.eye(n_c, **like)
             G_rows.append(Gk)
             h_rows.append(e)
         if n_cN:
             C_N = torch.as_tensor(soft.C_N, **like)
             e_N = bounds.e_N if bounds.e_N is not None else torch.as_tensor(soft.e_N, **like).expand(Bsz, -1)
             GN = torch.zeros(n_cN, D, **like)
-            GN[:, N * n:(N + 1) * n], GN[:, nx + nu + N * n_c:] = C_N, -torch.eye(n_cN, **like)
+            GN[:, N * n : (N + 1) * n], GN[:, nx + nu + N * n_c :] = C_N, -torch.eye(n_cN, **like)
             G_rows.append(GN)
             h_rows.append(e_N)
             psi_all.append(torch.as_tensor(soft.psi_N, **like))
@@ -251,8 +293,9 @@ def _sparse_qp(model: LinearModel, cost: QuadraticCost, bounds: Bounds, soft: So
 
 
 @torch.no_grad()
-def _solve_qp(qp: _SparseQP, tol: float, max_iter: int
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+def _solve_qp(
+    qp: _SparseQP, tol: float, max_iter: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
     """Optimum of each row: (xi, z, s, nu, converged, retried), all detached.
 
     The equalities are eliminated on an orthonormal null-space basis Z of F (from a
@@ -276,8 +319,9 @@ def _solve_qp(qp: _SparseQP, tol: float, max_iter: int
     retried = not bool(ok.all())
     if retried:
         rows = torch.nonzero(~ok).flatten()
-        w2, z2, s2, (ok2, _) = interior_point(Hr[rows], gr[rows], Gr[rows] if Gr.dim() == 3 else Gr, hr[rows],
-                                               tol, 4 * max_iter)
+        w2, z2, s2, (ok2, _) = interior_point(
+            Hr[rows], gr[rows], Gr[rows] if Gr.dim() == 3 else Gr, hr[rows], tol, 4 * max_iter
+        )
         w, z, s = w.index_copy(0, rows, w2), z.index_copy(0, rows, z2), s.index_copy(0, rows, s2)
         ok = ok.index_copy(0, rows, ok2)
     xi = xi_p + bmv(Z, w)
@@ -286,8 +330,9 @@ def _solve_qp(qp: _SparseQP, tol: float, max_iter: int
     return xi, z, s, nu, ok, retried
 
 
-def _lagrangian(qp: _SparseQP, xi: torch.Tensor, z: torch.Tensor,
-                nu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _lagrangian(
+    qp: _SparseQP, xi: torch.Tensor, z: torch.Tensor, nu: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(objective at xi, Lagrangian at (xi, z, nu)), differentiable in the QP data."""
     obj = 0.5 * (xi * bmv(qp.H, xi)).sum(1) + (qp.g * xi).sum(1) + qp.const
     lagr = obj + (z * (xi @ qp.G.T - qp.h)).sum(1) + (nu * (bmv(qp.F, xi) - qp.f)).sum(1)
@@ -306,10 +351,13 @@ def _kkt_solution(qp: _SparseQP, z: torch.Tensor, s: torch.Tensor) -> torch.Tens
     n_eq, k = F.shape[1], G.shape[0]
     act = (z > s).to(qp.g.dtype)
     zeros = lambda r, c: H.new_zeros(Bsz, r, c)  # noqa: E731
-    K = torch.cat([
-        torch.cat([H, F.mT, G.mT.expand(Bsz, D, k)], 2),
-        torch.cat([F, zeros(n_eq, n_eq), zeros(n_eq, k)], 2),
-        torch.cat([act[..., None] * G, zeros(k, n_eq), -torch.diag_embed(1.0 - act)], 2),
-    ], 1)
+    K = torch.cat(
+        [
+            torch.cat([H, F.mT, G.mT.expand(Bsz, D, k)], 2),
+            torch.cat([F, zeros(n_eq, n_eq), zeros(n_eq, k)], 2),
+            torch.cat([act[..., None] * G, zeros(k, n_eq), -torch.diag_embed(1.0 - act)], 2),
+        ],
+        1,
+    )
     rhs = torch.cat([-qp.g, qp.f, act * qp.h], 1)
     return torch.linalg.solve(K, rhs)[:, :D]

@@ -62,8 +62,15 @@ def set_warm_start(mpc: MPC, active: torch.Tensor) -> None:
     mpc._warm[(active.shape[0], active.device)] = active
 
 
-def solve_structured(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action: torch.Tensor | None,
-                     fixed: torch.Tensor | None, qc: QuadraticCost, differentiable_action: bool) -> MPCSolution:
+def solve_structured(
+    mpc: MPC,
+    state: torch.Tensor,
+    theta: torch.Tensor,
+    action: torch.Tensor | None,
+    fixed: torch.Tensor | None,
+    qc: QuadraticCost,
+    differentiable_action: bool,
+) -> MPCSolution:
     """V (5) and Q (7) rows of a batch on the structured path: reduced QP, warm-started active set,
     envelope values (module docstring)."""
     n, m, N = mpc.n_state, mpc.n_action, mpc.horizon
@@ -89,15 +96,34 @@ def solve_structured(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action:
         if guess is None or guess.shape != h.shape:
             guess = torch.zeros_like(h, dtype=torch.bool)
         w, lam, nu, active, ok = solve_active_set(
-            H, g, prog.G, h, guess, prog.F, f, fixed, exclude, tol=tol,
-            iterations=int(opts.get("active_set_iterations", 8)))
+            H,
+            g,
+            prog.G,
+            h,
+            guess,
+            prog.F,
+            f,
+            fixed,
+            exclude,
+            tol=tol,
+            iterations=int(opts.get("active_set_iterations", 8)),
+        )
         if not bool(ok.all()):
             w, lam, nu, active = _fallback(mpc, prog, H, g, h, f, fixed, exclude, ok, w, lam, nu, active, tol)
         mpc._warm[(B, h.device)] = active
         xi = xi_p + w @ prog.Z.T
-    if differentiable_action and torch.is_grad_enabled() and (
-            state.requires_grad or W.requires_grad or z_ref.requires_grad or P.requires_grad
-            or x_ref.requires_grad or (action is not None and action.requires_grad)):
+    if (
+        differentiable_action
+        and torch.is_grad_enabled()
+        and (
+            state.requires_grad
+            or W.requires_grad
+            or z_ref.requires_grad
+            or P.requires_grad
+            or x_ref.requires_grad
+            or (action is not None and action.requires_grad)
+        )
+    ):
         # the same solution, recomputed on its active set with autograd: the exact KKT derivative
         xi_p_ = state @ prog.Y_s.T + prog.xi_c
         H_ = prog.hessian(W, P)
@@ -110,7 +136,7 @@ def solve_structured(mpc: MPC, state: torch.Tensor, theta: torch.Tensor, action:
     else:
         xi_out = xi
     x = xi_out[:, : prog.nx].reshape(B, N + 1, n)
-    u = xi_out[:, prog.nx:].reshape(B, N, m)
+    u = xi_out[:, prog.nx :].reshape(B, N, m)
     if not bool(torch.isfinite(xi).all()):
         rows = torch.nonzero(~torch.isfinite(xi).all(1)).flatten().tolist()
         raise MPCSolveError(rows, ["non_finite"] * len(rows), f"MPC solution is not finite in batch rows {rows}")
@@ -148,9 +174,16 @@ def _fallback(mpc: MPC, prog: _Program, H, g, h, f, fixed, exclude, ok, w, lam, 
     failed, status = [], []
     compiled = None
     if h.device.type == "cpu" and mpc.solver_options.get("fallback", "daqp") == "daqp":
-        compiled = daqp_active_set(H[rows], g[rows], prog.G, h[rows], prog.F,
-                                    None if f is None else f[rows], is_q,
-                                    None if exclude is None else exclude[rows])
+        compiled = daqp_active_set(
+            H[rows],
+            g[rows],
+            prog.G,
+            h[rows],
+            prog.F,
+            None if f is None else f[rows],
+            is_q,
+            None if exclude is None else exclude[rows],
+        )
     if compiled is not None:  # rows DAQP solved take its active set; the rest go to the interior point
         act_c, ok_c = compiled
         guess[rows[ok_c]] = act_c[ok_c]
@@ -193,13 +226,26 @@ def _fallback(mpc: MPC, prog: _Program, H, g, h, f, fixed, exclude, ok, w, lam, 
     fs = None if f is None else f[rows]
     ex = None if exclude is None else exclude[rows]
     w_r, lam_r, nu_r, act_r, ok_r = solve_active_set(
-        H[rows], g[rows], prog.G, h[rows], guess[rows], prog.F, fs,
-        fixed[rows] if fixed is not None else None, ex, tol=tol, iterations=8)
+        H[rows],
+        g[rows],
+        prog.G,
+        h[rows],
+        guess[rows],
+        prog.F,
+        fs,
+        fixed[rows] if fixed is not None else None,
+        ex,
+        tol=tol,
+        iterations=8,
+    )
     if not bool(ok_r.all()):
         bad_rows = rows[~ok_r].tolist()
         mpc.solver_stats["failures"] += 1
-        raise MPCSolveError(bad_rows, ["inaccurate"] * len(bad_rows),
-                            f"MPC solve failed: no exact active set found in batch rows {bad_rows}")
+        raise MPCSolveError(
+            bad_rows,
+            ["inaccurate"] * len(bad_rows),
+            f"MPC solve failed: no exact active set found in batch rows {bad_rows}",
+        )
     w, lam, nu, active = w.clone(), lam.clone(), nu.clone(), active.clone()
     w[rows], lam[rows], active[rows] = w_r, lam_r, act_r
     if nu.shape[1]:
@@ -280,8 +326,7 @@ class _Program:
         self.G_xi = t(G_xi)
         self.E_u0 = t(np.eye(n_xi)[iu(0)])  # (m, n_xi)
         self.ix_N, self.nx, self.nu = torch.as_tensor(ix(N), device=device), nx, nu_
-        self.z_index = torch.as_tensor(np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)]),
-                                       device=device)
+        self.z_index = torch.as_tensor(np.stack([np.concatenate([ix(k), iu(k)]) for k in range(N)]), device=device)
         F_null, F_pinv, _ = null_space(Z[iu(0)])  # u_0 = F w has full row rank m (u_0 is free)
         self.F_null = t(F_null)  # (d, d - m): w = F_pinv f + F_null v on Q rows
         self.F_pinv = t(F_pinv)  # (d, m)
@@ -299,17 +344,20 @@ class _Program:
         B = W.shape[0]
         return (W.reshape(B, -1) @ self.S_W + P.reshape(B, -1) @ self.S_P).reshape(B, self.d, self.d)
 
-    def gradient(self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
-                 xi_p: torch.Tensor) -> torch.Tensor:
+    def gradient(
+        self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor, xi_p: torch.Tensor
+    ) -> torch.Tensor:
         """g = Z' (P_xi xi_p + q) (B, d): the objective's slope at the particular solution."""
         e = xi_p[:, self.z_index] - z_ref[:, None, :]  # (B, N, n+m)
         We = torch.einsum("bij,bkj->bki", W, e) * self.disc[: self.N, None]
         eN = xi_p[:, self.ix_N] - x_ref
-        return 2.0 * (torch.einsum("bki,kia->ba", We, self.Zz)
-                      + self.disc[self.N] * (torch.einsum("bij,bj->bi", P, eN) @ self.ZN))
+        return 2.0 * (
+            torch.einsum("bki,kia->ba", We, self.Zz) + self.disc[self.N] * (torch.einsum("bij,bj->bi", P, eN) @ self.ZN)
+        )
 
-    def objective_slope(self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor,
-                        xi: torch.Tensor) -> torch.Tensor:
+    def objective_slope(
+        self, W: torch.Tensor, z_ref: torch.Tensor, P: torch.Tensor, x_ref: torch.Tensor, xi: torch.Tensor
+    ) -> torch.Tensor:
         """d objective / d xi (B, n_xi) at xi (the stationarity residual without multipliers)."""
         B = xi.shape[0]
         e = xi[:, self.z_index] - z_ref[:, None, :]
@@ -317,5 +365,4 @@ class _Program:
         eN = xi[:, self.ix_N] - x_ref
         r = xi.new_zeros(B, xi.shape[1])
         r = r.index_add(1, self.z_index.reshape(-1), We.reshape(B, -1))
-        return r.index_add(1, self.ix_N,
-                           2.0 * self.disc[self.N] * torch.einsum("bij,bj->bi", P, eN))
+        return r.index_add(1, self.ix_N, 2.0 * self.disc[self.N] * torch.einsum("bij,bj->bi", P, eN))

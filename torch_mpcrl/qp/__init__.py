@@ -29,6 +29,19 @@ from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
 
-__all__ = ["NativeQP", "QPSolveError", "STATUS", "SUPPORTED", "CvxpyLayer", "native_layer_call", "bmv", "null_space",
-           "solve_reduced", "interior_point", "solve_active_set", "solve_on_active_set", "daqp_active_set",
-           "active_order"]
+__all__ = [
+    "NativeQP",
+    "QPSolveError",
+    "STATUS",
+    "SUPPORTED",
+    "CvxpyLayer",
+    "native_layer_call",
+    "bmv",
+    "null_space",
+    "solve_reduced",
+    "interior_point",
+    "solve_active_set",
+    "solve_on_active_set",
+    "daqp_active_set",
+    "active_order",
+]

@@ -27,12 +27,18 @@ except ImportError as err:  # pragma: no cover - exercised by tests/test_cvxpyla
     except Exception:
         found = "not installed"
     raise ImportError(
-        f"torch_mpcrl needs {SUPPORTED} (found {found}): {err}. "
-        f"Install it with: pip install '{SUPPORTED}'"
+        f"torch_mpcrl needs {SUPPORTED} (found {found}): {err}. Install it with: pip install '{SUPPORTED}'"
     ) from err
 
-__all__ = ["SUPPORTED", "SolverInterface", "CustomLayerFunction", "CvxpyLayer",
-           "flatten_and_batch_params", "recover_results", "native_layer_call"]
+__all__ = [
+    "SUPPORTED",
+    "SolverInterface",
+    "CustomLayerFunction",
+    "CvxpyLayer",
+    "flatten_and_batch_params",
+    "recover_results",
+    "native_layer_call",
+]
 
 
 def native_layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tuple:
@@ -63,13 +69,15 @@ def native_layer_call(layer: CvxpyLayer, params: list, solver_args: dict) -> tup
     key = (params[0].dtype, params[0].device)
     cache = layer.__dict__.setdefault("_dense_maps", {})
     if key not in cache:
-        cache[key] = tuple(None if m is None else torch.as_tensor(m.toarray(), dtype=key[0], device=key[1])
-                           for m in (layer._P_scipy, layer._q_scipy, layer._A_scipy))
+        cache[key] = tuple(
+            None if m is None else torch.as_tensor(m.toarray(), dtype=key[0], device=key[1])
+            for m in (layer._P_scipy, layer._q_scipy, layer._A_scipy)
+        )
     P_map, q_map, A_map = cache[key]
     batch = ctx.validate_params(list(params))
     p_stack = flatten_and_batch_params(tuple(params), ctx, batch)
     needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in params)
     primal, dual, _, _ = CustomLayerFunction.apply(
-        None if P_map is None else P_map @ p_stack, q_map @ p_stack, A_map @ p_stack,
-        ctx, solver_args, needs_grad, None)
+        None if P_map is None else P_map @ p_stack, q_map @ p_stack, A_map @ p_stack, ctx, solver_args, needs_grad, None
+    )
     return recover_results(primal, dual, ctx, batch)

@@ -52,9 +52,16 @@ def active_order(act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return order, torch.arange(K, device=act.device) < n_act.unsqueeze(1)
 
 
-def solve_on_active_set(L: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, act: torch.Tensor,
-                        F: torch.Tensor | None, f: torch.Tensor | None, has_eq: torch.Tensor | None
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_on_active_set(
+    L: torch.Tensor,
+    g: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    act: torch.Tensor,
+    F: torch.Tensor | None,
+    f: torch.Tensor | None,
+    has_eq: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Minimiser of 1/2 w'Hw + g'w s.t. G_S w = h_S (S = ``act``) and F w = f (rows ``has_eq``).
 
     One step of the active-set method (and the exact re-solve of the MPC's reduced QP
@@ -127,11 +134,19 @@ def solve_on_active_set(L: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: to
     return w, lam, nu, singular
 
 
-def solve_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, guess: torch.Tensor,
-                     F: torch.Tensor | None = None, f: torch.Tensor | None = None,
-                     has_eq: torch.Tensor | None = None, exclude: torch.Tensor | None = None,
-                     tol: float = 1e-10, iterations: int = 10
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_active_set(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    guess: torch.Tensor,
+    F: torch.Tensor | None = None,
+    f: torch.Tensor | None = None,
+    has_eq: torch.Tensor | None = None,
+    exclude: torch.Tensor | None = None,
+    tol: float = 1e-10,
+    iterations: int = 10,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Warm-started primal-dual active-set method for min 1/2 w'Hw + g'w s.t. G w <= h [, F w = f].
 
     The hot solve of the MPC's reduced QP (5)/(7) on the structured path. Starting from
@@ -178,8 +193,7 @@ def solve_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch
     L, info = torch.linalg.cholesky_ex(H)
     if bool((info != 0).any()):
         rows = torch.nonzero(info != 0).flatten().tolist()
-        raise QPSolveError(rows, ["not_positive_definite"] * len(rows),
-                           "the reduced Hessian is not positive definite")
+        raise QPSolveError(rows, ["not_positive_definite"] * len(rows), "the reduced Hessian is not positive definite")
     if has_eq is None:
         has_eq = torch.zeros(B, dtype=torch.bool, device=g.device)
     free = torch.ones(B, k, dtype=torch.bool, device=g.device) if exclude is None else ~exclude
@@ -206,10 +220,16 @@ def solve_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch
     return w, lam.clamp(min=0.0), nu, active, ok
 
 
-def daqp_active_set(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor,
-                    F: torch.Tensor | None = None, f: torch.Tensor | None = None,
-                    has_eq: torch.Tensor | None = None, exclude: torch.Tensor | None = None
-                    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+def daqp_active_set(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    F: torch.Tensor | None = None,
+    f: torch.Tensor | None = None,
+    has_eq: torch.Tensor | None = None,
+    exclude: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Active sets of min 1/2 w'Hw + g'w s.t. G w <= h [, F w = f] from DAQP, row by row (CPU).
 
     The compiled cold solve of the structured path's fallback. DAQP (a dual active-set

@@ -51,8 +51,9 @@ def _well_conditioned(L: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     return (piv.amin(-1) > _PIVOT_RTOL * top) & (top > 0)
 
 
-def solve_reduced(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float,
-                  max_iter: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
+def solve_reduced(
+    H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float, max_iter: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Solve min 1/2 w'Hw + g'w s.t. G w <= h for a batch, or say why a row is not solved.
 
     The complete solver of :class:`~torch_mpcrl.qp.NativeQP` (the reduced QP of the
@@ -89,8 +90,7 @@ def solve_reduced(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Te
     L, info = torch.linalg.cholesky_ex(H)
     w = -torch.cholesky_solve(g.unsqueeze(-1), L).squeeze(-1)
     s = h - w @ G.T
-    free = ((info == 0) & _well_conditioned(L, H) & torch.isfinite(w).all(1)
-            & (s >= -tol * (1.0 + h.abs())).all(1))
+    free = (info == 0) & _well_conditioned(L, H) & torch.isfinite(w).all(1) & (s >= -tol * (1.0 + h.abs())).all(1)
     z = torch.zeros_like(s)
     code = torch.full((B,), _MAX_ITER, dtype=torch.long, device=g.device).masked_fill(free, _SOLVED)
     iterations = 0
@@ -150,9 +150,13 @@ def _kkt_holds(H, g, G, h, w, z, s, tol):
     r_p = w @ G.T + s - h
     gap = (s * z).sum(1)
     obj = (w * (0.5 * Hw + g)).sum(1)
-    return ((r_d.abs().amax(1) <= tol * (1.0 + g.abs().amax(1)))
-            & (r_p.abs().amax(1) <= tol * (1.0 + h.abs().amax(1)))
-            & (gap <= tol * (1.0 + obj.abs())) & (z >= 0).all(1) & (s >= 0).all(1))
+    return (
+        (r_d.abs().amax(1) <= tol * (1.0 + g.abs().amax(1)))
+        & (r_p.abs().amax(1) <= tol * (1.0 + h.abs().amax(1)))
+        & (gap <= tol * (1.0 + obj.abs()))
+        & (z >= 0).all(1)
+        & (s >= 0).all(1)
+    )
 
 
 def _is_ray(H, g, G, ray, tol):
@@ -167,8 +171,13 @@ def _is_ray(H, g, G, ray, tol):
     c = -(g * dn).sum(1)
     curv = bmv(H, dn).abs().amax(1)
     climb = (dn @ G.T).amax(1)
-    return ((n > 0) & torch.isfinite(n) & (c > 10 * tol * (1.0 + g.abs().amax(1)))
-            & (curv <= _CERT_RTOL * c) & (climb <= _CERT_RTOL * G.abs().amax().clamp(min=1.0)))
+    return (
+        (n > 0)
+        & torch.isfinite(n)
+        & (c > 10 * tol * (1.0 + g.abs().amax(1)))
+        & (curv <= _CERT_RTOL * c)
+        & (climb <= _CERT_RTOL * G.abs().amax().clamp(min=1.0))
+    )
 
 
 def _active_kkt(H, G, act):
@@ -312,11 +321,10 @@ def _proximal(H, g, G, h, tol, max_iter, outer=_PROX_OUTER):
     for j in range(outer):
         if not act.numel():
             break
-        rho = (max(rho_0 * 0.1 ** j, rho_min) * scale[act]).unsqueeze(1)
+        rho = (max(rho_0 * 0.1**j, rho_min) * scale[act]).unsqueeze(1)
         H_a, g_a, h_a, ref = H[act], g[act], h[act], w_ref[act]
         # the subproblem in u = w - w_j: its tolerances scale with the data at w_j, not at 0
-        u, z, s, ok = _robust_ipm(H_a + rho.unsqueeze(2) * eye, g_a + bmv(H_a, ref), G,
-                                  h_a - ref @ G.T, tol, max_iter)
+        u, z, s, ok = _robust_ipm(H_a + rho.unsqueeze(2) * eye, g_a + bmv(H_a, ref), G, h_a - ref @ G.T, tol, max_iter)
         w = ref + u
         w_p, z_p, s_p, solved = _polish(H_a, g_a, G, h_a, w, z, s, tol)
         keep = solved.unsqueeze(1)
@@ -374,12 +382,17 @@ def _rescue(H, g, G, h, tol, max_iter):
                     eye = torch.eye(d, dtype=g.dtype, device=g.device).expand(need.numel(), d, d)
                     feasible[need] = _robust_ipm(eye, torch.zeros_like(g[need]), G, h[need], tol, max_iter)[3]
                 code_r[again[found & feasible[again]]] = _UNBOUNDED
-    return (w.index_copy(0, rows, w_r), z.index_copy(0, rows, z_r), s.index_copy(0, rows, s_r),
-            code.index_copy(0, rows, code_r))
+    return (
+        w.index_copy(0, rows, w_r),
+        z.index_copy(0, rows, z_r),
+        s.index_copy(0, rows, s_r),
+        code.index_copy(0, rows, code_r),
+    )
 
 
-def interior_point(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float,
-                   max_iter: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, int]]:
+def interior_point(
+    H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, tol: float, max_iter: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, int]]:
     """Mehrotra predictor-corrector for min 1/2 w'Hw + g'w s.t. G w <= h, batched.
 
     The cold solve of the reduced MPC (5) of :mod:`torch_mpcrl.mpc` (structured path's
@@ -456,8 +469,7 @@ def _mehrotra(H, g, G, h, tol, max_iter, guard=False):
         sz = s * z
         gap = sz.sum(dim=1)
         obj = (w * (0.5 * Hw + g)).sum(dim=1)
-        done = done | ((r_d.abs().amax(1) <= tol_d) & (r_p.abs().amax(1) <= tol_p)
-                       & (gap <= tol * (1.0 + obj.abs())))
+        done = done | ((r_d.abs().amax(1) <= tol_d) & (r_p.abs().amax(1) <= tol_p) & (gap <= tol * (1.0 + obj.abs())))
         if bool((done | ~torch.isfinite(r_d).all(1) | ~torch.isfinite(gap)).all()):
             break
         D = z / s
@@ -480,8 +492,9 @@ def _mehrotra(H, g, G, h, tol, max_iter, guard=False):
         alpha = 0.99 / torch.cat([-ds / s, -dz / z], dim=1).amax(dim=1).clamp(min=0.99)
         if guard:  # the largest alpha 2^-i that stays in the neighbourhood
             a = alpha.unsqueeze(1) * halving
-            prod = ((s.unsqueeze(1) + a.unsqueeze(2) * ds.unsqueeze(1))
-                    * (z.unsqueeze(1) + a.unsqueeze(2) * dz.unsqueeze(1)))
+            prod = (s.unsqueeze(1) + a.unsqueeze(2) * ds.unsqueeze(1)) * (
+                z.unsqueeze(1) + a.unsqueeze(2) * dz.unsqueeze(1)
+            )
             inside = prod.amin(2) >= _GUARD * prod.mean(2)
             first = torch.where(inside.any(1), inside.to(torch.int8).argmax(1), halving.numel() - 1)
             alpha = a.gather(1, first.unsqueeze(1)).squeeze(1)
@@ -510,19 +523,32 @@ class ReducedKKT(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(H: torch.Tensor, g: torch.Tensor, G: torch.Tensor, h: torch.Tensor, w: torch.Tensor,  # noqa: D102
-                z: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        H: torch.Tensor,
+        g: torch.Tensor,
+        G: torch.Tensor,
+        h: torch.Tensor,
+        w: torch.Tensor,  # noqa: D102
+        z: torch.Tensor,
+        s: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return w.clone(), z.clone()
 
     @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, ...], output: tuple[torch.Tensor, torch.Tensor]  # noqa: D102
-                      ) -> None:
+    def setup_context(
+        ctx: Any,
+        inputs: tuple[torch.Tensor, ...],
+        output: tuple[torch.Tensor, torch.Tensor],  # noqa: D102
+    ) -> None:
         H, g, G, h, w, z, s = inputs
         ctx.save_for_backward(H, G, w, z, s)
 
     @staticmethod
-    def backward(ctx: Any, gw: torch.Tensor, gz: torch.Tensor  # noqa: D102
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, None, None, None]:
+    def backward(
+        ctx: Any,
+        gw: torch.Tensor,
+        gz: torch.Tensor,  # noqa: D102
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, None, None, None]:
         H, G, w, z, s = ctx.saved_tensors
         B, d = w.shape
         act = (z > s).to(H.dtype)  # (B, k)

@@ -78,8 +78,12 @@ class _Structure:
 
     def to(self, dtype: torch.dtype, device: torch.device) -> _Structure:
         """A copy with the floating tensors in ``dtype`` and every tensor on ``device``."""
-        fields: dict[str, Any] = {f: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
-                  if isinstance(v, torch.Tensor) else v for f, v in vars(self).items()}
+        fields: dict[str, Any] = {
+            f: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
+            if isinstance(v, torch.Tensor)
+            else v
+            for f, v in vars(self).items()
+        }
         return _Structure(**fields)
 
 
@@ -223,8 +227,11 @@ class NativeQP(SolverInterface):
             Z, Y, rank = null_space(A_eq)
         else:
             Z, Y = np.eye(n), np.zeros((n, 0))
-        p_idx, p_ptr, _ = ctx.reduced_P.problem_data_index if ctx.reduced_P.reduced_mat is not None else (
-            np.zeros(0, int), np.zeros(n + 1, int), None)
+        p_idx, p_ptr, _ = (
+            ctx.reduced_P.problem_data_index
+            if ctx.reduced_P.reduced_mat is not None
+            else (np.zeros(0, int), np.zeros(n + 1, int), None)
+        )
         p_idx, p_ptr = np.asarray(p_idx), np.asarray(p_ptr)
         P_rows, P_cols = p_idx, np.repeat(np.arange(len(p_ptr) - 1), np.diff(p_ptr))
         # cvxpy stores either the full symmetric P or its upper triangle.
@@ -249,21 +256,35 @@ class NativeQP(SolverInterface):
         b_rows = indices[n_mat:]
         eq_b, in_b = b_rows < m_eq, b_rows >= m_eq
         # the layer reads only some equality duals (e.g. of x_0 = s and u_0 = a): compute those
-        wanted = sorted({i for v in ctx.var_recover if v.dual is not None
-                         for i in range(v.dual.start, v.dual.stop) if i < m_eq})
+        wanted = sorted(
+            {i for v in ctx.var_recover if v.dual is not None for i in range(v.dual.start, v.dual.stop) if i < m_eq}
+        )
         t = lambda a, dt=torch.float64: torch.as_tensor(np.ascontiguousarray(a), dtype=dt)  # noqa: E731
         base = _Structure(
-            n=n, m_eq=m_eq, m_in=m - m_eq,
-            P_rows=t(P_rows, torch.long), P_cols=t(P_cols, torch.long),
+            n=n,
+            m_eq=m_eq,
+            m_in=m - m_eq,
+            P_rows=t(P_rows, torch.long),
+            P_cols=t(P_cols, torch.long),
             P_mirror=t(mirror, torch.bool),
-            b_pos=t(b_pos, torch.long), b_rows=t(b_rows, torch.long),
-            A_in=t(A_in.reshape(m - m_eq, n)), Z=t(Z), A_eq=t(A_eq.reshape(m_eq, n)),
-            Yb=t(Y[:, b_rows[eq_b]]), b_eq_pos=t(b_pos[eq_b], torch.long),
-            A_in_Yb=t(A_in @ Y[:, b_rows[eq_b]]), b_in_pos=t(b_pos[in_b], torch.long),
+            b_pos=t(b_pos, torch.long),
+            b_rows=t(b_rows, torch.long),
+            A_in=t(A_in.reshape(m - m_eq, n)),
+            Z=t(Z),
+            A_eq=t(A_eq.reshape(m_eq, n)),
+            Yb=t(Y[:, b_rows[eq_b]]),
+            b_eq_pos=t(b_pos[eq_b], torch.long),
+            A_in_Yb=t(A_in @ Y[:, b_rows[eq_b]]),
+            b_in_pos=t(b_pos[in_b], torch.long),
             b_in_rows=t(b_rows[in_b] - m_eq, torch.long),
-            Y_dual=t(Y[:, wanted]), dual_rows=t(np.asarray(wanted, dtype=int), torch.long),
-            P_basis=t(P_basis), T=t(T), check_eq=bool(m_eq and rank < m_eq),
-            G=t(G[keep].reshape(len(keep), d)), keep=t(keep, torch.long), fixed=t(fixed, torch.long),
+            Y_dual=t(Y[:, wanted]),
+            dual_rows=t(np.asarray(wanted, dtype=int), torch.long),
+            P_basis=t(P_basis),
+            T=t(T),
+            check_eq=bool(m_eq and rank < m_eq),
+            G=t(G[keep].reshape(len(keep), d)),
+            keep=t(keep, torch.long),
+            fixed=t(fixed, torch.long),
         )
         # cvxpylayers passes ctx.cone_dims to every solve of this layer, and layers built from
         # the same cvxpy problem share that object: give the layer its own copy, carrying its
@@ -285,8 +306,9 @@ class NativeQP(SolverInterface):
 
     # ------------------------------------------------------------ reduction
     @staticmethod
-    def _reduce(st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _reduce(
+        st: _Structure, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(P, q, [A|b]) values -> reduced data (H, g, h) and the particular solution x_p."""
         B = q.shape[0]
         b_eq = A[:, st.b_eq_pos]  # the entries of b_eq that can be nonzero
@@ -312,9 +334,15 @@ class NativeQP(SolverInterface):
         return out
 
     # ---------------------------------------------------------------- solve
-    def solve_torch_batch(self, P: torch.Tensor | None, q: torch.Tensor, A: torch.Tensor, dims: Any,
-                          solver_args: dict[str, Any], needs_grad: bool
-                          ) -> tuple[torch.Tensor, torch.Tensor, tuple[Any, ...] | None]:  # noqa: D401
+    def solve_torch_batch(
+        self,
+        P: torch.Tensor | None,
+        q: torch.Tensor,
+        A: torch.Tensor,
+        dims: Any,
+        solver_args: dict[str, Any],
+        needs_grad: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[Any, ...] | None]:  # noqa: D401
         """Solve the batch; see the class docstring."""
         st = self._structure(dims, q.dtype, q.device)
         tol = float(solver_args.get("tol", self.tol))
@@ -331,22 +359,27 @@ class NativeQP(SolverInterface):
                     status[r] = "infeasible"
             if st.check_eq:  # rank-deficient A_eq x + b_eq = 0 must be consistent
                 x_try = x_p + w @ st.Z.T
-                b_eq = A.new_zeros(q.shape[0], st.m_eq + st.m_in).index_copy(
-                    1, st.b_rows, A[:, st.b_pos])[:, : st.m_eq]
+                b_eq = A.new_zeros(q.shape[0], st.m_eq + st.m_in).index_copy(1, st.b_rows, A[:, st.b_pos])[:, : st.m_eq]
                 res = (x_try @ st.A_eq.T + b_eq).abs().amax(dim=1)  # (only if A_eq is rank deficient)
                 bad = res > 1e-8 * (1 + b_eq.abs().amax(dim=1))
                 for r in torch.nonzero(bad).flatten().tolist():
                     status[r] = "infeasible"
             failed = [r for r, s_ in enumerate(status) if s_ != "solved"]
             if failed:
-                raise QPSolveError(failed, [status[r] for r in failed],
-                                   f"(tol={tol:g}, max_iter={max_iter})")
+                raise QPSolveError(failed, [status[r] for r in failed], f"(tol={tol:g}, max_iter={max_iter})")
             primal, dual = self._recover(st, P, q_n, x_p, w, z)
         state = (st, P, q, A, w, z, s) if needs_grad else None
         return primal, dual, state
 
-    def _recover(self, st: _Structure, P: torch.Tensor | None, q_n: torch.Tensor, x_p: torch.Tensor,
-                 w: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _recover(
+        self,
+        st: _Structure,
+        P: torch.Tensor | None,
+        q_n: torch.Tensor,
+        x_p: torch.Tensor,
+        w: torch.Tensor,
+        z: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Primal x and duals [y_eq, y_in]; of y_eq only the entries the layer returns are
         computed (the others are returned as 0 and never read)."""
         x = x_p + w @ st.Z.T
@@ -359,8 +392,9 @@ class NativeQP(SolverInterface):
         return x, torch.cat([y_eq, lam], dim=1)
 
     # ------------------------------------------------------------- backward
-    def derivative_torch_batch(self, dprimal: torch.Tensor, ddual: torch.Tensor, saved_state: tuple[Any, ...] | None
-                               ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+    def derivative_torch_batch(
+        self, dprimal: torch.Tensor, ddual: torch.Tensor, saved_state: tuple[Any, ...] | None
+    ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
         """Exact vector-Jacobian product through the KKT conditions."""
         if saved_state is None:
             raise RuntimeError("NativeQP: backward called on a forward run without grad")
@@ -373,11 +407,8 @@ class NativeQP(SolverInterface):
             w_, z_ = ReducedKKT.apply(H, g, st.G, h_all[:, st.keep], w, z, s)
             primal, dual = self._recover(st, P_, q_n, x_p, w_, z_)
             inputs = [t for t in (P_, q_, A_) if t is not None]
-            raw_grads = torch.autograd.grad((primal, dual), inputs, (dprimal, ddual),
-                                            allow_unused=True)
+            raw_grads = torch.autograd.grad((primal, dual), inputs, (dprimal, ddual), allow_unused=True)
         grads = [torch.zeros_like(t) if gr is None else gr for t, gr in zip(inputs, raw_grads)]
         if P is None:
             return None, grads[0], grads[1]
         return grads[0], grads[1], grads[2]
-
-

@@ -25,13 +25,33 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 #: public name -> the module that defines it (imported on first use: ``cli`` and ``options`` need no torch)
-_EXPORTS = {"train": "api", "TrainOptions": "options", "OptionsError": "options", "TrainResult": "results",
-            "TrainingError": "qlearning", "RunFolderError": "run_folder", "Interrupted": "run_folder",
-            "GroupFailed": "cluster", "LockstepQLearning": "lockstep", "AgentSpec": "qlearning",
-            "BatchLog": "qlearning"}
+_EXPORTS = {
+    "train": "api",
+    "TrainOptions": "options",
+    "OptionsError": "options",
+    "TrainResult": "results",
+    "TrainingError": "qlearning",
+    "RunFolderError": "run_folder",
+    "Interrupted": "run_folder",
+    "GroupFailed": "cluster",
+    "LockstepQLearning": "lockstep",
+    "AgentSpec": "qlearning",
+    "BatchLog": "qlearning",
+}
 
-__all__ = ["train", "TrainOptions", "OptionsError", "TrainResult", "TrainingError", "RunFolderError", "Interrupted",
-           "GroupFailed", "LockstepQLearning", "AgentSpec", "BatchLog"]  # the names of _EXPORTS
+__all__ = [
+    "train",
+    "TrainOptions",
+    "OptionsError",
+    "TrainResult",
+    "TrainingError",
+    "RunFolderError",
+    "Interrupted",
+    "GroupFailed",
+    "LockstepQLearning",
+    "AgentSpec",
+    "BatchLog",
+]  # the names of _EXPORTS
 
 if TYPE_CHECKING:
     from torch_mpcrl.training.api import train

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -31,8 +31,10 @@ def agent_specs(task: Any, options: TrainOptions) -> list[AgentSpec]:
         for name in explorer_names(options.explore):
             default = d.action_noise_std if name == "action" else (0.0 if name == "none" else d.parameter_noise_std)
             for s in sigmas or [default]:
-                agents += [AgentSpec(name, options.seed + i, float(s), sweep=bool(sigmas and len(sigmas) > 1),
-                                     choices=choices) for i in range(options.seeds)]
+                agents += [
+                    AgentSpec(name, options.seed + i, float(s), sweep=bool(sigmas and len(sigmas) > 1), choices=choices)
+                    for i in range(options.seeds)
+                ]
     return agents
 
 
@@ -42,9 +44,18 @@ def agent_seed(spec: AgentSpec) -> int:
     return zlib.crc32(key.encode()) ^ (spec.seed * 0x9E3779B1 & 0xFFFFFFFF)
 
 
-def explorer_groups(task: Any, agents: Sequence[AgentSpec], value: Callable, *, weighting: str, max_samples: int,
-                    noise_scale: str, beta_a: float, omega: float, saturation: str,
-                    ) -> tuple[dict[tuple[str, float], tuple[Any, torch.Tensor]], dict[int, IDWVariance]]:
+def explorer_groups(
+    task: Any,
+    agents: Sequence[AgentSpec],
+    value: Callable,
+    *,
+    weighting: Literal["exp", "inverse"],
+    max_samples: int,
+    noise_scale: str,
+    beta_a: float,
+    omega: float,
+    saturation: Literal["componentwise", "norm", "max"],
+) -> tuple[dict[tuple[str, float], tuple[Any, torch.Tensor]], dict[int, IDWVariance]]:
     """One explorer per (explorer, sigma) group of agents, and an IDW data set (18)-(27) per variance agent.
 
     Returns
@@ -66,20 +77,34 @@ def explorer_groups(task: Any, agents: Sequence[AgentSpec], value: Callable, *, 
         own = []
         if name.startswith("variance"):
             for i in rows:
-                datasets[i] = IDWVariance(torch.cat([low, s_low]), torch.cat([high, s_high]), weighting=weighting,
-                                          max_samples=max_samples, dtype=dtype, device=device)
+                datasets[i] = IDWVariance(
+                    torch.cat([low, s_low]),
+                    torch.cat([high, s_high]),
+                    weighting=weighting,
+                    max_samples=max_samples,
+                    dtype=dtype,
+                    device=device,
+                )
                 own.append(datasets[i])
-        explorer = make_explorer(name, sigma, action_low=task.action_low, action_high=task.action_high,
-                                 scale=scale, value=value, datasets=own, beta_a=beta_a, omega=omega,
-                                 saturation=saturation)
+        explorer = make_explorer(
+            name,
+            sigma,
+            action_low=task.action_low,
+            action_high=task.action_high,
+            scale=scale,
+            value=value,
+            datasets=own,
+            beta_a=beta_a,
+            omega=omega,
+            saturation=saturation,
+        )
         groups[(name, sigma)] = (explorer, torch.tensor(rows, dtype=torch.long, device=device))
     return groups, datasets
 
 
-
-
-def perturb(groups: dict, generators: Sequence[torch.Generator], theta: torch.Tensor, where: torch.Tensor,
-            step: int) -> torch.Tensor:
+def perturb(
+    groups: dict, generators: Sequence[torch.Generator], theta: torch.Tensor, where: torch.Tensor, step: int
+) -> torch.Tensor:
     """Algorithm 1, lines 6-7: theta_bar, each group's rows of theta perturbed by its explorer ((16), (29)-(30);
     the identity for action noise) at the states ``where`` (the batch start, or the previous batch's states),
     each agent drawing from its own generator."""

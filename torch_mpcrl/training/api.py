@@ -30,10 +30,17 @@ from torch_mpcrl.training.results import TrainResult
 __all__ = ["train", "run_config_of"]
 
 
-def train(task: Any, options: TrainOptions | None = None, *, resume: str | os.PathLike | None = None,
-          trainer_options: Mapping[str, Any] | None = None, run_config: Mapping[str, Any] | None = None,
-          on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
-          agents: Sequence[AgentSpec] | None = None, **overrides: Any) -> TrainResult:
+def train(
+    task: Any,
+    options: TrainOptions | None = None,
+    *,
+    resume: str | os.PathLike | None = None,
+    trainer_options: Mapping[str, Any] | None = None,
+    run_config: Mapping[str, Any] | None = None,
+    on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
+    agents: Sequence[AgentSpec] | None = None,
+    **overrides: Any,
+) -> TrainResult:
     """Train MPC-based Q-learning agents on a task with the paper's explorers (Algorithm 1).
 
     Parameters
@@ -130,10 +137,18 @@ def train(task: Any, options: TrainOptions | None = None, *, resume: str | os.Pa
         if resume is None and callable(getattr(task, "reset_run", None)):
             task.reset_run()  # a new run starts from the task's first episode
         if on_ray:
-            return train_on_ray(task, options, run_config, trainer_options=trainer_options, resume=resume,
-                                on_batch=on_batch, agents=agents)
-        return run_local(task, options, run_config, trainer_options=trainer_options, resume=resume,
-                         on_batch=on_batch, agents=agents)
+            return train_on_ray(
+                task,
+                options,
+                run_config,
+                trainer_options=trainer_options,
+                resume=resume,
+                on_batch=on_batch,
+                agents=agents,
+            )
+        return run_local(
+            task, options, run_config, trainer_options=trainer_options, resume=resume, on_batch=on_batch, agents=agents
+        )
 
 
 def run_config_of(task: Any, options: TrainOptions, trainer_options: Mapping[str, Any] | None = None) -> dict:

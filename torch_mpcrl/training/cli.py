@@ -43,17 +43,29 @@ BUILTIN_ENVS = ("lqr", "cartpole")  #: the tasks of torch_mpcrl.envs.ENVS (a tes
 class CommandLine:
     """What only the command line sets: which task, a settings file, resume, threads."""
 
-    env: str = _option("cartpole", "the task: 'lqr' (eqs. 32-36), 'cartpole' (37-41), or package.module:factory, "
-                                   "a function returning your torch_mpcrl.Task (given --task-option values)")
+    env: str = _option(
+        "cartpole",
+        "the task: 'lqr' (eqs. 32-36), 'cartpole' (37-41), or package.module:factory, "
+        "a function returning your torch_mpcrl.Task (given --task-option values)",
+    )
     task_options: Mapping[str, Any] = _option(
-        None, "KEY=VALUE passed to the task (a Config field of lqr/cartpole, e.g. stage_cost_scale=0.5, or a "
-        "keyword of your factory); VALUE is read as JSON, else as a string; repeatable", metavar="KEY=VALUE")
-    config: str | None = _option(None, "a .toml or .json file of settings: keys are these flags' names (with _ or "
-                                       "-), a [task] table of task options and a [sweep] table; flags given win",
-                                 saved=False)
+        None,
+        "KEY=VALUE passed to the task (a Config field of lqr/cartpole, e.g. stage_cost_scale=0.5, or a "
+        "keyword of your factory); VALUE is read as JSON, else as a string; repeatable",
+        metavar="KEY=VALUE",
+    )
+    config: str | None = _option(
+        None,
+        "a .toml or .json file of settings: keys are these flags' names (with _ or "
+        "-), a [task] table of task options and a [sweep] table; flags given win",
+        saved=False,
+    )
     resume: str | None = _option(None, "continue the run in this run folder from its latest checkpoint", saved=False)
-    threads: int = _option(1, "torch CPU threads, at most the CPUs this process may use; the MPC's small batched "
-                              "kernels run fastest on 1", saved=False)
+    threads: int = _option(
+        1,
+        "torch CPU threads, at most the CPUs this process may use; the MPC's small batched kernels run fastest on 1",
+        saved=False,
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "task_options", dict(self.task_options or {}))
@@ -80,20 +92,30 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         default = _FIELDS[action.dest].default if action.dest in _FIELDS else None
-        return action.help if default in (None, {}) else f"{action.help} (default: {default})"
+        text = action.help or ""
+        return text if default in (None, {}) else f"{text} (default: {default})"
 
 
 def _parser() -> argparse.ArgumentParser:
     hints = {**typing.get_type_hints(TrainOptions), **typing.get_type_hints(CommandLine)}
-    parser = _Parser(prog="train.py", description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
-                     formatter_class=_HelpFormatter, argument_default=argparse.SUPPRESS)
+    parser = _Parser(
+        prog="train.py",
+        description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
+        formatter_class=_HelpFormatter,
+        argument_default=argparse.SUPPRESS,
+    )
     for name, f in _FIELDS.items():
         tp, kw = hints[name], dict(f.metadata["cli"])
         if name in ("task_options", "sweep"):
             single = "--task-option" if name == "task_options" else "--sweep"
-            parser.add_argument(single, dest=name, action="append", help=f.metadata["help"],
-                                type=_key_value if name == "task_options" else _key_values,
-                                metavar=kw.get("metavar", "OPTION=V1,V2"))
+            parser.add_argument(
+                single,
+                dest=name,
+                action="append",
+                help=f.metadata["help"],
+                type=_key_value if name == "task_options" else _key_values,
+                metavar=kw.get("metavar", "OPTION=V1,V2"),
+            )
             continue
         if tp is bool:
             parser.add_argument(_flag(name), action=argparse.BooleanOptionalAction, help=f.metadata["help"])
@@ -128,7 +150,7 @@ def _key_values(text: str) -> tuple[str, list]:
 
 
 def load_config(path: Path) -> dict[str, Any]:
-    """Settings from a ``--config`` file (.toml, or else JSON): option names as keys, a ``task`` table, a ``sweep`` table.
+    """Settings from a ``--config`` file (.toml, or else JSON): option names as keys, a ``task`` and a ``sweep`` table.
 
     Raises
     ------
@@ -148,9 +170,11 @@ def load_config(path: Path) -> dict[str, Any]:
         else:
             raw = json.loads(text)
     except Exception as err:  # tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError
-        raise ValueError(f"--config {path}: not valid {'TOML' if toml else 'JSON'} "
-                         f"({str(err).splitlines()[0]}); settings files are TOML (.toml) or JSON (any other "
-                         "suffix)") from err
+        raise ValueError(
+            f"--config {path}: not valid {'TOML' if toml else 'JSON'} "
+            f"({str(err).splitlines()[0]}); settings files are TOML (.toml) or JSON (any other "
+            "suffix)"
+        ) from err
     if not isinstance(raw, dict):
         raise ValueError(f"--config {path}: must hold a table/object of settings")
     names = set(_FIELDS) - {"config", "resume", "task_options"}
@@ -261,8 +285,10 @@ def _resume(run_dir: Path, given: Mapping[str, Any]) -> tuple[CommandLine, Train
             continue
         if mine != theirs:
             shown = ",".join(f"{k}={v}" for k, v in value.items()) if isinstance(value, Mapping) else value
-            _exit(f"--resume {run_dir} continues that run with its own configuration: {_flag(key)} {shown} "
-                  f"differs from the run's {values.get(key, _FIELDS[key].default)!r} (leave it out)")
+            _exit(
+                f"--resume {run_dir} continues that run with its own configuration: {_flag(key)} {shown} "
+                f"differs from the run's {values.get(key, _FIELDS[key].default)!r} (leave it out)"
+            )
     values.update({k: v for k, v in given.items() if k in _HOW})
     values["resume"] = str(run_dir)
     cli, options = _build(values, where + ": ")
@@ -406,9 +432,15 @@ def _run(cli: CommandLine, options: TrainOptions, saved: dict | None) -> int:
         task = make_task(cli)
     except ValueError as err:
         _exit(str(err) + _task_options_source(cli))
-    run_config = saved if saved is not None else {"env": cli.env, "task_options": dict(cli.task_options),
-                                                  **{k: v for k, v in run_config_of(task, options).items()
-                                                     if k != "env"}}
+    run_config = (
+        saved
+        if saved is not None
+        else {
+            "env": cli.env,
+            "task_options": dict(cli.task_options),
+            **{k: v for k, v in run_config_of(task, options).items() if k != "env"},
+        }
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("always", RuntimeWarning)
         warnings.showwarning = lambda message, *_a, **_k: print(f"\ntrain.py: warning: {message}", file=sys.stderr)
@@ -419,8 +451,11 @@ def _run(cli: CommandLine, options: TrainOptions, saved: dict | None) -> int:
         except (RunFolderError, TypeError, ValueError) as err:  # what the checks up front could not see
             _exit(str(err))
         except Interrupted as err:
-            hint = (f"; continue with: python train.py --resume {err.run_dir}"
-                    if err.run_dir is not None and err.phase != "start-up" else "")
+            hint = (
+                f"; continue with: python train.py --resume {err.run_dir}"
+                if err.run_dir is not None and err.phase != "start-up"
+                else ""
+            )
             print(f"\ntrain.py: {err}{hint}", file=sys.stderr)
             return 130
         except KeyboardInterrupt:
@@ -435,8 +470,11 @@ def _run(cli: CommandLine, options: TrainOptions, saved: dict | None) -> int:
             print(f"\ntrain.py: error: {err}", file=sys.stderr)
             return 1
     if result.already_finished:
-        print(f"train.py: {result.run_dir} has already finished; nothing was changed "
-              f"(results in {result.run_dir / 'results.json'})", file=sys.stderr)
+        print(
+            f"train.py: {result.run_dir} has already finished; nothing was changed "
+            f"(results in {result.run_dir / 'results.json'})",
+            file=sys.stderr,
+        )
     print(result.table())
     if not result.already_finished:
         print(f"run folder: {result.run_dir}")
@@ -447,10 +485,14 @@ def _failed(err: Any) -> int:
     step = getattr(err, "run_dir", None) and sorted(err.run_dir.glob("checkpoint_*.pt"))[-1].stem
     where = f"checkpoint {step}.pt written at the start of the failed batch"
     if getattr(err, "repeats", False):
-        advice = ("resuming would repeat the same non-finite update: start a new run with other settings "
-                  "(e.g. a smaller --alpha)")
+        advice = (
+            "resuming would repeat the same non-finite update: start a new run with other settings "
+            "(e.g. a smaller --alpha)"
+        )
     else:
-        advice = (f"once the cause is fixed (a resume with the same code and settings repeats the failure) "
-                  f"continue with: python train.py --resume {err.run_dir}")
+        advice = (
+            f"once the cause is fixed (a resume with the same code and settings repeats the failure) "
+            f"continue with: python train.py --resume {err.run_dir}"
+        )
     print(f"\ntrain.py: error: {err}\n{where}; {advice}", file=sys.stderr)
     return 3

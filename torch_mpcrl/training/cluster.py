@@ -55,8 +55,7 @@ from torch_mpcrl.training.loop import run_context, run_local
 from torch_mpcrl.training.options import OptionsError, TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, TrainingError
 from torch_mpcrl.training.results import TrainResult, finished_results, read_json, trajectory_figure, write_json
-from torch_mpcrl.training.run_folder import (Interrupted, RunFolderError, hold_run_folder, new_run_dir,
-                                             read_run_config)
+from torch_mpcrl.training.run_folder import Interrupted, RunFolderError, hold_run_folder, new_run_dir, read_run_config
 
 __all__ = ["train_on_ray", "check_ray", "split_groups", "is_cluster_run", "CLUSTER_FILE", "GroupFailed"]
 
@@ -99,9 +98,17 @@ def split_groups(agents: Sequence[AgentSpec], agents_per_worker: int) -> list[li
 
 
 # ----------------------------------------------------------------------------- the driver
-def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *,
-                 trainer_options: Mapping[str, Any] | None = None, resume: str | os.PathLike | None = None,
-                 on_batch=None, agents: Sequence[AgentSpec] | None = None, max_failures: int = _MAX_FAILURES):
+def train_on_ray(
+    task: Any,
+    options: TrainOptions,
+    run_config: Mapping[str, Any],
+    *,
+    trainer_options: Mapping[str, Any] | None = None,
+    resume: str | os.PathLike | None = None,
+    on_batch=None,
+    agents: Sequence[AgentSpec] | None = None,
+    max_failures: int = _MAX_FAILURES,
+):
     """Train the agents of a run as lockstep groups on Ray; what :func:`torch_mpcrl.train` calls for ``ray=``.
 
     Parameters
@@ -144,13 +151,17 @@ def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any]
         When the run was stopped (Ctrl-C) before every group finished.
     """
     if on_batch is not None:
-        raise ValueError("on_batch is not available with ray (the batches run in the workers); read the "
-                         "run's TensorBoard scalars instead")
+        raise ValueError(
+            "on_batch is not available with ray (the batches run in the workers); read the "
+            "run's TensorBoard scalars instead"
+        )
     if agents is not None:
         raise ValueError("agents cannot be given with ray: a Ray run trains every agent of its options")
     if getattr(task, "num_envs", None) is not None:
-        raise ValueError("a task over a fixed number of envs (one per agent) cannot be split into Ray groups; "
-                         "give from_gymnasium an env factory")
+        raise ValueError(
+            "a task over a fixed number of envs (one per agent) cannot be split into Ray groups; "
+            "give from_gymnasium an env factory"
+        )
     check_ray()
     address, agents_per_worker = options.ray, options.agents_per_worker
     run_config = dict(run_config)
@@ -161,8 +172,10 @@ def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any]
     if resume is not None:
         run_dir = Path(resume)
         if read_run_config(run_dir) != run_config:
-            raise RunFolderError(f"--resume {run_dir}: its config.json belongs to another configuration than the "
-                                 "one given (resume with the run's own options)")
+            raise RunFolderError(
+                f"--resume {run_dir}: its config.json belongs to another configuration than the "
+                "one given (resume with the run's own options)"
+            )
         if not is_cluster_run(run_dir):
             raise RunFolderError(f"--resume {run_dir}: a local run (no {CLUSTER_FILE}); resume it without ray")
         layout = read_json(run_dir / CLUSTER_FILE)
@@ -170,12 +183,21 @@ def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any]
         if [a.name for g in groups.values() for a in g] != names:
             raise RunFolderError(f"--resume {run_dir}: {CLUSTER_FILE} lists other agents than the run's options")
         if agents_per_worker not in (1, layout["agents_per_worker"]):
-            raise ValueError(f"--resume {run_dir} keeps its groups of {layout['agents_per_worker']} agents; "
-                             f"do not pass agents_per_worker={agents_per_worker}")
+            raise ValueError(
+                f"--resume {run_dir} keeps its groups of {layout['agents_per_worker']} agents; "
+                f"do not pass agents_per_worker={agents_per_worker}"
+            )
         done = finished_results(run_dir)
         if done is not None:
-            return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
-                               done.get("settings", {}), None, already_finished=True)
+            return TrainResult(
+                done["agents"],
+                run_dir,
+                done.get("env", task.name),
+                done.get("theta_names", []),
+                done.get("settings", {}),
+                None,
+                already_finished=True,
+            )
     else:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = new_run_dir(Path(options.logdir), f"{task.name}-{options.explore}-{stamp}")
@@ -185,31 +207,52 @@ def train_on_ray(task: Any, options: TrainOptions, run_config: Mapping[str, Any]
             gdir.mkdir(parents=True)
             write_json(gdir / "config.json", _group_config(run_config, name, group))
         write_json(run_dir / "config.json", run_config)
-        write_json(run_dir / CLUSTER_FILE, {
-            "agents_per_worker": agents_per_worker,
-            "groups": [{"name": n, "agents": [dataclasses.asdict(a) for a in g]} for n, g in groups.items()]})
+        write_json(
+            run_dir / CLUSTER_FILE,
+            {
+                "agents_per_worker": agents_per_worker,
+                "groups": [{"name": n, "agents": [dataclasses.asdict(a) for a in g]} for n, g in groups.items()],
+            },
+        )
     run_dir = run_dir.resolve()
 
     # --- the groups still to train, as Tune trials
     todo = [n for n in groups if finished_results(run_dir / "groups" / n) is None]
     if todo:
         try:
-            outcome = _fit(task, options, run_config, trainer_options, run_dir, groups, todo, address,
-                           options.progress, max_failures,
-                           total_batches=options.batches or task.defaults.total_batches,
-                           batch_length=int(task.batch_length))
+            outcome = _fit(
+                task,
+                options,
+                run_config,
+                trainer_options,
+                run_dir,
+                groups,
+                todo,
+                address,
+                options.progress,
+                max_failures,
+                total_batches=options.batches or task.defaults.total_batches,
+                batch_length=int(task.batch_length),
+            )
         except KeyboardInterrupt:  # e.g. a second Ctrl-C while Tune stops its trials
-            raise Interrupted("interrupted: each group keeps its newest checkpoint", run_dir,
-                              _newest_step(run_dir, todo), "training") from None
+            raise Interrupted(
+                "interrupted: each group keeps its newest checkpoint", run_dir, _newest_step(run_dir, todo), "training"
+            ) from None
         failed = {n: why for n, why in outcome.items() if why}
         if failed:
             lines = "; ".join(f"group {n} ({', '.join(a.name for a in groups[n])}): {why}" for n, why in failed.items())
-            raise GroupFailed(f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: where the cause can "
-                              f"be fixed, continue with resume (python train.py --resume {run_dir})")
+            raise GroupFailed(
+                f"Ray run {run_dir}: {lines}. The groups' checkpoints are kept: where the cause can "
+                f"be fixed, continue with resume (python train.py --resume {run_dir})"
+            )
         left = [n for n in groups if finished_results(run_dir / "groups" / n) is None]
         if left:
-            raise Interrupted(f"interrupted: groups {left} stopped at their newest checkpoints", run_dir,
-                              _newest_step(run_dir, left), "training")
+            raise Interrupted(
+                f"interrupted: groups {left} stopped at their newest checkpoints",
+                run_dir,
+                _newest_step(run_dir, left),
+                "training",
+            )
 
     # --- one run folder: the agents' TensorBoard runs, results.json, trajectories, figures
     return _merge(task, run_dir, groups)
@@ -254,8 +297,20 @@ def _init_ray(address: str | None) -> bool:
     return True
 
 
-def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo, address, progress: bool,
-         max_failures: int, total_batches: int, batch_length: int) -> dict[str, str | None]:
+def _fit(
+    task,
+    options,
+    run_config,
+    trainer_options,
+    run_dir: Path,
+    groups,
+    todo,
+    address,
+    progress: bool,
+    max_failures: int,
+    total_batches: int,
+    batch_length: int,
+) -> dict[str, str | None]:
     """Run the groups ``todo`` as Tune trials; ``{group: None if it finished, else why not}``."""
     import ray
     from ray.tune.logger import JsonLoggerCallback
@@ -272,22 +327,38 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
         storage = run_dir / "ray"
         storage.mkdir(exist_ok=True)
         k = 1 + len([p for p in storage.iterdir() if p.name.startswith("tune-")])
-        plan = {"run_dir": str(run_dir), "options": options, "run_config": dict(run_config),
-                "agents": {n: [dataclasses.asdict(a) for a in groups[n]] for n in todo}}
+        plan = {
+            "run_dir": str(run_dir),
+            "options": options,
+            "run_config": dict(run_config),
+            "agents": {n: [dataclasses.asdict(a) for a in groups[n]] for n in todo},
+        }
         trainable = tune.with_resources(
-            tune.with_parameters(_trial, task=task, plan=plan, trainer_options=dict(trainer_options or {})),
-            {"cpu": 1})
+            tune.with_parameters(_trial, task=task, plan=plan, trainer_options=dict(trainer_options or {})), {"cpu": 1}
+        )
         total_agents = sum(len(g) for g in groups.values())
         per_group = {n: total_batches * batch_length * len(groups[n]) for n in groups}
         done_before = {n: per_group[n] for n in groups if n not in todo}
-        callback = _Progress(per_group, {n: len(groups[n]) for n in groups}, done_before, total_agents,
-                             f"{run_config.get('env', task.name)}/{options.explore} on Ray", progress)
+        callback = _Progress(
+            per_group,
+            {n: len(groups[n]) for n in groups},
+            done_before,
+            total_agents,
+            f"{run_config.get('env', task.name)}/{options.explore} on Ray",
+            progress,
+        )
         tuner = tune.Tuner(
-            trainable, param_space={"group": tune.grid_search(list(todo))},
+            trainable,
+            param_space={"group": tune.grid_search(list(todo))},
             tune_config=tune.TuneConfig(num_samples=1, reuse_actors=False),
-            run_config=tune.RunConfig(name=f"tune-{k}", storage_path=str(storage), verbose=0,
-                                      failure_config=tune.FailureConfig(max_failures=max_failures),
-                                      callbacks=[callback, JsonLoggerCallback()]))
+            run_config=tune.RunConfig(
+                name=f"tune-{k}",
+                storage_path=str(storage),
+                verbose=0,
+                failure_config=tune.FailureConfig(max_failures=max_failures),
+                callbacks=[callback, JsonLoggerCallback()],
+            ),
+        )
         try:
             grid = tuner.fit()
         finally:
@@ -297,22 +368,27 @@ def _fit(task, options, run_config, trainer_options, run_dir: Path, groups, todo
             name = result.config["group"]
             metrics = result.metrics or {}
             if metrics.get("error"):
-                outcome[name] = metrics["error"] + (" (a resume would repeat it: start a new run with other "
-                                                    "settings, e.g. a smaller alpha)" if metrics.get("repeats") else "")
+                outcome[name] = metrics["error"] + (
+                    " (a resume would repeat it: start a new run with other settings, e.g. a smaller alpha)"
+                    if metrics.get("repeats")
+                    else ""
+                )
             elif result.error is not None:
-                outcome[name] = f"its worker failed more than {max_failures} times ({type(result.error).__name__}: " \
-                                f"{str(result.error).strip().splitlines()[-1] if str(result.error).strip() else ''})"
+                outcome[name] = (
+                    f"its worker failed more than {max_failures} times ({type(result.error).__name__}: "
+                    f"{str(result.error).strip().splitlines()[-1] if str(result.error).strip() else ''})"
+                )
             else:
                 outcome[name] = None
         return outcome
     finally:
         if started:
             ray.shutdown()
-        for k, v in previous.items():  # the caller's environment as it was
+        for key, v in previous.items():  # the caller's environment as it was
             if v is None:
-                os.environ.pop(k, None)
+                os.environ.pop(key, None)
             else:
-                os.environ[k] = v
+                os.environ[key] = v
 
 
 class _ProgressBase:
@@ -326,8 +402,14 @@ class _ProgressBase:
         if show:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=sum(per_group.values()), initial=sum(self.steps.values()), unit="agent-step",
-                            desc=desc, dynamic_ncols=True, smoothing=0.1)
+            self.bar = tqdm(
+                total=sum(per_group.values()),
+                initial=sum(self.steps.values()),
+                unit="agent-step",
+                desc=desc,
+                dynamic_ncols=True,
+                smoothing=0.1,
+            )
             self._postfix()
 
     def _postfix(self):
@@ -381,22 +463,43 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
     _, report_to_tune = _tune()
 
     def report(trainer, log, run_dir):
-        report_to_tune({"group": name, "agent_steps": trainer.global_step * len(agents), "finished": False,
-                     "batch_cost_mean": float(log.cost.mean())})
+        report_to_tune(
+            {
+                "group": name,
+                "agent_steps": trainer.global_step * len(agents),
+                "finished": False,
+                "batch_cost_mean": float(log.cost.mean()),
+            }
+        )
 
     # a sweep's combination is the group's own setting; the group trains here, in its folder
-    group_options = dataclasses.replace(opts, sweep=None, ray=None, logdir=str(gdir.parent), progress=False,
-                                        **dict(agents[0].choices))
+    group_options = dataclasses.replace(
+        opts, sweep=None, ray=None, logdir=str(gdir.parent), progress=False, **dict(agents[0].choices)
+    )
     with hold_run_folder(gdir, wait=True):  # waits while another process (a dying worker) holds it
         try:
             with run_context(group_options.seed):
-                result = run_local(task, group_options, _group_config(plan["run_config"], name, agents),
-                                   trainer_options=trainer_options, resume=gdir, on_batch=report, agents=agents,
-                                   first_start_expected=True)
+                result = run_local(
+                    task,
+                    group_options,
+                    _group_config(plan["run_config"], name, agents),
+                    trainer_options=trainer_options,
+                    resume=gdir,
+                    on_batch=report,
+                    agents=agents,
+                    first_start_expected=True,
+                )
         except (TrainingError, RunFolderError, ValueError, TypeError) as err:  # would repeat: not retried
             repeats = isinstance(err, TrainingError) and err.__cause__ is None  # a non-finite update comes back
-            report_to_tune({"group": name, "agent_steps": 0, "finished": False, "error": f"{type(err).__name__}: {err}",
-                            "repeats": repeats})
+            report_to_tune(
+                {
+                    "group": name,
+                    "agent_steps": 0,
+                    "finished": False,
+                    "error": f"{type(err).__name__}: {err}",
+                    "repeats": repeats,
+                }
+            )
             return
     steps = max((r["steps"] for r in result.records), default=0)
     report_to_tune({"group": name, "agent_steps": steps * len(agents), "finished": True, "error": ""})
@@ -405,7 +508,12 @@ def _trial(config: Mapping[str, Any], task=None, plan=None, trainer_options=None
 # ----------------------------------------------------------------------------- one run folder
 def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
     """The groups' folders into the run's: TensorBoard runs moved up, results.json, trajectories.npz, figures."""
-    results = {n: finished_results(run_dir / "groups" / n) for n in groups}
+    results: dict[str, dict] = {}
+    for n in groups:
+        res = finished_results(run_dir / "groups" / n)
+        if res is None:
+            raise GroupFailed(f"Ray run {run_dir}: group {n} has no finished results.json")
+        results[n] = res
     records, settings = [], None
     for name, res in results.items():
         expected = [a.name for a in groups[name]]
@@ -429,12 +537,17 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
             for key in npz.files:
                 arrays.setdefault(key, []).append(npz[key])
     traj = {k: np.concatenate(v, axis=0) for k, v in arrays.items()}
-    np.savez_compressed(run_dir / "trajectories.npz", **traj)
+    np.savez_compressed(run_dir / "trajectories.npz", **traj)  # type: ignore[arg-type]  # numpy's stub: **kwds
     _figures(run_dir, task, records, traj)
-    out = {"env": first["env"], "theta_names": first["theta_names"], "settings": settings, "agents": records,
-           "complete": True}
+    out = {
+        "env": first["env"],
+        "theta_names": first["theta_names"],
+        "settings": settings,
+        "agents": records,
+        "complete": True,
+    }
     write_json(run_dir / "results.json", out)
-    return TrainResult(records, run_dir, out["env"], list(out["theta_names"]), settings, None)
+    return TrainResult(records, run_dir, out["env"], list(out["theta_names"]), dict(settings or {}), None)
 
 
 def _figures(run_dir: Path, task, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> None:
@@ -453,6 +566,11 @@ def _figures(run_dir: Path, task, records: Sequence[dict], traj: Mapping[str, np
         groups_explo[label] = (explo_s[rows, ::stride], explo_a[rows, ::stride])
         groups_exploit[label] = (traj["exploitation_states"][rows], traj["exploitation_actions"][rows])
     for tag, grouped in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(grouped, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names,
-                                stride=stride if tag == "exploration" else 1)
+        fig = trajectory_figure(
+            grouped,
+            f"{task.name}: {tag} (mean +- 2 std over seeds)",
+            s_names,
+            a_names,
+            stride=stride if tag == "exploration" else 1,
+        )
         fig.savefig(run_dir / f"{tag}.png", dpi=90)

@@ -35,9 +35,18 @@ from torch_mpcrl.explore import gaussian_steps
 from torch_mpcrl.mpc import MPCSolveError, one_thread
 from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
 from torch_mpcrl.training.optim import ThetaOptimizer
-from torch_mpcrl.training.qlearning import (AgentSpec, BatchLog, TrainingError, all_finite, check_task_outputs,
-                                            check_trainer_options, failure,
-                                            collect_targets, gauss_newton_step, td_error)
+from torch_mpcrl.training.qlearning import (
+    AgentSpec,
+    BatchLog,
+    TrainingError,
+    all_finite,
+    check_task_outputs,
+    check_trainer_options,
+    collect_targets,
+    failure,
+    gauss_newton_step,
+    td_error,
+)
 from torch_mpcrl.training.steps import StepSolves, greedy_rollout
 
 __all__ = ["LockstepQLearning"]
@@ -135,20 +144,38 @@ class LockstepQLearning:
         TD errors (A, b) and gradients grad_theta Q (A, b, p) of the last batch.
     """
 
-    def __init__(self, task: Any, agents: Sequence[AgentSpec], alpha: float, batch_length: int,
-                 p: int, max_samples: int = 5000,
-                 update: Literal["step", "batch", "gauss-newton"] = "step",
-                 weighting: Literal["exp", "inverse"] = "exp",
-                 noise_scale: Literal["absolute", "normalised"] = "absolute",
-                 beta_a: float = 1.0, omega: float = 0.0,
-                 variance_states: Literal["batch_start", "previous_batch"] = "batch_start",
-                 saturation: Literal["componentwise", "norm", "max"] = "componentwise",
-                 optimizer: str | Callable[[list[torch.Tensor]], torch.optim.Optimizer] = "sgd",
-                 lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
-                 project_bounds: bool = False, gn_regularisation: float = 1e-6) -> None:
-        check_trainer_options(agents, batch_length, p, update=update, variance_states=variance_states,
-                              noise_scale=noise_scale, saturation=saturation, optimizer=optimizer,
-                              lr_scheduler=lr_scheduler, gn_regularisation=gn_regularisation)
+    def __init__(
+        self,
+        task: Any,
+        agents: Sequence[AgentSpec],
+        alpha: float,
+        batch_length: int,
+        p: int,
+        max_samples: int = 5000,
+        update: Literal["step", "batch", "gauss-newton"] = "step",
+        weighting: Literal["exp", "inverse"] = "exp",
+        noise_scale: Literal["absolute", "normalised"] = "absolute",
+        beta_a: float = 1.0,
+        omega: float = 0.0,
+        variance_states: Literal["batch_start", "previous_batch"] = "batch_start",
+        saturation: Literal["componentwise", "norm", "max"] = "componentwise",
+        optimizer: str | Callable[[list[torch.Tensor]], torch.optim.Optimizer] = "sgd",
+        lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
+        project_bounds: bool = False,
+        gn_regularisation: float = 1e-6,
+    ) -> None:
+        check_trainer_options(
+            agents,
+            batch_length,
+            p,
+            update=update,
+            variance_states=variance_states,
+            noise_scale=noise_scale,
+            saturation=saturation,
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
+            gn_regularisation=gn_regularisation,
+        )
         _keep_freed_memory()
         self.task, self.mpc = task, task.mpc
         self.agents = list(agents)
@@ -161,14 +188,27 @@ class LockstepQLearning:
         theta0 = self.mpc.theta.detach()
         self.generators = [torch.Generator(device=theta0.device).manual_seed(agent_seed(a)) for a in self.agents]
         self.groups, self.datasets = explorer_groups(
-            task, self.agents, lambda s, th: self.mpc.value(s, theta=th), weighting=weighting,
-            max_samples=max_samples, noise_scale=noise_scale, beta_a=beta_a, omega=omega, saturation=saturation)
+            task,
+            self.agents,
+            lambda s, th: self.mpc.value(s, theta=th),
+            weighting=weighting,
+            max_samples=max_samples,
+            noise_scale=noise_scale,
+            beta_a=beta_a,
+            omega=omega,
+            saturation=saturation,
+        )
         self._action_noise: dict[tuple[str, float], torch.Tensor] = {}  # a batch's normals per action group
         self.theta = theta0.expand(A, -1).clone()
         self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns, updated in place
         low, high = task.theta_bounds()
-        self.optim = ThetaOptimizer(self._theta_tilde, optimizer, self.alpha, lr_scheduler,
-                                    (low.to(theta0), high.to(theta0)) if self.project_bounds else None)
+        self.optim = ThetaOptimizer(
+            self._theta_tilde,
+            optimizer,
+            self.alpha,
+            lr_scheduler,
+            (low.to(theta0), high.to(theta0)) if self.project_bounds else None,
+        )
         self.theta_bar = self.theta.clone()
         self.state = task.initial_state(A).to(theta0)
         self.global_step = 0
@@ -236,18 +276,21 @@ class LockstepQLearning:
         greedy, v_bar = sol.action, sol.value
         self.solves.start_batch(self.theta_bar, self.theta_tilde)
         # the batch's records, one entry per step (stacked to (A, b, ...) after the loop)
-        states, actions, costs, values, tds, grads = [], [], [], [], [], []  # grads: grad_theta Q
+        steps: list[list[torch.Tensor]] = [[] for _ in range(6)]  # grads: grad_theta Q
+        states_k, actions_k, costs_k, values_k, tds_k, grads_k = steps
         s = self.state
         for j in range(b):
             a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
             s_next = task.step(s, a)
             cost = task.stage_cost(s, a)
             check_task_outputs(self.task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
-            states.append(s), actions.append(a), costs.append(cost), values.append(v_bar)
+            for record, x in zip((states_k, actions_k, costs_k, values_k), (s, a, cost, v_bar)):
+                record.append(x)
             last = j == b - 1
             try:  # pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+) and Q_theta_tilde(s, a) with its gradient
                 nxt_action, nxt_value, v_tilde_next, q, grad_q = self.solves.values(
-                    s, a, s_next, last, self.theta_bar, self.theta_tilde)
+                    s, a, s_next, last, self.theta_bar, self.theta_tilde
+                )
             except MPCSolveError as err:
                 self._fail(err, err.rows, s, j)
             delta = td_error(cost, v_tilde_next, q, self.gamma)
@@ -261,12 +304,13 @@ class LockstepQLearning:
                     self._fail(None, torch.nonzero(~torch.isfinite(loss_grad).all(1)).flatten().tolist(), s, j)
                 self.optim.step(loss_grad)
                 self._check_finite(s, j)
-            tds.append(delta), grads.append(grad_q)
+            tds_k.append(delta)
+            grads_k.append(grad_q)
             if not last:
                 greedy, v_bar = nxt_action, nxt_value
             s = s_next
-        states, actions, grads = torch.stack(states, 1), torch.stack(actions, 1), torch.stack(grads, 1)
-        costs, values, tds = torch.stack(costs, 1), torch.stack(values, 1), torch.stack(tds, 1)
+        states, actions, grads = torch.stack(states_k, 1), torch.stack(actions_k, 1), torch.stack(grads_k, 1)
+        costs, values, tds = torch.stack(costs_k, 1), torch.stack(values_k, 1), torch.stack(tds_k, 1)
         if self.update != "step":  # the per-step gradients of (14), checked once for the batch
             bad = ~torch.isfinite(tds[:, :, None] * grads).all(2)  # (A, b)
             if bad.any():
@@ -284,19 +328,27 @@ class LockstepQLearning:
         self.global_step += b
         self.exploration_cost += costs.sum(1)
         # lines 10-14: the batch's variance statistics, then its p-step targets (26) into D
-        var_mean, var_std, n_points = collect_targets(self.datasets, self.theta_bar, states, costs, values,
-                                                      self.gamma, self.p)
+        var_mean, var_std, n_points = collect_targets(
+            self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
+        )
         self.history.append({"states": states.float(), "actions": actions.float()})
         self.previous_states = states
         self.batch += 1
         self.solves.end_batch()  # only a batch that ran to its end hands its solver on
         return BatchLog(
-            batch=self.batch - 1, global_step=self.global_step, cost=costs.sum(1),
+            batch=self.batch - 1,
+            global_step=self.global_step,
+            cost=costs.sum(1),
             update_norm=(self.theta_tilde - self.theta).norm(dim=1),
             perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
-            td_mean=tds.mean(1), td_abs=tds.abs().mean(1), variance_mean=var_mean,
-            variance_std=var_std, n_points=n_points, theta=self.theta_tilde.clone(),
-            state_mean=states.mean(1), action_mean=actions.mean(1),
+            td_mean=tds.mean(1),
+            td_abs=tds.abs().mean(1),
+            variance_mean=var_mean,
+            variance_std=var_std,
+            n_points=n_points,
+            theta=self.theta_tilde.clone(),
+            state_mean=states.mean(1),
+            action_mean=actions.mean(1),
             seconds=time.perf_counter() - t0,
         )
 
@@ -334,13 +386,21 @@ class LockstepQLearning:
         The tensors are copies: training on after this call does not change them.
         """
         return {
-            "theta": self.theta, "theta_tilde": self.theta_tilde.detach().clone(), "theta_bar": self.theta_bar,
-            "state": self.state, "global_step": self.global_step, "batch": self.batch,
-            "exploration_cost": self.exploration_cost, "previous_states": self.previous_states,
+            "theta": self.theta,
+            "theta_tilde": self.theta_tilde.detach().clone(),
+            "theta_bar": self.theta_bar,
+            "state": self.state,
+            "global_step": self.global_step,
+            "batch": self.batch,
+            "exploration_cost": self.exploration_cost,
+            "previous_states": self.previous_states,
             "generators": [g.get_state() for g in self.generators],
-            "datasets": {i: {k: v.clone() for k, v in ds.state_dict().items()}  # buffers change in place
-                         for i, ds in self.datasets.items()},
-            "history": list(self.history), "agents": [dataclasses.asdict(a) for a in self.agents],
+            "datasets": {
+                i: {k: v.clone() for k, v in ds.state_dict().items()}  # buffers change in place
+                for i, ds in self.datasets.items()
+            },
+            "history": list(self.history),
+            "agents": [dataclasses.asdict(a) for a in self.agents],
             "solver_stats": dict(self.mpc.solver_stats),
             "optim": self.optim.state_dict(),
         }
@@ -366,4 +426,3 @@ class LockstepQLearning:
     def explorers(self) -> dict[tuple[str, float], Any]:
         """(explorer name, sigma) -> explorer object."""
         return {key: ex for key, (ex, _) in self.groups.items()}
-

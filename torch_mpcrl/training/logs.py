@@ -29,15 +29,33 @@ def log_batch(writers: dict, trainer: Any, log, sps: float) -> None:
 
     step, b = log.global_step, trainer.b
     names = trainer.mpc.theta_names
-    cols = {k: getattr(log, k).tolist() for k in ("cost", "update_norm", "perturbation_norm", "td_mean", "td_abs",
-                                                  "variance_mean", "variance_std", "n_points", "theta",
-                                                  "state_mean", "action_mean")}
+    cols = {
+        k: getattr(log, k).tolist()
+        for k in (
+            "cost",
+            "update_norm",
+            "perturbation_norm",
+            "td_mean",
+            "td_abs",
+            "variance_mean",
+            "variance_std",
+            "n_points",
+            "theta",
+            "state_mean",
+            "action_mean",
+        )
+    }
     stats = trainer.mpc.solver_stats
     for i, agent in enumerate(trainer.agents):
         c = {k: v[i] for k, v in cols.items()}
-        values = [("cost/batch", c["cost"]), ("cost/stage_mean", c["cost"] / b),
-                  ("params/update_norm", c["update_norm"]), ("explore/perturbation_norm", c["perturbation_norm"]),
-                  ("losses/td_error", c["td_mean"]), ("losses/td_abs", c["td_abs"])]
+        values = [
+            ("cost/batch", c["cost"]),
+            ("cost/stage_mean", c["cost"] / b),
+            ("params/update_norm", c["update_norm"]),
+            ("explore/perturbation_norm", c["perturbation_norm"]),
+            ("losses/td_error", c["td_mean"]),
+            ("losses/td_abs", c["td_abs"]),
+        ]
         if i in trainer.datasets:
             if not math.isnan(c["variance_mean"]):
                 values += [("idw/variance_mean", c["variance_mean"]), ("idw/variance_std", c["variance_std"])]
@@ -65,7 +83,12 @@ def figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_act
         groups_exploit[label] = (ex_states[r].numpy(), ex_actions[r].numpy())
     first = writers[trainer.agents[0].name]
     for tag, groups in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(groups, f"{task.name}: {tag} (mean +- 2 std over seeds)", s_names, a_names,
-                                stride=stride if tag == "exploration" else 1)
+        fig = trajectory_figure(
+            groups,
+            f"{task.name}: {tag} (mean +- 2 std over seeds)",
+            s_names,
+            a_names,
+            stride=stride if tag == "exploration" else 1,
+        )
         fig.savefig(run_dir / f"{tag}.png", dpi=90)
         first.add_figure(f"figures/{tag}", fig, trainer.global_step)

@@ -31,9 +31,18 @@ from torch_mpcrl.training.logs import figures, log_batch
 from torch_mpcrl.training.options import TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
 from torch_mpcrl.training.results import TrainResult, finished_results, write_json
-from torch_mpcrl.training.run_folder import (Interrupted, RunFolderError, StopOnSigint, check_config,
-                                             check_writable, hold_run_folder, load_checkpoint, new_run_dir, newest_step,
-                                             save_checkpoint)
+from torch_mpcrl.training.run_folder import (
+    Interrupted,
+    RunFolderError,
+    StopOnSigint,
+    check_config,
+    check_writable,
+    hold_run_folder,
+    load_checkpoint,
+    new_run_dir,
+    newest_step,
+    save_checkpoint,
+)
 
 __all__ = ["run_local", "build_trainer", "run_context"]
 
@@ -53,19 +62,31 @@ def run_context(seed: int):
         torch.set_default_dtype(previous_dtype)
 
 
-def build_trainer(task: Any, agents: Sequence[AgentSpec], options: TrainOptions,
-                  trainer_options: Mapping[str, Any] | None = None) -> LockstepQLearning:
+def build_trainer(
+    task: Any, agents: Sequence[AgentSpec], options: TrainOptions, trainer_options: Mapping[str, Any] | None = None
+) -> LockstepQLearning:
     """The :class:`LockstepQLearning` of a run; options left ``None`` take the task's defaults.
 
     ``trainer_options`` (e.g. ``lr_scheduler``, or an optimizer factory) are passed on as they are.
     """
     d = task.defaults
     o = options
-    kwargs = dict(alpha=o.alpha or d.alpha, batch_length=task.batch_length, p=o.p or d.p_step,
-                  max_samples=o.max_samples or d.idw_max_points, update=o.update or d.q_update,
-                  weighting=o.weighting, noise_scale=o.noise_scale, beta_a=o.beta_a, omega=o.omega,
-                  variance_states=o.variance_states, saturation=o.saturation, optimizer=o.optimizer,
-                  project_bounds=o.project_bounds, gn_regularisation=o.gn_regularisation)
+    kwargs = dict(
+        alpha=o.alpha or d.alpha,
+        batch_length=task.batch_length,
+        p=o.p or d.p_step,
+        max_samples=o.max_samples or d.idw_max_points,
+        update=o.update or d.q_update,
+        weighting=o.weighting,
+        noise_scale=o.noise_scale,
+        beta_a=o.beta_a,
+        omega=o.omega,
+        variance_states=o.variance_states,
+        saturation=o.saturation,
+        optimizer=o.optimizer,
+        project_bounds=o.project_bounds,
+        gn_regularisation=o.gn_regularisation,
+    )
     extra = dict(trainer_options or {})
     unknown = sorted(set(extra) - _TRAINER_KEYWORDS)
     if unknown:
@@ -76,10 +97,17 @@ def build_trainer(task: Any, agents: Sequence[AgentSpec], options: TrainOptions,
 _TRAINER_KEYWORDS = set(inspect.signature(LockstepQLearning).parameters) - {"task", "agents"}
 
 
-def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *,
-              trainer_options: Mapping[str, Any] | None = None, resume: str | os.PathLike | None = None,
-              on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
-              agents: Sequence[AgentSpec] | None = None, first_start_expected: bool = False) -> TrainResult:
+def run_local(
+    task: Any,
+    options: TrainOptions,
+    run_config: Mapping[str, Any],
+    *,
+    trainer_options: Mapping[str, Any] | None = None,
+    resume: str | os.PathLike | None = None,
+    on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
+    agents: Sequence[AgentSpec] | None = None,
+    first_start_expected: bool = False,
+) -> TrainResult:
     """One run in this process, top to bottom: trainer, run folder, batches, results, exploitation run.
 
     What :func:`torch_mpcrl.train` does without Ray (and each Ray trial does for its group);
@@ -105,16 +133,26 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
             saved = check_config(run_dir, run_config)
             done = finished_results(run_dir)
             if done is not None:  # nothing to do: leave results and TensorBoard events as they are
-                return TrainResult(done["agents"], run_dir, done.get("env", task.name), done.get("theta_names", []),
-                                   done.get("settings", {}), None, already_finished=True)
+                return TrainResult(
+                    done["agents"],
+                    run_dir,
+                    done.get("env", task.name),
+                    done.get("theta_names", []),
+                    done.get("settings", {}),
+                    None,
+                    already_finished=True,
+                )
             check_writable(run_dir)  # before the lock file is written
             held.enter_context(hold_run_folder(run_dir))  # one process trains in a run folder
             ckpt = load_checkpoint(run_dir, saved)
             if ckpt is None:  # killed before its first checkpoint (a Ray trial restarted early): start afresh
                 earlier = list(run_dir.glob("*/events.out.tfevents.*"))  # the TensorBoard events of that attempt
                 if earlier or not first_start_expected:
-                    warnings.warn(f"--resume {run_dir}: no checkpoint in it; training starts from step 0",
-                                  RuntimeWarning, stacklevel=2)
+                    warnings.warn(
+                        f"--resume {run_dir}: no checkpoint in it; training starts from step 0",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
                 for events in earlier:
                     events.unlink()
             else:
@@ -130,8 +168,9 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
             try:
                 run_dir = new_run_dir(logdir, f"{task.name}-{options.explore}-{stamp}")
             except OSError as err:  # e.g. /proc/x, which os.access calls writable for root
-                raise RunFolderError(f"--logdir {logdir} is not a writable folder "
-                                     f"({err.strerror or type(err).__name__})") from err
+                raise RunFolderError(
+                    f"--logdir {logdir} is not a writable folder ({err.strerror or type(err).__name__})"
+                ) from err
             try:
                 held.enter_context(hold_run_folder(run_dir))
                 write_json(run_dir / "config.json", run_config)
@@ -147,9 +186,12 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
         bar = None
         try:
             # events after the checkpoint (a killed run may have written some) are purged from TensorBoard
-            writers.update({a.name: SummaryWriter(str(run_dir / a.name),
-                                                  purge_step=trainer.global_step + 1 if ckpt else None)
-                            for a in trainer.agents})
+            writers.update(
+                {
+                    a.name: SummaryWriter(str(run_dir / a.name), purge_step=trainer.global_step + 1 if ckpt else None)
+                    for a in trainer.agents
+                }
+            )
             if trainer.global_step == 0:
                 table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in run_config.items())
                 for w in writers.values():
@@ -157,8 +199,13 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
             if progress:
                 from tqdm import tqdm
 
-                bar = tqdm(total=total * trainer.b, initial=trainer.batch * trainer.b, unit="step",
-                           desc=f"{task.name}/{options.explore}", dynamic_ncols=True)
+                bar = tqdm(
+                    total=total * trainer.b,
+                    initial=trainer.batch * trainer.b,
+                    unit="step",
+                    desc=f"{task.name}/{options.explore}",
+                    dynamic_ncols=True,
+                )
 
             # --- the batches (Algorithm 1): one run_batch, its scalars, sometimes a checkpoint
             with stop:
@@ -182,36 +229,69 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
                         try:
                             save_checkpoint(run_dir, trainer, run_config)
                         except OSError as err:  # e.g. a full disk: keep training, the last good checkpoint stays
-                            warnings.warn(f"checkpoint at step {trainer.global_step} not written ({err}); training "
-                                          "goes on and tries again at the next interval", RuntimeWarning, stacklevel=2)
+                            warnings.warn(
+                                f"checkpoint at step {trainer.global_step} not written ({err}); training "
+                                "goes on and tries again at the next interval",
+                                RuntimeWarning,
+                                stacklevel=2,
+                            )
                     if on_batch is not None:
                         on_batch(trainer, log, run_dir)
                     if stop.requested:
-                        raise Interrupted(f"interrupted: checkpoint written at step {trainer.global_step}",
-                                          run_dir, trainer.global_step, "training")
+                        raise Interrupted(
+                            f"interrupted: checkpoint written at step {trainer.global_step}",
+                            run_dir,
+                            trainer.global_step,
+                            "training",
+                        )
         except BaseException as err:
             for w in writers.values():
                 w.close()
             if isinstance(err, KeyboardInterrupt) and not isinstance(err, Interrupted):
                 # a second Ctrl-C, or one outside a batch: the newest checkpoint stays
-                raise Interrupted(f"interrupted: checkpoint at step {newest_step(run_dir)} kept", run_dir,
-                                  newest_step(run_dir), "training") from None
+                raise Interrupted(
+                    f"interrupted: checkpoint at step {newest_step(run_dir)} kept",
+                    run_dir,
+                    newest_step(run_dir),
+                    "training",
+                ) from None
             raise
         finally:
             if bar is not None:
                 bar.close()
 
         # --- results of the training, written before the exploitation run
-        settings = dict(batch_length=trainer.b, p=trainer.p, alpha=trainer.alpha, update=trainer.update,
-                        max_samples=next(iter(trainer.datasets.values())).max_samples if trainer.datasets else None,
-                        gamma=trainer.gamma, exploitation_steps=steps)
-        records = [dict(name=a.name, explore=a.explore, seed=a.seed, sigma=a.sigma,
-                        **({"choices": dict(a.choices)} if a.choices else {}),
-                        exploration_cost=trainer.exploration_cost[i].item(), exploitation_cost=None,
-                        steps=trainer.global_step, exploitation_steps=steps, theta=trainer.theta_tilde[i].tolist())
-                   for i, a in enumerate(trainer.agents)]
-        results = {"env": task.name, "theta_names": trainer.mpc.theta_names, "settings": settings,
-                   "agents": records, "complete": False}
+        settings = dict(
+            batch_length=trainer.b,
+            p=trainer.p,
+            alpha=trainer.alpha,
+            update=trainer.update,
+            max_samples=next(iter(trainer.datasets.values())).max_samples if trainer.datasets else None,
+            gamma=trainer.gamma,
+            exploitation_steps=steps,
+        )
+        records = [
+            dict(
+                name=a.name,
+                explore=a.explore,
+                seed=a.seed,
+                sigma=a.sigma,
+                **({"choices": dict(a.choices)} if a.choices else {}),
+                exploration_cost=trainer.exploration_cost[i].item(),
+                exploitation_cost=None,
+                steps=trainer.global_step,
+                exploitation_steps=steps,
+                theta=trainer.theta_tilde[i].tolist(),
+            )
+            for i, a in enumerate(trainer.agents)
+        ]
+        results = {
+            "env": task.name,
+            "theta_names": trainer.mpc.theta_names,
+            "settings": settings,
+            "agents": records,
+            "complete": False,
+        }
         try:
             write_json(run_dir / "results.json", results)
 
@@ -221,24 +301,43 @@ def run_local(task: Any, options: TrainOptions, run_config: Mapping[str, Any], *
                 r["exploitation_cost"] = exploit_cost[i].item()
             explo_s = torch.cat([h["states"] for h in trainer.history], 1)
             explo_a = torch.cat([h["actions"] for h in trainer.history], 1)
-            np.savez_compressed(run_dir / "trajectories.npz", agents=np.array([a.name for a in trainer.agents]),
-                                exploration_states=explo_s.numpy(), exploration_actions=explo_a.numpy(),
-                                exploitation_states=ex_states.float().numpy(),
-                                exploitation_actions=ex_actions.float().numpy())
+            np.savez_compressed(
+                run_dir / "trajectories.npz",
+                agents=np.array([a.name for a in trainer.agents]),
+                exploration_states=explo_s.numpy(),
+                exploration_actions=explo_a.numpy(),
+                exploitation_states=ex_states.float().numpy(),
+                exploitation_actions=ex_actions.float().numpy(),
+            )
             figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_actions)
             for i, (agent, r) in enumerate(zip(trainer.agents, records)):
                 w = writers[agent.name]
                 w.add_scalar("eval/exploration_cost", r["exploration_cost"], trainer.global_step)
                 w.add_scalar("eval/exploitation_cost", r["exploitation_cost"], trainer.global_step)
-                w.add_hparams({"explore": agent.explore, "sigma": agent.sigma, "seed": agent.seed, "env": task.name,
-                               "update": trainer.update},
-                              {"hparam/exploration_cost": r["exploration_cost"],
-                               "hparam/exploitation_cost": r["exploitation_cost"]}, run_name=".")
+                w.add_hparams(
+                    {
+                        "explore": agent.explore,
+                        "sigma": agent.sigma,
+                        "seed": agent.seed,
+                        "env": task.name,
+                        "update": trainer.update,
+                    },
+                    {
+                        "hparam/exploration_cost": r["exploration_cost"],
+                        "hparam/exploitation_cost": r["exploitation_cost"],
+                    },
+                    run_name=".",
+                )
             results["complete"] = True
             write_json(run_dir / "results.json", results)
         except KeyboardInterrupt:
-            raise Interrupted("interrupted during the final exploitation run: the training's results are in "
-                              f"{run_dir / 'results.json'}", run_dir, trainer.global_step, "exploitation") from None
+            raise Interrupted(
+                "interrupted during the final exploitation run: the training's results are in "
+                f"{run_dir / 'results.json'}",
+                run_dir,
+                trainer.global_step,
+                "exploitation",
+            ) from None
         finally:
             for w in writers.values():
                 w.close()

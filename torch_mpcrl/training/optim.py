@@ -35,9 +35,14 @@ class ThetaOptimizer:
         (low, high), each (p,): with it every step is projected onto the box.
     """
 
-    def __init__(self, theta_tilde: torch.Tensor, optimizer: str | Callable[[list[torch.Tensor]], Any],
-                 alpha: float, lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
-                 bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+    def __init__(
+        self,
+        theta_tilde: torch.Tensor,
+        optimizer: str | Callable[[list[torch.Tensor]], Any],
+        alpha: float,
+        lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
+        bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> None:
         self.theta_tilde = theta_tilde
         self.bounds = bounds
         self.optimizer = self._make(optimizer, alpha)
@@ -62,8 +67,11 @@ class ThetaOptimizer:
     def step(self, loss_grad: torch.Tensor) -> None:
         """One optimiser step on theta_tilde, given the gradient (A, p) of its loss (then the projection)."""
         group = self.optimizer.param_groups[0]
-        if (type(self.optimizer) is torch.optim.SGD and len(self.optimizer.param_groups) == 1
-                and not (group["momentum"] or group["weight_decay"] or group["maximize"])):
+        if (
+            type(self.optimizer) is torch.optim.SGD
+            and len(self.optimizer.param_groups) == 1
+            and not (group["momentum"] or group["weight_decay"] or group["maximize"])
+        ):
             with torch.no_grad():  # what SGD.step does here (param += -lr grad), without its per-call overhead
                 self.theta_tilde.add_(loss_grad, alpha=-group["lr"])
         else:
@@ -72,8 +80,7 @@ class ThetaOptimizer:
             self.theta_tilde.grad = None
         if self.bounds is not None:
             with torch.no_grad():
-                self.theta_tilde.copy_(torch.maximum(torch.minimum(self.theta_tilde, self.bounds[1]),
-                                                     self.bounds[0]))
+                self.theta_tilde.copy_(torch.maximum(torch.minimum(self.theta_tilde, self.bounds[1]), self.bounds[0]))
 
     def end_batch(self) -> None:
         """Step the learning-rate scheduler (once per batch), if any."""
@@ -82,8 +89,12 @@ class ThetaOptimizer:
 
     def state_dict(self) -> dict[str, Any]:
         """Deep copies of the optimiser's (and scheduler's) state."""
-        return copy.deepcopy({"optimizer": self.optimizer.state_dict(),
-                              "lr_scheduler": None if self.lr_scheduler is None else self.lr_scheduler.state_dict()})
+        return copy.deepcopy(
+            {
+                "optimizer": self.optimizer.state_dict(),
+                "lr_scheduler": None if self.lr_scheduler is None else self.lr_scheduler.state_dict(),
+            }
+        )
 
     def load_state_dict(self, st: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""

@@ -36,8 +36,19 @@ import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
-__all__ = ["TrainOptions", "OptionsError", "EXPLORER_NAMES", "EXPLORE_GROUPS", "PAPER_EXPLORERS", "SEED_MAX",
-           "SWEEPABLE", "explore_choices", "explorer_names", "estimate_memory", "available_memory"]
+__all__ = [
+    "TrainOptions",
+    "OptionsError",
+    "EXPLORER_NAMES",
+    "EXPLORE_GROUPS",
+    "PAPER_EXPLORERS",
+    "SEED_MAX",
+    "SWEEPABLE",
+    "explore_choices",
+    "explorer_names",
+    "estimate_memory",
+    "available_memory",
+]
 
 #: the explorers of :data:`torch_mpcrl.explore.EXPLORERS` (a test checks the two agree)
 EXPLORER_NAMES = ("none", "action", "param", "variance", "variance-nograd", "variance-randdir")
@@ -50,8 +61,9 @@ EXPLORE_GROUPS: dict[str, tuple[str, ...]] = {
 }
 SEED_MAX = 2**32 - 1  #: the largest seed numpy and the agents' generators take
 
-ExploreName = Literal["none", "action", "param", "variance", "variance-nograd", "variance-randdir", "all",
-                      "all+nograd", "all+ablations"]
+ExploreName = Literal[
+    "none", "action", "param", "variance", "variance-nograd", "variance-randdir", "all", "all+nograd", "all+ablations"
+]
 
 
 def explore_choices() -> list[str]:
@@ -129,50 +141,70 @@ class TrainOptions:
     """
 
     explore: ExploreName = _option(
-        "variance", "explorer; 'all' runs the paper's three (variance, param, action) in lockstep, 'all+nograd' "
+        "variance",
+        "explorer; 'all' runs the paper's three (variance, param, action) in lockstep, 'all+nograd' "
         "adds the ablation variance-nograd, 'all+ablations' every ablation; 'none' acts greedily (no exploration, "
-        "a control)")
+        "a control)",
+    )
     seeds: int = _option(1, "number of seeds per explorer")
     seed: int = _option(0, "first seed (agents use seed, seed+1, ...), in [0, 2**32 - 1]")
     sigma: tuple[float, ...] | None = _option(
-        None, "noise level sigma_a or sigma_p, or several distinct values for a sweep (the CLI takes them "
-        "comma-separated); default: the task's for each explorer")
+        None,
+        "noise level sigma_a or sigma_p, or several distinct values for a sweep (the CLI takes them "
+        "comma-separated); default: the task's for each explorer",
+    )
     batches: int | None = _option(None, "number of batches (LQR 25 x 200 steps; cartpole 1000 episodes x 300 steps)")
-    alpha: float | None = _option(None, "learning rate of (14) (LQR 0.1 as in the paper; cartpole 0.05)",
-                                  sweep=True)
+    alpha: float | None = _option(None, "learning rate of (14) (LQR 0.1 as in the paper; cartpole 0.05)", sweep=True)
     p: int | None = _option(None, "steps of the V-targets (26) (LQR 10, cartpole 110)", sweep=True)
     max_samples: int | None = _option(None, "M_max, the size of the IDW data set (27) (5000)", sweep=True)
     update: Literal["step", "batch", "gauss-newton"] | None = _option(
-        None, "theta~ update of (14): every step (literal; LQR default), the batch mean applied at the boundary "
-        "(cartpole default), or a Gauss-Newton step", sweep=True)
+        None,
+        "theta~ update of (14): every step (literal; LQR default), the batch mean applied at the boundary "
+        "(cartpole default), or a Gauss-Newton step",
+        sweep=True,
+    )
     noise_scale: Literal["absolute", "normalised"] = _option(
-        "absolute", "parameter noise on theta itself, or scaled by half the width of the parameter bounds",
-        sweep=True)
+        "absolute", "parameter noise on theta itself, or scaled by half the width of the parameter bounds", sweep=True
+    )
     weighting: Literal["exp", "inverse"] = _option(
-        "exp", "IDW weighting function: (21) exp(-d^2)/d^2, or (20) 1/d^2", sweep=True)
+        "exp", "IDW weighting function: (21) exp(-d^2)/d^2, or (20) 1/d^2", sweep=True
+    )
     variance_states: Literal["batch_start", "previous_batch"] = _option(
-        "batch_start", "where the variance gradient (29) is evaluated: the state at the batch start (literal), or "
-        "averaged over the previous batch's states", sweep=True)
-    beta_a: float = _option(1.0, "GLIE decay of the variance perturbation, beta = beta_a exp(-omega k) (V-B)",
-                            sweep=True)
+        "batch_start",
+        "where the variance gradient (29) is evaluated: the state at the batch start (literal), or "
+        "averaged over the previous batch's states",
+        sweep=True,
+    )
+    beta_a: float = _option(
+        1.0, "GLIE decay of the variance perturbation, beta = beta_a exp(-omega k) (V-B)", sweep=True
+    )
     omega: float = _option(0.0, "GLIE decay rate omega per step: k is the global step at the batch start", sweep=True)
     saturation: Literal["componentwise", "norm", "max"] = _option(
-        "componentwise", "reading of the saturation of the variance gradient in (29)-(30)", sweep=True)
+        "componentwise", "reading of the saturation of the variance gradient in (29)-(30)", sweep=True
+    )
     optimizer: Literal["sgd", "momentum", "adam"] = _option(
-        "sgd", "optimiser of the theta~ update (sgd is (14) exactly)", sweep=True)
+        "sgd", "optimiser of the theta~ update (sgd is (14) exactly)", sweep=True
+    )
     project_bounds: bool = _option(False, "project theta~ onto the parameter bounds after each update", sweep=True)
     gn_regularisation: float = _option(1e-6, "relative regulariser of --update gauss-newton", sweep=True)
     exploitation_steps: int | None = _option(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
     save_every: int = _option(25, "write a checkpoint every this many batches (and at the end)")
     sweep: Mapping[str, tuple] | None = _option(
-        None, "OPTION=V1,V2,... sweeps an open choice in one run (repeatable: every combination), e.g. "
-        "saturation=componentwise,norm,max; needs ray; agents are named variance_saturation-norm_seed0")
+        None,
+        "OPTION=V1,V2,... sweeps an open choice in one run (repeatable: every combination), e.g. "
+        "saturation=componentwise,norm,max; needs ray; agents are named variance_saturation-norm_seed0",
+    )
     logdir: str | os.PathLike = _option("runs", "parent folder of the run folder", saved=False)
     progress: bool = _option(True, "show a progress bar", saved=False)
     ray: str | None = _option(
-        None, "spread the agents over Ray (pip install -e '.[ray]'): '' starts a local Ray, 'auto' joins the "
+        None,
+        "spread the agents over Ray (pip install -e '.[ray]'): '' starts a local Ray, 'auto' joins the "
         "cluster running here, HOST:PORT another; one Ray Tune trial per group of agents_per_worker agents",
-        saved=False, nargs="?", const="", metavar="ADDRESS")
+        saved=False,
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+    )
     agents_per_worker: int = _option(1, "with ray: agents trained in lockstep in one trial (one CPU)", saved=False)
 
     def __post_init__(self) -> None:
@@ -214,8 +246,11 @@ class TrainOptions:
         for f in dataclasses.fields(self):
             if f.metadata["saved"]:
                 v = getattr(self, f.name)
-                out[f.name] = list(v) if isinstance(v, tuple) else (
-                    {k: list(x) for k, x in v.items()} if isinstance(v, Mapping) else v)
+                out[f.name] = (
+                    list(v)
+                    if isinstance(v, tuple)
+                    else ({k: list(x) for k, x in v.items()} if isinstance(v, Mapping) else v)
+                )
         return out
 
     @classmethod
@@ -276,11 +311,18 @@ class TrainOptions:
         if sweep is None:
             return []
         if not isinstance(sweep, Mapping) or not sweep:
-            return [f"{{sweep}} must map options to lists of values, e.g. {{{{'saturation': ['norm', 'max']}}}}; "
-                    f"got {_v(sweep)}"]
-        out = [] if self.ray is not None else [
-            "{sweep} runs its combinations as Ray groups: add {ray} (without an address it starts a local Ray on "
-            "this machine), or run one process per combination"]
+            return [
+                f"{{sweep}} must map options to lists of values, e.g. {{{{'saturation': ['norm', 'max']}}}}; "
+                f"got {_v(sweep)}"
+            ]
+        out = (
+            []
+            if self.ray is not None
+            else [
+                "{sweep} runs its combinations as Ray groups: add {ray} (without an address it starts a local Ray on "
+                "this machine), or run one process per combination"
+            ]
+        )
         for key, values in sweep.items():
             if key not in SWEEPABLE:
                 out.append(f"{{sweep}}: {_v(key)} cannot be swept; choose from {_v(list(SWEEPABLE))}")
@@ -323,16 +365,20 @@ class TrainOptions:
         fixed = getattr(task, "num_envs", None)  # a task over a fixed number of envs, one per agent
         agents = len(explorer_names(self.explore)) * self.agents_per_explorer
         if fixed is not None and agents != fixed:
-            out.append(f"the task has {fixed} env(s), one per agent, but this run has {agents} agents (explorers x "
-                       "sigmas x {seeds}); give from_gymnasium an env factory to match any run")
+            out.append(
+                f"the task has {fixed} env(s), one per agent, but this run has {agents} agents (explorers x "
+                "sigmas x {seeds}); give from_gymnasium an env factory to match any run"
+            )
         p = self.p or task.defaults.p_step
         if not 1 <= p < b:
             out.append(f"{{p}} must satisfy 1 <= p < batch length {b}; got {p}")
         need, have = estimate_memory(task, self), available_memory()
         if have is not None and need > have:
-            out.append(f"this run needs about {need / 2**30:.3g} GiB of memory (agents x steps kept for the "
-                       f"figures, IDW data sets of {{max_samples}} points), more than the {have / 2**30:.3g} GiB "
-                       "available: lower {seeds}, {batches} or {max_samples}")
+            out.append(
+                f"this run needs about {need / 2**30:.3g} GiB of memory (agents x steps kept for the "
+                f"figures, IDW data sets of {{max_samples}} points), more than the {have / 2**30:.3g} GiB "
+                "available: lower {seeds}, {batches} or {max_samples}"
+            )
         return out
 
 
@@ -390,8 +436,11 @@ def _hints() -> dict[str, Any]:
 
 
 def _parts(tp: Any) -> tuple:
-    return typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, getattr(__import__("types"), "UnionType")) \
+    return (
+        typing.get_args(tp)
+        if typing.get_origin(tp) in (typing.Union, getattr(__import__("types"), "UnionType"))
         else (tp,)
+    )
 
 
 def _is_real(x: Any) -> bool:
@@ -420,8 +469,12 @@ def _accepts(t: Any, value: Any) -> bool:
 
 def _describe(tp: Any) -> str:
     words = {int: "an integer", float: "a number", str: "a string", bool: "true or false", type(None): "null"}
-    return " or ".join("one of " + ", ".join(repr(a) for a in typing.get_args(t))
-                       if typing.get_origin(t) is Literal else words.get(t, str(t)) for t in _parts(tp))
+    return " or ".join(
+        "one of " + ", ".join(repr(a) for a in typing.get_args(t))
+        if typing.get_origin(t) is Literal
+        else words.get(t, str(t))
+        for t in _parts(tp)
+    )
 
 
 def _raw(sig: Any) -> Any:

@@ -11,13 +11,27 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["AgentSpec", "BatchLog", "TrainingError", "td_error", "p_step_targets", "gauss_newton_step",
-           "all_finite", "collect_targets", "check_trainer_options", "check_task_outputs", "failure", "UPDATES", "OPTIMIZERS"]
+__all__ = [
+    "AgentSpec",
+    "BatchLog",
+    "TrainingError",
+    "td_error",
+    "p_step_targets",
+    "gauss_newton_step",
+    "all_finite",
+    "collect_targets",
+    "check_trainer_options",
+    "check_task_outputs",
+    "failure",
+    "UPDATES",
+    "OPTIMIZERS",
+]
 
 UPDATES = ("step", "batch", "gauss-newton")
 """Values of ``LockstepQLearning(update=...)``."""
@@ -38,11 +52,17 @@ class TrainingError(RuntimeError):
         Global step at which the failure happened.
     agents : list[str]
         Names of the agents concerned.
+    run_dir : pathlib.Path or None
+        The run folder, where :func:`torch_mpcrl.train` wrote the checkpoint of the batch start.
+    repeats : bool
+        Whether resuming would repeat the failure (a non-finite update, not a solver's).
     """
 
     def __init__(self, message: str, step: int, agents: list[str]) -> None:
         super().__init__(message)
         self.step, self.agents = step, agents
+        self.run_dir: Path | None = None
+        self.repeats = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,6 +109,7 @@ class BatchLog:
     action_mean: torch.Tensor  #: (A, m)
     seconds: float  #: wall time of the batch
 
+
 def all_finite(t: torch.Tensor) -> bool:
     """``bool(torch.isfinite(t).all())``; in NumPy for a CPU tensor (a per-step check: ~2 us, not ~7)."""
     if t.device.type == "cpu" and t.dtype in (torch.float64, torch.float32):
@@ -96,8 +117,7 @@ def all_finite(t: torch.Tensor) -> bool:
     return bool(torch.isfinite(t).all())
 
 
-def td_error(cost: torch.Tensor, next_value: torch.Tensor, q_value: torch.Tensor,
-             gamma: float) -> torch.Tensor:
+def td_error(cost: torch.Tensor, next_value: torch.Tensor, q_value: torch.Tensor, gamma: float) -> torch.Tensor:
     """TD error of (12) / (14): delta = L(s, a) + gamma V(s+) - Q(s, a), elementwise."""
     return cost + gamma * next_value - q_value
 
@@ -165,8 +185,15 @@ def gauss_newton_step(grads: torch.Tensor, deltas: torch.Tensor, regularisation:
     return torch.linalg.lstsq(h, rhs[:, :, None], driver=driver).solution[:, :, 0]
 
 
-def collect_targets(datasets: dict, theta_bar: torch.Tensor, states: torch.Tensor, costs: torch.Tensor,
-                    values: torch.Tensor, gamma: float, p: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def collect_targets(
+    datasets: dict,
+    theta_bar: torch.Tensor,
+    states: torch.Tensor,
+    costs: torch.Tensor,
+    values: torch.Tensor,
+    gamma: float,
+    p: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Algorithm 1, lines 10-14: each variance agent's IDW variance (24) along its batch, then the batch's
     p-step V-targets (26) at eta = [theta_bar; s_j] into its data set D (rule (27) keeps M_max points).
 
@@ -206,13 +233,27 @@ def collect_targets(datasets: dict, theta_bar: torch.Tensor, states: torch.Tenso
     return var_mean, var_std, n_points
 
 
-_CHOICES = {"update": UPDATES, "variance_states": ("batch_start", "previous_batch"),
-            "noise_scale": ("absolute", "normalised"), "saturation": ("componentwise", "norm", "max")}
+_CHOICES = {
+    "update": UPDATES,
+    "variance_states": ("batch_start", "previous_batch"),
+    "noise_scale": ("absolute", "normalised"),
+    "saturation": ("componentwise", "norm", "max"),
+}
 
 
-def check_trainer_options(agents: Sequence[AgentSpec], batch_length: int, p: int, *, update: str,
-                          variance_states: str, noise_scale: str, saturation: str, optimizer: Any,
-                          lr_scheduler: Any, gn_regularisation: float) -> None:
+def check_trainer_options(
+    agents: Sequence[AgentSpec],
+    batch_length: int,
+    p: int,
+    *,
+    update: str,
+    variance_states: str,
+    noise_scale: str,
+    saturation: str,
+    optimizer: Any,
+    lr_scheduler: Any,
+    gn_regularisation: float,
+) -> None:
     """What ``LockstepQLearning`` refuses (it is also built directly, without :class:`TrainOptions`).
 
     Raises
@@ -224,8 +265,9 @@ def check_trainer_options(agents: Sequence[AgentSpec], batch_length: int, p: int
         raise ValueError("agents must not be empty")
     if not 1 <= p < batch_length:
         raise ValueError(f"p must satisfy 1 <= p < batch_length ({batch_length}); got {p}")
-    for name, value in dict(update=update, variance_states=variance_states, noise_scale=noise_scale,
-                            saturation=saturation).items():
+    for name, value in dict(
+        update=update, variance_states=variance_states, noise_scale=noise_scale, saturation=saturation
+    ).items():
         if value not in _CHOICES[name]:
             raise ValueError(f"{name} must be one of {_CHOICES[name]}; got {value!r}")
     if not (callable(optimizer) or optimizer in OPTIMIZERS):
@@ -236,8 +278,9 @@ def check_trainer_options(agents: Sequence[AgentSpec], batch_length: int, p: int
         raise ValueError(f"gn_regularisation must be finite and >= 0; got {gn_regularisation}")
 
 
-def failure(agents: Sequence[AgentSpec], err: Exception | None, rows: list[int], s: torch.Tensor, step: int,
-            batch: int) -> TrainingError:
+def failure(
+    agents: Sequence[AgentSpec], err: Exception | None, rows: list[int], s: torch.Tensor, step: int, batch: int
+) -> TrainingError:
     """The :class:`TrainingError` of a failed MPC solve (``err``) or, without one, a non-finite theta update,
     naming the agents of ``rows`` (modulo the number of agents) and their states."""
     A = len(agents)
@@ -253,8 +296,9 @@ def _finite(t: torch.Tensor) -> bool:
     return bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu" else bool(torch.isfinite(t).all())
 
 
-def check_task_outputs(task: Any, agents: Sequence[AgentSpec], s: torch.Tensor, s_next: Any, cost: Any, step: int,
-                       batch: int) -> None:
+def check_task_outputs(
+    task: Any, agents: Sequence[AgentSpec], s: torch.Tensor, s_next: Any, cost: Any, step: int, batch: int
+) -> None:
     """The task's ``step()`` and ``stage_cost()`` gave an (A, n) state and (A,) costs, all finite (one cheap
     check per step); otherwise a :class:`TrainingError` naming the task, the step and the bad value."""
     try:  # the cheap check of every step (~3 us a tensor in NumPy); the slow one below says what is wrong
@@ -270,8 +314,10 @@ def check_task_outputs(task: Any, agents: Sequence[AgentSpec], s: torch.Tensor, 
         elif not all_finite(value):
             rows = torch.nonzero(~torch.isfinite(value.reshape(shape[0], -1)).all(1)).flatten().tolist()
             i = rows[0]
-            problem = (f"returned a non-finite value for {[agents[r].name for r in rows]}: "
-                       f"{value[i].tolist()} at s = {s[i].tolist()}")
+            problem = (
+                f"returned a non-finite value for {[agents[r].name for r in rows]}: "
+                f"{value[i].tolist()} at s = {s[i].tolist()}"
+            )
         else:
             continue
         name = getattr(task, "name", type(task).__name__)

@@ -11,8 +11,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["PAPER_TABLES", "summarise", "format_table", "write_json", "read_json", "finished_results",
-           "trajectory_figure", "TrainResult"]
+__all__ = [
+    "PAPER_TABLES",
+    "summarise",
+    "format_table",
+    "write_json",
+    "read_json",
+    "finished_results",
+    "trajectory_figure",
+    "TrainResult",
+]
 
 #: Tables I and II: explorer -> (sigma, exploration mean, std, exploitation mean, std).
 PAPER_TABLES: dict[str, dict[str, tuple[float, float, float, float, float]]] = {
@@ -49,9 +57,20 @@ def summarise(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     for (explore, sigma), rs in rows.items():
         e_mean, e_std, e_med = _stats([r["exploration_cost"] for r in rs])
         x_mean, x_std, x_med = _stats([r["exploitation_cost"] for r in rs])
-        out.append(dict(explore=explore, sigma=sigma, seeds=len(rs), steps=rs[0]["steps"],
-                        exploration_mean=e_mean, exploration_std=e_std, exploration_median=e_med,
-                        exploitation_mean=x_mean, exploitation_std=x_std, exploitation_median=x_med))
+        out.append(
+            dict(
+                explore=explore,
+                sigma=sigma,
+                seeds=len(rs),
+                steps=rs[0]["steps"],
+                exploration_mean=e_mean,
+                exploration_std=e_std,
+                exploration_median=e_med,
+                exploitation_mean=x_mean,
+                exploitation_std=x_std,
+                exploitation_median=x_med,
+            )
+        )
     return out
 
 
@@ -60,11 +79,13 @@ def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
     paper = PAPER_TABLES.get(env, {})
     rows = summarise(records)
     w = max([16] + [len(r["explore"]) + 1 for r in rows])
-    head = (f"{'explorer':<{w}}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
-            f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}"
-            + (f"  {'paper: exploration / exploitation':>34}" if paper else ""))
+    head = (
+        f"{'explorer':<{w}}{'sigma':>8}{'seeds':>6}{'steps':>8}  {'exploration mean (std)':>26}"
+        f"{'median':>11}  {'exploitation mean (std)':>24}{'median':>9}"
+        + (f"  {'paper: exploration / exploitation':>34}" if paper else "")
+    )
     lines = [head, "-" * len(head)]
-    best = {}  # in a sigma sweep: the sigma of least mean exploration cost, per explorer
+    best: dict[str, dict] = {}  # in a sigma sweep: the sigma of least mean exploration cost, per explorer
     for row in rows:
         if row["explore"] not in best or row["exploration_mean"] < best[row["explore"]]["exploration_mean"]:
             best[row["explore"]] = row
@@ -77,8 +98,10 @@ def format_table(records: Sequence[dict[str, Any]], env: str) -> str:
             f"{row['exploration_mean']:>14.3f} ({row['exploration_std']:>9.3f})"
             f"{row['exploration_median']:>11.3f}  "
             f"{row['exploitation_mean']:>12.4f} ({row['exploitation_std']:>8.4f})"
-            f"{row['exploitation_median']:>9.4f}" + (f"  {ref:>34}" if paper else "")
-            + ("  <- best sigma" if row["explore"] in swept and best[row["explore"]] is row else ""))
+            f"{row['exploitation_median']:>9.4f}"
+            + (f"  {ref:>34}" if paper else "")
+            + ("  <- best sigma" if row["explore"] in swept and best[row["explore"]] is row else "")
+        )
     return "\n".join(lines)
 
 
@@ -125,8 +148,13 @@ def finished_results(run_dir: str | os.PathLike) -> dict | None:
     return results
 
 
-def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_names: Sequence[str],
-                      action_names: Sequence[str], stride: int = 1):
+def trajectory_figure(
+    groups: dict[str, tuple[Any, Any]],
+    title: str,
+    state_names: Sequence[str],
+    action_names: Sequence[str],
+    stride: int = 1,
+):
     """States and actions, mean +- 2 std over seeds for each explorer (as Figs. 3 and 5).
 
     Parameters
@@ -159,8 +187,9 @@ def trajectory_figure(groups: dict[str, tuple[Any, Any]], title: str, state_name
             for i in range(len(names)):
                 ax = axes[offset + i, 0]
                 (line,) = ax.plot(t, mean[:, i], lw=0.8, label=explore)
-                ax.fill_between(t, mean[:, i] - 2 * std[:, i], mean[:, i] + 2 * std[:, i],
-                                color=line.get_color(), alpha=0.2, lw=0)
+                ax.fill_between(
+                    t, mean[:, i] - 2 * std[:, i], mean[:, i] + 2 * std[:, i], color=line.get_color(), alpha=0.2, lw=0
+                )
                 ax.set_ylabel(names[i])
     axes[0, 0].set_title(title)
     axes[0, 0].legend(loc="upper right", fontsize=7)

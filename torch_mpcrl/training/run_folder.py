@@ -30,8 +30,19 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["RunFolderError", "Interrupted", "StopOnSigint", "new_run_dir", "save_checkpoint", "newest_step",
-           "read_run_config", "check_config", "check_writable", "load_checkpoint", "hold_run_folder"]
+__all__ = [
+    "RunFolderError",
+    "Interrupted",
+    "StopOnSigint",
+    "new_run_dir",
+    "save_checkpoint",
+    "newest_step",
+    "read_run_config",
+    "check_config",
+    "check_writable",
+    "load_checkpoint",
+    "hold_run_folder",
+]
 
 
 class RunFolderError(ValueError):
@@ -106,9 +117,17 @@ def save_checkpoint(run_dir: Path, trainer: Any, run_config: Mapping, keep: int 
     try:
         buf = io.BytesIO()
         task_state = trainer.task.state_dict() if callable(getattr(trainer.task, "state_dict", None)) else None
-        torch.save({"args": dict(run_config), "trainer": trainer.state_dict(), "task": task_state,
-                    "python_random": random.getstate(), "numpy_random": np.random.get_state(),
-                    "torch_random": torch.get_rng_state()}, buf)
+        torch.save(
+            {
+                "args": dict(run_config),
+                "trainer": trainer.state_dict(),
+                "task": task_state,
+                "python_random": random.getstate(),
+                "numpy_random": np.random.get_state(),
+                "torch_random": torch.get_rng_state(),
+            },
+            buf,
+        )
         data = buf.getvalue()
         with open(tmp, "wb") as f:
             f.write(data)
@@ -172,8 +191,10 @@ def check_config(run_dir: Path, run_config: Mapping) -> dict:
     """The run folder's config.json, checked against ``run_config``."""
     saved = read_run_config(run_dir)
     if saved != dict(run_config):
-        raise RunFolderError(f"--resume {run_dir}: its config.json belongs to another configuration than the "
-                             "one given (resume with the run's own options)")
+        raise RunFolderError(
+            f"--resume {run_dir}: its config.json belongs to another configuration than the "
+            "one given (resume with the run's own options)"
+        )
     return saved
 
 
@@ -194,31 +215,40 @@ def load_checkpoint(run_dir: Path, saved: dict) -> dict | None:
     ckpts = sorted(run_dir.glob("checkpoint_*.pt"))
     if not ckpts:  # killed before its first checkpoint: nothing was done yet
         return None
-    refused = []
+    refused: list[str] = []
     for i in range(len(ckpts) - 1, -1, -1):
         ckpt, problem = _read_checkpoint(ckpts[i])
         if problem is None:
             if refused:
-                warnings.warn(f"--resume {run_dir}: {'; '.join(refused)}: resuming from the previous "
-                              f"checkpoint {ckpts[i].name}", RuntimeWarning, stacklevel=2)
+                warnings.warn(
+                    f"--resume {run_dir}: {'; '.join(refused)}: resuming from the previous checkpoint {ckpts[i].name}",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
             break
         if problem == "permission denied":
-            raise RunFolderError(f"--resume {run_dir}: checkpoint {ckpts[i].name} is not readable "
-                                 "(permission denied)")
+            raise RunFolderError(f"--resume {run_dir}: checkpoint {ckpts[i].name} is not readable (permission denied)")
         if problem.startswith("unreadable") and not refused:  # truncated: the user decides (the older one?)
             older = [c for c in ckpts[:i] if _read_checkpoint(c)[1] is None]
-            hint = (f"; the previous checkpoint {older[-1].name} is kept: delete {ckpts[i].name} to resume "
-                    "from it" if older else
-                    (f"; the previous checkpoint{'s' if i > 1 else ''} "
-                     f"{', '.join(c.name for c in ckpts[:i])} is not intact either: start a new run"
-                     if i else ""))
+            hint = (
+                f"; the previous checkpoint {older[-1].name} is kept: delete {ckpts[i].name} to resume from it"
+                if older
+                else (
+                    f"; the previous checkpoint{'s' if i > 1 else ''} "
+                    f"{', '.join(c.name for c in ckpts[:i])} is not intact either: start a new run"
+                    if i
+                    else ""
+                )
+            )
             raise RunFolderError(f"--resume {run_dir}: checkpoint {ckpts[i].name} is {problem}{hint}")
         refused.append(f"checkpoint {ckpts[i].name} is {problem}")
     else:
         raise RunFolderError(f"--resume {run_dir}: no intact checkpoint ({'; '.join(refused)}): start a new run")
     if not isinstance(ckpt, dict) or ckpt.get("args") != saved:
-        raise RunFolderError(f"--resume {run_dir}: checkpoint {ckpts[i].name} belongs to another configuration "
-                             f"than {run_dir / 'config.json'}")
+        raise RunFolderError(
+            f"--resume {run_dir}: checkpoint {ckpts[i].name} belongs to another configuration "
+            f"than {run_dir / 'config.json'}"
+        )
     return ckpt
 
 
@@ -273,8 +303,10 @@ def hold_run_folder(run_dir: Path, wait: bool = False) -> Iterator[None]:
         except BlockingIOError:
             f.seek(0)
             pid = (f.read().split() or ["?"])[-1]
-            raise RunFolderError(f"--resume {run_dir}: another process (pid {pid}) is training in this run "
-                                 "folder; wait for it to end (or stop it), then resume") from None
+            raise RunFolderError(
+                f"--resume {run_dir}: another process (pid {pid}) is training in this run "
+                "folder; wait for it to end (or stop it), then resume"
+            ) from None
         f.seek(0)
         f.truncate()
         f.write(f"{os.getpid()}\n")

@@ -40,6 +40,7 @@ class StepSolves:
         self.mpc, self.update = mpc, update
         self.fixed = None
         self._reusable = None  # the last whole batch's solver
+        self._fixed_mask: torch.Tensor | None = None
 
     def start_batch(self, theta_bar: torch.Tensor, theta_tilde: torch.Tensor) -> None:
         """Form (or, for an affine cost, move) the batch's solver for rows [theta_bar, theta_tilde, theta_tilde]."""
@@ -63,8 +64,15 @@ class StepSolves:
         """The next batch forms its solver anew (after a restore, as a fresh trainer would)."""
         self._reusable = None
 
-    def values(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor, last: bool,
-               theta_bar: torch.Tensor, theta_tilde: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def values(
+        self,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        s_next: torch.Tensor,
+        last: bool,
+        theta_bar: torch.Tensor,
+        theta_tilde: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
         """pi_theta_bar(s+), V_theta_bar(s+), V_theta_tilde(s+), Q_theta_tilde(s, a) and its theta-gradient (A, p).
 
         At the batch's ``last`` step pi_theta_bar(s+) and V_theta_bar(s+) are not needed
@@ -82,18 +90,21 @@ class StepSolves:
         fixed = self._fixed_rows(A, theta_tilde.device)
         if self.update == "step":  # theta_tilde moved since the last step: new offsets, same factorisations
             self.fixed.update(torch.cat([theta_bar, theta_tilde, theta_tilde]), validate=False)
-        value, u, grad = self.fixed.solve(torch.cat([s_next, s_next, s]), torch.cat([a, a, a]),
-                                          fixed, theta_gradient=True, validate=False)
-        return u[:A], *value.split(A), grad[2 * A:]
+        value, u, grad = self.fixed.solve(
+            torch.cat([s_next, s_next, s]), torch.cat([a, a, a]), fixed, theta_gradient=True, validate=False
+        )
+        return u[:A], *value.split(A), grad[2 * A :]
 
     def _fixed_rows(self, A: int, device: torch.device) -> torch.Tensor:
         """Row mask [V rows (2A), Q rows (A)] of the step's joint solve."""
-        if getattr(self, "_fixed_mask", None) is None or self._fixed_mask.shape[0] != 3 * A:
+        if self._fixed_mask is None or self._fixed_mask.shape[0] != 3 * A:
             self._fixed_mask = torch.arange(3 * A, device=device) >= 2 * A
         return self._fixed_mask
 
 
-def greedy_rollout(task: Any, mpc: Any, theta: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def greedy_rollout(
+    task: Any, mpc: Any, theta: torch.Tensor, steps: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The exploitation run: each row's theta (A, p) run greedily (u = pi_theta(s), no noise) from the task's
     initial state for ``steps`` steps.
 
