@@ -1,11 +1,11 @@
 """The house rules of issue 21, measured over every module of torch_mpcrl (ast, no imports run).
 
 * no import cycle between modules;
-* floors: :mod:`torch_mpcrl.qp` imports nothing else of torch_mpcrl, :mod:`torch_mpcrl.mpc`
-  only itself and qp (a lower floor never imports a higher one);
+* floors (``FLOORS``): qp < mpc < task < envs < training, and idw < explore < training; a lower
+  floor never imports a higher one (every unit of the package has its floor);
 * no private name (leading underscore, not a dunder; a private module counts too) imported
   from another subpackage or top-level module (within one package it is fine);
-* files of at most 600 lines, classes of at most 300;
+* files of at most 600 lines, classes of at most 300 lines of code (docstrings not counted);
 * in-package imports at module level, not hidden inside functions.
 
 Known offenders would be
@@ -24,7 +24,16 @@ PACKAGE = ROOT / "torch_mpcrl"
 MAX_FILE_LINES = 600
 MAX_CLASS_LINES = 300
 SOLVER = ("torch_mpcrl/qp/", "torch_mpcrl/mpc/")
-FLOORS = {"qp": {"qp"}, "mpc": {"mpc", "qp"}}  # unit -> the units it may import
+# the floors, lowest first: unit -> the units it may import (a lower floor never imports a higher one)
+FLOORS = {
+    "qp": {"qp"},
+    "mpc": {"mpc", "qp"},
+    "idw": {"idw"},
+    "explore": {"explore", "idw"},
+    "task": {"task", "mpc", "qp"},
+    "envs": {"envs", "task", "mpc", "qp"},
+    "training": {"training", "envs", "task", "explore", "idw", "mpc", "qp"},
+}
 
 # known offenders (an allow-list may only shrink; the restructuring of issue 21 emptied them)
 KNOWN_LONG_FILES: set[str] = set()
@@ -35,7 +44,7 @@ KNOWN_FUNCTION_IMPORTS: set[str] = set()
 # files whose in-function in-package imports are lazy on purpose, with the reason
 LAZY_ON_PURPOSE: dict[str, str] = {
     "torch_mpcrl/training/cli.py": "train.py parses and checks its flags before torch, cvxpy and numba are imported "
-    "(--help and a wrong flag answer in a fraction of a second)",
+    "(--help and a wrong flag answer in a fraction of a second)"
 }
 
 
@@ -166,10 +175,28 @@ def _long_files() -> dict[str, int]:
     return {f: n for f, n in lengths.items() if n > MAX_FILE_LINES}
 
 
+def _docstring_lines(node: ast.AST) -> int:
+    """Lines of the docstrings of a class and of its methods (the class's documentation)."""
+    total = 0
+    for n in ast.walk(node):
+        body = getattr(n, "body", None)
+        if isinstance(n, (ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body:
+            first = body[0]
+            if (
+                isinstance(first, ast.Expr)
+                and isinstance(first.value, ast.Constant)
+                and isinstance(first.value.value, str)
+            ):
+                total += first.end_lineno - first.lineno + 1
+    return total
+
+
 def _class_lengths(source: str) -> dict[str, int]:
-    """Lines of every class (``class`` line to its last line, nested classes too)."""
+    """Lines of code of every class (``class`` line to its last line, nested classes too), its docstrings
+    and its methods' docstrings not counted: the rule is about how much code a reader holds at once, and
+    ruff format writes a long signature one parameter a line."""
     return {
-        node.name: node.end_lineno - node.lineno + 1
+        node.name: node.end_lineno - node.lineno + 1 - _docstring_lines(node)
         for node in ast.walk(ast.parse(source))
         if isinstance(node, ast.ClassDef)
     }
@@ -222,7 +249,9 @@ def test_the_checker_sees_the_whole_package():
     assert "torch_mpcrl.qp.native" in _graph()["torch_mpcrl.qp"]  # from-imports of submodules resolve
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [frozenset("abc")]
     assert _is_private("_x") and not _is_private("__all__") and not _is_private("x")
-    body = "\n".join(["class A:", "    x = 1"] + ["    y = 2"] * 300 + ["class B:", "    pass"])
+    body = "\n".join(
+        ["class A:", '    """Doc', '    string."""', "    x = 1"] + ["    y = 2"] * 300 + ["class B:", "    pass"]
+    )
     assert _class_lengths(body) == {"A": 302, "B": 2}
     src = "from torch_mpcrl.mpc import MPC\n\ndef f():\n    from torch_mpcrl.qp._cvxpylayers import SUPPORTED\n"
     probe = PACKAGE / "envs" / "lqr.py"  # any in-package path: the parse only needs the module name
@@ -236,11 +265,11 @@ def test_no_import_cycles():
     _check({" ".join(sorted(c)) for c in cycles}, {" ".join(sorted(c)) for c in KNOWN_CYCLES}, "import cycles")
 
 
-def test_floors_qp_below_mpc():
+def test_floors_no_import_from_a_lower_floor_to_a_higher_one():
     for module, imps in IMPORTS.items():
-        allowed = FLOORS.get(_unit(module))
-        if allowed is None:
+        if not _unit(module):  # torch_mpcrl/__init__.py: the lazy front door over every floor
             continue
+        allowed = FLOORS[_unit(module)]
         wrong = sorted({t for t, _, _, _ in imps if _unit(t) not in allowed})
         assert not wrong, f"{module} (floor {_unit(module)!r}) imports {wrong}"
 

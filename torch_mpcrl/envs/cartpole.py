@@ -472,11 +472,7 @@ class CartPole:
             b, 4, 4
         )  # a copy: Ray may unpickle _P read-only
         return QuadraticCost(
-            stage_weight=W,
-            stage_ref=z_ref,
-            terminal_weight=P,
-            terminal_ref=z_ref[:, :4],
-            constant=theta[:, 0],
+            stage_weight=W, stage_ref=z_ref, terminal_weight=P, terminal_ref=z_ref[:, :4], constant=theta[:, 0]
         )
 
     @functools.cached_property
