@@ -341,3 +341,48 @@ def test_a_non_finite_stage_cost_is_the_tasks_fault_with_resume_advice(tmp_path,
     err = capsys.readouterr().err
     assert "step 148 (batch 0): task 'lqr': stage_cost(s, a) returned a non-finite value for ['param_seed0']" in err
     assert "once the cause is fixed" in err and "--resume" in err and "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------- item 5 and 11, the MPC's checks
+def _lqr_mpc(**overrides):
+    task = torch_mpcrl.envs.make("lqr")
+    A, B = task.prediction_model()
+    kw = dict(A=A, B=B, horizon=task.mpc.horizon, cost=task.cost, theta0=task.theta0, gamma=task.gamma)
+    kw.update(overrides)
+    return task, kw
+
+
+def test_a_one_dimensional_state_of_the_wrong_size_is_reported_as_given():
+    mpc = torch_mpcrl.envs.make("lqr").mpc
+    with pytest.raises(ValueError, match=r"state must have shape \(B, 2\) or \(2,\); got \(3,\)"):
+        mpc.value(torch.zeros(3, dtype=torch.float64))
+
+
+def test_a_model_with_nan_is_refused_when_the_mpc_is_made():
+    task, kw = _lqr_mpc()
+    A = kw["A"].copy()
+    A[0, 1] = math.nan
+    with pytest.raises(ValueError, match="A of the prediction model must be finite"):
+        torch_mpcrl.MPC(**{**kw, "A": A})
+
+
+def test_a_non_symmetric_terminal_weight_is_refused():
+    task, kw = _lqr_mpc()
+
+    def cost(theta):
+        qc = task.cost(theta)
+        P = qc.terminal_weight.clone()
+        P[:, 0, 1] += 0.5  # not symmetric any more
+        return qc._replace(terminal_weight=P)
+
+    mpc = torch_mpcrl.MPC(**{**kw, "cost": cost})
+    with pytest.raises(ValueError, match="terminal_weight must be symmetric"):
+        mpc.value(torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="terminal_weight must be symmetric"):
+        mpc.at(mpc.theta.detach()[None])
+
+
+def test_mpc_at_zero_rows_is_a_clear_error():
+    mpc = torch_mpcrl.envs.make("lqr").mpc
+    with pytest.raises(ValueError, match="theta must have at least one row"):
+        mpc.at(mpc.theta.detach()[None][:0])

@@ -176,7 +176,7 @@ class FixedThetaMPC:
         if getattr(self, "W", None) is not None and torch.equal(W, self.W) and torch.equal(P, self.P):
             self._set_offsets()  # the weights did not move (and were checked): H and its factorisations stay
             return
-        _check_weights(W)
+        _check_weights(W, P)
         H = prog.hessian(W, P)
         L, info = torch.linalg.cholesky_ex(H)
         if bool((info != 0).any()):

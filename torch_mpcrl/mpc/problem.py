@@ -176,6 +176,7 @@ def _as_tensor(t: object, name: str, dtype: torch.dtype, device: torch.device | 
 
 def _as_batch(t: object, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
     t = _as_tensor(t, name, dtype)
+    given = tuple(t.shape)
     if not t.is_floating_point():
         raise ValueError(f"{name} must be a floating tensor of dtype {dtype}; got {t.dtype}")
     if t.dtype != dtype:
@@ -183,7 +184,9 @@ def _as_batch(t: object, name: str, size: int, dtype: torch.dtype) -> torch.Tens
     if t.dim() == 1:
         t = t.unsqueeze(0)
     if t.dim() != 2 or t.shape[1] != size:
-        raise ValueError(f"{name} must have shape (B, {size}) or ({size},); got {tuple(t.shape)}")
+        raise ValueError(f"{name} must have shape (B, {size}) or ({size},); got {given}")
+    if t.shape[0] == 0:
+        raise ValueError(f"{name} must have at least one row; got shape {given}")
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return t
@@ -270,10 +273,15 @@ def _check_problem(
     c = np.zeros(n) if c is None else np.asarray(c, dtype=float).reshape(-1)
     if c.shape != (n,):
         raise ValueError(f"c must have shape ({n},); got {c.shape}")
+    for name, value in (("A", A), ("B", B), ("c", c)):
+        if not np.isfinite(value).all():
+            raise ValueError(f"{name} of the prediction model must be finite; got NaN or inf in {name}")
     u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(-1)
     u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(-1)
     if u_min.shape != (m,) or u_max.shape != (m,):
         raise ValueError(f"u_min and u_max must have shape ({m},); got {u_min.shape}, {u_max.shape}")
+    if np.isnan(u_min).any() or np.isnan(u_max).any():
+        raise ValueError(f"u_min and u_max must not be NaN (use -inf/inf for no bound); got {u_min}, {u_max}")
     if np.any(u_min > u_max):
         raise ValueError(f"u_min must be <= u_max; got {u_min} > {u_max}")
     theta0_t = torch.as_tensor(np.asarray(theta0, dtype=float), dtype=dtype).reshape(-1)
@@ -354,14 +362,17 @@ def _evaluate_cost(
         bad = [name for name in expected if not torch.isfinite(getattr(qc, name)).all()]
         raise ValueError(f"cost(theta).{bad[0]} is not finite")
     if check_weights:
-        _check_weights(qc.stage_weight)
+        _check_weights(qc.stage_weight, qc.terminal_weight)
     return qc
 
 
-def _check_weights(W: torch.Tensor) -> None:
-    """The stage weight of (5a) must be symmetric positive definite in every row."""
+def _check_weights(W: torch.Tensor, P: torch.Tensor | None = None) -> None:
+    """The stage weight of (5a) must be symmetric positive definite in every row, the terminal weight symmetric
+    (the gradients of the envelope statistics assume both symmetric)."""
     if not torch.allclose(W, W.mT, rtol=1e-10, atol=1e-12):
         raise ValueError("cost(theta).stage_weight must be symmetric")
+    if P is not None and not torch.allclose(P, P.mT, rtol=1e-10, atol=1e-12):
+        raise ValueError("cost(theta).terminal_weight must be symmetric")
     _, info = torch.linalg.cholesky_ex(W.detach())
     if bool((info != 0).any()):
         rows = torch.nonzero(info != 0).flatten().tolist()
