@@ -142,7 +142,7 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
 
     figs = _captured(monkeypatch, cluster)
     records = [dict(explore="variance", sigma=0.1), dict(explore="variance", sigma=0.1)]
-    cluster._figures(
+    cluster.merged_figures(
         tmp_path,
         task,
         records,

@@ -57,7 +57,15 @@ from torch_mpcrl.training.qlearning import AgentSpec, TrainingError
 from torch_mpcrl.training.results import TrainResult, finished_results, read_json, trajectory_figure, write_json
 from torch_mpcrl.training.run_folder import Interrupted, RunFolderError, hold_run_folder, new_run_dir, read_run_config
 
-__all__ = ["train_on_ray", "check_ray", "split_groups", "is_cluster_run", "CLUSTER_FILE", "GroupFailed"]
+__all__ = [
+    "train_on_ray",
+    "check_ray",
+    "split_groups",
+    "is_cluster_run",
+    "CLUSTER_FILE",
+    "GroupFailed",
+    "merged_figures",
+]
 
 CLUSTER_FILE = "cluster.json"
 _MAX_FAILURES = 3
@@ -538,7 +546,7 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
                 arrays.setdefault(key, []).append(npz[key])
     traj = {k: np.concatenate(v, axis=0) for k, v in arrays.items()}
     np.savez_compressed(run_dir / "trajectories.npz", **traj)  # type: ignore[arg-type]  # numpy's stub: **kwds
-    _figures(run_dir, task, records, traj)
+    merged_figures(run_dir, task, records, traj)
     out = {
         "env": first["env"],
         "theta_names": first["theta_names"],
@@ -550,7 +558,7 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
     return TrainResult(records, run_dir, out["env"], list(out["theta_names"]), dict(settings or {}), None)
 
 
-def _figures(run_dir: Path, task, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> None:
+def merged_figures(run_dir: Path, task: Any, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> None:
     """Figs. 3/5 over all agents: exploration and exploitation trajectories, mean +- 2 std over seeds."""
     explo_s, explo_a = traj["exploration_states"], traj["exploration_actions"]
     n, m = explo_s.shape[2], explo_a.shape[2]
