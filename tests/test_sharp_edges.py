@@ -386,3 +386,32 @@ def test_mpc_at_zero_rows_is_a_clear_error():
     mpc = torch_mpcrl.envs.make("lqr").mpc
     with pytest.raises(ValueError, match="theta must have at least one row"):
         mpc.at(mpc.theta.detach()[None][:0])
+
+
+def test_a_read_only_logdir_is_refused_before_the_heavy_imports(tmp_path):
+    """Root passes os.access on a read-only folder: the check tries a file there (chattr +i makes it immutable)."""
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        undo = lambda: folder.chmod(0o755)  # noqa: E731
+    elif shutil.which("chattr") and subprocess.run(["chattr", "+i", str(folder)]).returncode == 0:
+        undo = lambda: subprocess.run(["chattr", "-i", str(folder)], check=True)  # noqa: E731
+    else:
+        pytest.skip("root writes into read-only folders and chattr +i is not available here")
+    try:
+        code = "import sys, train; sys.exit(train.main(sys.argv[1:]))"
+        proc = subprocess.run(
+            [sys.executable, "-X", "importtime", "-c", code, "--logdir", str(folder / "runs")],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        undo()
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("train.py:")]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
+    assert "--logdir" in lines[0] and "not a writable folder" in lines[0]
+    assert not any(ln.rstrip().endswith("| torch") for ln in proc.stderr.splitlines())  # torch never imported
+    assert list(folder.iterdir()) == []

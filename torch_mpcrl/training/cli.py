@@ -27,6 +27,7 @@ import importlib
 import json
 import os
 import sys
+import tempfile
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -249,7 +250,7 @@ def _exit(message: str) -> typing.NoReturn:
 
 
 def _writable_folder(path: Path) -> str | None:
-    """Why ``path`` cannot be (made) a writable folder, or None; creates nothing."""
+    """Why ``path`` cannot be (made) a writable folder, or None; leaves nothing behind."""
     probe = path
     while not probe.exists():
         if probe.parent == probe:
@@ -259,6 +260,12 @@ def _writable_folder(path: Path) -> str | None:
         return "is not a writable folder" + ("" if probe == path else f" ({probe} is a file)")
     if not os.access(probe, os.W_OK | os.X_OK):
         return "is not a writable folder (permission denied)"
+    try:  # root passes os.access even where the folder is read-only or immutable: try it (and leave nothing)
+        fd, name = tempfile.mkstemp(prefix=".torch_mpcrl-probe-", dir=probe)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as err:
+        return f"is not a writable folder ({err.strerror or err})"
     return None
 
 
