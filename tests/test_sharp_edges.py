@@ -123,7 +123,7 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
     """A 300,000-step run is thinned for the figure; its x-axis still ends near step 300,000."""
     from types import SimpleNamespace
 
-    from torch_mpcrl.training import cluster, logs
+    from torch_mpcrl.training import logs, results
 
     T, n, m = 300_000, 2, 1
     explo_s, explo_a = torch.zeros(2, T, n), torch.zeros(2, T, m)
@@ -131,18 +131,17 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
     trainer = SimpleNamespace(
         mpc=SimpleNamespace(n_state=n, n_action=m),
         global_step=T,
-        groups={("variance", 0.1): (None, torch.tensor([0, 1]))},
-        agents=[SimpleNamespace(name="variance_seed0")],
+        agents=[SimpleNamespace(name=f"variance_seed{i}", explore="variance", sigma=0.1) for i in range(2)],
     )
     task = SimpleNamespace(name="demo")
-    figs = _captured(monkeypatch, logs)
+    figs = _captured(monkeypatch, results)
     logs.figures(tmp_path, {"variance_seed0": _Writer()}, trainer, task, explo_s, explo_a, ex_s, ex_a)
     assert T * 0.99 <= _last_x(figs["exploration"]) < T
     assert _last_x(figs["exploitation"]) == 20  # not thinned: one point per step
 
-    figs = _captured(monkeypatch, cluster)
+    figs = _captured(monkeypatch, results)
     records = [dict(explore="variance", sigma=0.1), dict(explore="variance", sigma=0.1)]
-    cluster.merged_figures(
+    figs_returned = results.run_figures(
         tmp_path,
         task,
         records,
@@ -153,7 +152,7 @@ def test_the_exploration_figure_is_plotted_against_the_true_step(tmp_path, monke
             exploitation_actions=ex_a.numpy(),
         ),
     )
-    assert T * 0.99 <= _last_x(figs["exploration"]) < T
+    assert T * 0.99 <= _last_x(figs["exploration"]) < T and set(figs_returned) == {"exploration", "exploitation"}
 
 
 # ----------------------------------------------------------------------------- 5. messages and exit codes

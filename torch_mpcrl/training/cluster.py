@@ -54,18 +54,10 @@ from torch_mpcrl.training.agents import agent_specs
 from torch_mpcrl.training.loop import run_context, run_local
 from torch_mpcrl.training.options import OptionsError, TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, TrainingError
-from torch_mpcrl.training.results import TrainResult, finished_results, read_json, trajectory_figure, write_json
+from torch_mpcrl.training.results import TrainResult, finished_results, read_json, run_figures, write_json
 from torch_mpcrl.training.run_folder import Interrupted, RunFolderError, hold_run_folder, new_run_dir, read_run_config
 
-__all__ = [
-    "train_on_ray",
-    "check_ray",
-    "split_groups",
-    "is_cluster_run",
-    "CLUSTER_FILE",
-    "GroupFailed",
-    "merged_figures",
-]
+__all__ = ["train_on_ray", "check_ray", "split_groups", "is_cluster_run", "CLUSTER_FILE", "GroupFailed"]
 
 CLUSTER_FILE = "cluster.json"
 _MAX_FAILURES = 3
@@ -197,15 +189,7 @@ def train_on_ray(
             )
         done = finished_results(run_dir)
         if done is not None:
-            return TrainResult(
-                done["agents"],
-                run_dir,
-                done.get("env", task.name),
-                done.get("theta_names", []),
-                done.get("settings", {}),
-                None,
-                already_finished=True,
-            )
+            return TrainResult.finished(done, run_dir, task.name)
     else:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         run_dir = new_run_dir(Path(options.logdir), f"{task.name}-{options.explore}-{stamp}")
@@ -546,7 +530,7 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
                 arrays.setdefault(key, []).append(npz[key])
     traj = {k: np.concatenate(v, axis=0) for k, v in arrays.items()}
     np.savez_compressed(run_dir / "trajectories.npz", **traj)  # type: ignore[arg-type]  # numpy's stub: **kwds
-    merged_figures(run_dir, task, records, traj)
+    run_figures(run_dir, task, records, traj)
     out = {
         "env": first["env"],
         "theta_names": first["theta_names"],
@@ -556,29 +540,3 @@ def _merge(task, run_dir: Path, groups: Mapping[str, Sequence[AgentSpec]]):
     }
     write_json(run_dir / "results.json", out)
     return TrainResult(records, run_dir, out["env"], list(out["theta_names"]), dict(settings or {}), None)
-
-
-def merged_figures(run_dir: Path, task: Any, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> None:
-    """Figs. 3/5 over all agents: exploration and exploitation trajectories, mean +- 2 std over seeds."""
-    explo_s, explo_a = traj["exploration_states"], traj["exploration_actions"]
-    n, m = explo_s.shape[2], explo_a.shape[2]
-    s_names = list(getattr(task, "state_names", None) or [f"s{i}" for i in range(n)])
-    a_names = [f"a{i}" for i in range(m)]
-    stride = max(1, explo_s.shape[1] // 20000)
-    keys = list(dict.fromkeys((r["explore"], r["sigma"]) for r in records))
-    sweep = len({s for _, s in keys}) > len({e for e, _ in keys})
-    groups_explo, groups_exploit = {}, {}
-    for name, sigma in keys:
-        rows = [i for i, r in enumerate(records) if (r["explore"], r["sigma"]) == (name, sigma)]
-        label = f"{name} sigma={sigma:g}" if sweep else name
-        groups_explo[label] = (explo_s[rows, ::stride], explo_a[rows, ::stride])
-        groups_exploit[label] = (traj["exploitation_states"][rows], traj["exploitation_actions"][rows])
-    for tag, grouped in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(
-            grouped,
-            f"{task.name}: {tag} (mean +- 2 std over seeds)",
-            s_names,
-            a_names,
-            stride=stride if tag == "exploration" else 1,
-        )
-        fig.savefig(run_dir / f"{tag}.png", dpi=90)

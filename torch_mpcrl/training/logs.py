@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from torch_mpcrl.training.results import trajectory_figure
+from torch_mpcrl.training.results import run_figures
 
 __all__ = ["log_batch", "figures"]
 
@@ -69,26 +69,14 @@ def log_batch(writers: dict, trainer: Any, log, sps: float) -> None:
 
 
 def figures(run_dir, writers, trainer, task, explo_s, explo_a, ex_states, ex_actions) -> None:
-    """Figs. 3/5: exploration and exploitation trajectories, mean +- 2 std over seeds."""
-    n, m = trainer.mpc.n_state, trainer.mpc.n_action
-    s_names = list(getattr(task, "state_names", None) or [f"s{i}" for i in range(n)])
-    a_names = [f"a{i}" for i in range(m)]
-    stride = max(1, explo_s.shape[1] // 20000)
-    groups_explo, groups_exploit = {}, {}
-    sweep = len({sigma for _, sigma in trainer.groups}) > len({name for name, _ in trainer.groups})
-    for (name, sigma), (_, rows) in trainer.groups.items():
-        r = rows.cpu()
-        label = f"{name} sigma={sigma:g}" if sweep else name
-        groups_explo[label] = (explo_s[r, ::stride].numpy(), explo_a[r, ::stride].numpy())
-        groups_exploit[label] = (ex_states[r].numpy(), ex_actions[r].numpy())
+    """Figs. 3/5 of a local run (:func:`~torch_mpcrl.training.results.run_figures`), also in TensorBoard."""
+    records = [{"explore": a.explore, "sigma": a.sigma} for a in trainer.agents]
+    traj = {
+        "exploration_states": explo_s.numpy(),
+        "exploration_actions": explo_a.numpy(),
+        "exploitation_states": ex_states.numpy(),
+        "exploitation_actions": ex_actions.numpy(),
+    }
     first = writers[trainer.agents[0].name]
-    for tag, groups in (("exploration", groups_explo), ("exploitation", groups_exploit)):
-        fig = trajectory_figure(
-            groups,
-            f"{task.name}: {tag} (mean +- 2 std over seeds)",
-            s_names,
-            a_names,
-            stride=stride if tag == "exploration" else 1,
-        )
-        fig.savefig(run_dir / f"{tag}.png", dpi=90)
+    for tag, fig in run_figures(run_dir, task, records, traj).items():
         first.add_figure(f"figures/{tag}", fig, trainer.global_step)

@@ -133,15 +133,7 @@ def run_local(
             saved = check_config(run_dir, run_config)
             done = finished_results(run_dir)
             if done is not None:  # nothing to do: leave results and TensorBoard events as they are
-                return TrainResult(
-                    done["agents"],
-                    run_dir,
-                    done.get("env", task.name),
-                    done.get("theta_names", []),
-                    done.get("settings", {}),
-                    None,
-                    already_finished=True,
-                )
+                return TrainResult.finished(done, run_dir, task.name)
             check_writable(run_dir)  # before the lock file is written
             held.enter_context(hold_run_folder(run_dir))  # one process trains in a run folder
             ckpt = load_checkpoint(run_dir, saved)

@@ -7,9 +7,11 @@ import json
 import math
 import os
 import statistics
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 __all__ = [
     "PAPER_TABLES",
@@ -231,6 +233,53 @@ class TrainResult:
     trainer: Any = None
     already_finished: bool = False
 
+    @classmethod
+    def finished(cls, done: Mapping[str, Any], run_dir: Path, env: str) -> TrainResult:
+        """The result of a run that had finished (``done`` its results.json): nothing was run or written."""
+        return cls(
+            done["agents"],
+            run_dir,
+            done.get("env", env),
+            done.get("theta_names", []),
+            done.get("settings", {}),
+            None,
+            already_finished=True,
+        )
+
     def table(self) -> str:
         """The Table I/II-style summary of :func:`torch_mpcrl.training.results.format_table`."""
         return format_table(self.records, self.env)
+
+
+def run_figures(run_dir: Path, task: Any, records: Sequence[dict], traj: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Figs. 3/5 of a run, written to ``run_dir/{exploration,exploitation}.png`` and returned by tag.
+
+    Exploration and exploitation trajectories, mean +- 2 std over the seeds of each (explorer, sigma)
+    group; ``records`` are the agents in row order (``explore``, ``sigma``), ``traj`` the arrays of
+    ``trajectories.npz`` (exploration thinned to at most 20,000 points, plotted against the true step).
+    """
+    explo_s, explo_a = traj["exploration_states"], traj["exploration_actions"]
+    n, m = explo_s.shape[2], explo_a.shape[2]
+    s_names = list(getattr(task, "state_names", None) or [f"s{i}" for i in range(n)])
+    a_names = [f"a{i}" for i in range(m)]
+    stride = max(1, explo_s.shape[1] // 20000)
+    keys = list(dict.fromkeys((r["explore"], r["sigma"]) for r in records))
+    sweep = len({s for _, s in keys}) > len({e for e, _ in keys})
+    groups_explo, groups_exploit = {}, {}
+    for name, sigma in keys:
+        rows = [i for i, r in enumerate(records) if (r["explore"], r["sigma"]) == (name, sigma)]
+        label = f"{name} sigma={sigma:g}" if sweep else name
+        groups_explo[label] = (explo_s[rows, ::stride], explo_a[rows, ::stride])
+        groups_exploit[label] = (traj["exploitation_states"][rows], traj["exploitation_actions"][rows])
+    figs = {}
+    for tag, grouped in (("exploration", groups_explo), ("exploitation", groups_exploit)):
+        fig = trajectory_figure(
+            grouped,
+            f"{task.name}: {tag} (mean +- 2 std over seeds)",
+            s_names,
+            a_names,
+            stride=stride if tag == "exploration" else 1,
+        )
+        fig.savefig(run_dir / f"{tag}.png", dpi=90)
+        figs[tag] = fig
+    return figs
