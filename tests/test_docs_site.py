@@ -81,7 +81,7 @@ def test_readme_keeps_the_two_set_up_commands():
     ) in text
     assert (
         "python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && "
-        'pip install -e ".[dev,ray]" && python -m pytest -q'
+        'pip install -e ".[dev,ray,docs]" && python -m pytest -q'
     ) in text
     assert len(text.splitlines()) <= 400
 
