@@ -18,32 +18,7 @@ import torch
 import torch_mpcrl
 
 ROOT = Path(torch_mpcrl.__file__).resolve().parents[1]  # the repository of the torch_mpcrl under test
-TINY = ["--env", "lqr", "--explore", "param", "--batches", "1", "--no-progress"]
-
-
-def run_cli(*argv: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout
-    )
-
-
-def one_line_error(proc: subprocess.CompletedProcess, code: int = 2) -> str:
-    """The process exited with ``code`` and said one line on stderr, no traceback; that line."""
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert proc.returncode == code, proc.stderr
-    assert "Traceback" not in proc.stderr, proc.stderr
-    assert len(lines) == 1, proc.stderr
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def finished_run(tmp_path_factory) -> Path:
-    """A finished 1-batch LQR run (checkpoints at steps 0 and 200)."""
-    logdir = tmp_path_factory.mktemp("finished")
-    proc = run_cli(*TINY, "--logdir", str(logdir))
-    assert proc.returncode == 0, proc.stderr
-    (run_dir,) = logdir.iterdir()
-    return run_dir
+from tests.cli_helpers import TINY, one_line_error, run_cli  # noqa: E402  (finished_run: tests/conftest.py)
 
 
 def unfinished(finished_run: Path, tmp_path: Path) -> Path:
