@@ -73,7 +73,7 @@ def rk4_step(state: torch.Tensor, u: torch.Tensor, h: float, a: float, b: float,
                 un,
                 coefs[i],
                 *consts,
-                k[i],  # type: ignore[call-arg]
+                k[i],  # type: ignore[call-arg]  # numba: the Dispatcher stub takes no arguments
                 y[(i + 1) % 4],
             )
         return torch.from_numpy(_rk4_combine(x, k, h6))
