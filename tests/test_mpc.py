@@ -22,7 +22,7 @@ CLARABEL = dict(solver="CLARABEL", tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_fea
 BACKENDS = ["native", "native-layer"]  # the whole suite runs against both native backends
 
 
-def _with_backend(task, backend):
+def with_backend(task, backend):
     """The task with its MPC rebuilt on ``backend`` (same model, cost, bounds)."""
     if backend != "native":
         A, B = task.prediction_model()
@@ -44,12 +44,12 @@ def _with_backend(task, backend):
 
 @pytest.fixture(scope="module", params=BACKENDS)
 def lqr(request):
-    return _with_backend(make("lqr"), request.param)
+    return with_backend(make("lqr"), request.param)
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
 def cartpole(request):
-    return _with_backend(make("cartpole"), request.param)
+    return with_backend(make("cartpole"), request.param)
 
 
 def reference(task, state, theta, action=None, u_min=None, u_max=None):
@@ -363,17 +363,22 @@ def test_not_positive_definite_stage_weight_raises():
         mpc(torch.zeros(1, 1, dtype=DT))
 
 
-def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
-    mpc = MPC(
-        *cartpole.prediction_model(),
-        horizon=cartpole.horizon,
-        cost=cartpole.cost,
-        theta0=cartpole.theta0,
-        gamma=cartpole.gamma,
+def _interior_point_only(task, max_iter: int) -> MPC:
+    """The cart pendulum's MPC (|u| <= 7) solved by the interior point alone, with ``max_iter`` iterations."""
+    return MPC(
+        *task.prediction_model(),
+        horizon=task.horizon,
+        cost=task.cost,
+        theta0=task.theta0,
+        gamma=task.gamma,
         u_min=[-7.0],
         u_max=[7.0],
-        solver_options={"max_iter": 1, "active_set_iterations": 0, "fallback": "ipm"},
+        solver_options={"max_iter": max_iter, "active_set_iterations": 0, "fallback": "ipm"},
     )
+
+
+def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
+    mpc = _interior_point_only(cartpole, max_iter=1)
     near_upright = cartpole_states(2, np.random.default_rng(8), 0.01)
     states = torch.cat([near_upright, FALLING[:1]])  # only the falling row needs iterations
     with pytest.raises(MPCSolveError, match=r"batch rows 2 \(max_iter\)") as err:
@@ -385,16 +390,7 @@ def test_failed_solve_raises_mpc_solve_error_naming_rows(cartpole):
 
 
 def test_retry_with_a_larger_iteration_limit_recovers(cartpole):
-    mpc = MPC(
-        *cartpole.prediction_model(),
-        horizon=cartpole.horizon,
-        cost=cartpole.cost,
-        theta0=cartpole.theta0,
-        gamma=cartpole.gamma,
-        u_min=[-7.0],
-        u_max=[7.0],
-        solver_options={"max_iter": 6, "active_set_iterations": 0, "fallback": "ipm"},
-    )
+    mpc = _interior_point_only(cartpole, max_iter=6)
     sol = mpc(FALLING)  # the interior point needs more than 6 but at most 24 iterations
     ref = cartpole.mpc(FALLING)
     assert mpc.solver_stats == {"retries": 1, "failures": 0}

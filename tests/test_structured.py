@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference
+from tests.test_mpc import FALLING, cartpole_states, perturbed_theta, reference, with_backend
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, QuadraticCost, SoftConstraints
 from torch_mpcrl.mpc import fixed as fixed_module
@@ -270,20 +270,7 @@ def test_training_is_the_same_on_the_structured_and_the_layer_backend(name, upda
     """Fixed seeds: theta after training equals across backends to solver tolerance."""
     thetas = {}
     for backend in ("native", "native-layer"):
-        task = make(name) if name == "lqr" else make(name, episode_length=40)
-        A, B = task.prediction_model()
-        bounds = {} if name == "lqr" else dict(u_min=[-7.0], u_max=[7.0])
-        task.__dict__["mpc"] = MPC(
-            A,
-            B,
-            horizon=task.horizon,
-            cost=task.cost,
-            theta0=task.theta0,
-            theta_names=task.theta_names,
-            gamma=task.gamma,
-            backend=backend,
-            **bounds,
-        )
+        task = with_backend(make(name) if name == "lqr" else make(name, episode_length=40), backend)
         agents = [AgentSpec("variance", 0, 0.1), AgentSpec("param", 1, 0.1), AgentSpec("action", 2, 0.1)]
         tr = LockstepQLearning(
             task,
