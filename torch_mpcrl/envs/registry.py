@@ -41,5 +41,11 @@ def make(name: str, **overrides):
     fields = [f.name for f in dataclasses.fields(cls.config_class)]
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
-        raise ValueError(f"unknown {name} Config field(s) {unknown}; expected some of {fields}")
+        hint = (
+            " (the device is not the task's: train(task, device=...) or train.py --device moves its MPC; "
+            "task.mpc.to(device) by hand)"
+            if "device" in unknown
+            else ""
+        )
+        raise ValueError(f"unknown {name} Config field(s) {unknown}; expected some of {fields}{hint}")
     return cls(cls.config_class(**overrides))

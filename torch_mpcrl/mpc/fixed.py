@@ -114,7 +114,7 @@ class FixedThetaMPC:
                 f"uses backend {mpc.backend!r}; build it with backend='native' (no soft constraints, "
                 "theta only in the cost)"
             )
-        theta = _as_batch(theta, "theta", mpc.theta.numel(), mpc.theta.dtype)
+        theta = _as_batch(theta, "theta", mpc.theta.numel(), mpc.theta.dtype, mpc.theta.device)
         R = theta.shape[0]
         self.mpc, self.rows = mpc, R
         prog = self.prog = program(mpc, theta.dtype, theta.device)
@@ -262,7 +262,7 @@ class FixedThetaMPC:
         MPC's cost is declared affine (``cost_affine``): then the Jacobian stays.
         """
         if validate:  # the trainer's rows are known to be valid (its update checks finiteness)
-            theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype)
+            theta = _as_batch(theta, "theta", self.mpc.theta.numel(), self.mpc.theta.dtype, self.W.device)
             if theta.shape[0] != self.rows:
                 raise ValueError(f"theta must have {self.rows} rows; got {theta.shape[0]}")
         with one_thread():
@@ -340,7 +340,7 @@ class FixedThetaMPC:
         mpc, prog, R = self.mpc, self.prog, self.rows
         m = prog.m
         if validate:
-            state = _as_batch(state, "state", prog.n, self.W.dtype)
+            state = _as_batch(state, "state", prog.n, self.W.dtype, self.W.device)
             if state.shape[0] != R:
                 raise ValueError(f"state must have {R} rows (the rows of theta); got {state.shape[0]}")
         s = state.detach()
@@ -349,7 +349,7 @@ class FixedThetaMPC:
             if fixed is None:
                 fixed = torch.ones(R, dtype=torch.bool, device=s.device)
             if validate:
-                a = _as_batch(a, "action", m, self.W.dtype).expand(R, m)
+                a = _as_batch(a, "action", m, self.W.dtype, self.W.device).expand(R, m)
                 if fixed.dtype != torch.bool or tuple(fixed.shape) != (R,):
                     raise ValueError(
                         f"fixed must be a bool tensor of shape ({R},); got {fixed.dtype} {tuple(fixed.shape)}"

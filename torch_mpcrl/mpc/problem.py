@@ -174,9 +174,15 @@ def _as_tensor(t: object, name: str, dtype: torch.dtype, device: torch.device | 
     return torch.as_tensor(arr, dtype=dtype, device=device)
 
 
-def _as_batch(t: object, name: str, size: int, dtype: torch.dtype) -> torch.Tensor:
-    t = _as_tensor(t, name, dtype)
+def _as_batch(t: object, name: str, size: int, dtype: torch.dtype, device: torch.device | None = None) -> torch.Tensor:
+    """``t`` as (B, size) rows of ``dtype`` (on ``device``, if given), checked; ValueError naming ``name``."""
+    t = _as_tensor(t, name, dtype, device)
     given = tuple(t.shape)
+    if device is not None and t.device != device:
+        raise ValueError(
+            f"{name} is on {t.device}, the MPC on {device}: move the input with .to({str(device)!r}) or the MPC "
+            f"with mpc.to({str(t.device)!r}) (its theta and model follow)"
+        )
     if not t.is_floating_point():
         raise ValueError(f"{name} must be a floating tensor of dtype {dtype}; got {t.dtype}")
     if t.dtype != dtype:
@@ -299,7 +305,7 @@ def _check_solver_options(options: dict[str, Any]) -> None:
     unknown = sorted(set(options) - {"tol", "max_iter", "active_set_iterations", "fallback"})
     if unknown:
         raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations, fallback")
-    if options.get("fallback", "daqp") not in ("daqp", "ipm"):
+    if options.get("fallback", "daqp") not in ("daqp", "ipm"):  # unset: DAQP on the CPU, the interior point elsewhere
         raise ValueError(f"solver_options['fallback'] must be 'daqp' or 'ipm'; got {options['fallback']!r}")
 
 
@@ -309,15 +315,16 @@ def _batch_inputs(
     """The inputs of one solve checked and broadcast: (state, action, theta, fixed, B, unbatched)."""
     n, m = mpc.n_state, mpc.n_action
     dtype = mpc.theta.dtype
-    state = _as_tensor(state, "state", dtype, mpc.theta.device)
+    device = mpc.theta.device
+    state = _as_tensor(state, "state", dtype, device)
     unbatched = state.dim() == 1
-    state = _as_batch(state, "state", n, dtype)
+    state = _as_batch(state, "state", n, dtype, device)
     batch = [state.shape[0]]
     if action is not None:
-        action = _as_batch(action, "action", m, dtype)
+        action = _as_batch(action, "action", m, dtype, device)
         batch.append(action.shape[0])
     theta = mpc.theta if theta is None else theta
-    theta = _as_batch(theta, "theta", mpc.theta.numel(), dtype)
+    theta = _as_batch(theta, "theta", mpc.theta.numel(), dtype, device)
     batch.append(theta.shape[0])
     B = max(batch)
     if any(b not in (1, B) for b in batch):

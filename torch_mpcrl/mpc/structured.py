@@ -173,7 +173,13 @@ def _fallback(mpc: MPC, prog: _Program, H, g, h, f, fixed, exclude, ok, w, lam, 
     guess = active.clone()
     failed, status = [], []
     compiled = None
-    if h.device.type == "cpu" and mpc.solver_options.get("fallback", "daqp") == "daqp":
+    choice = mpc.solver_options.get("fallback")  # unset: DAQP on the CPU, the interior point elsewhere
+    if choice == "daqp" and h.device.type != "cpu":
+        raise ValueError(
+            f"solver_options['fallback'] = 'daqp' runs on the CPU only (DAQP is compiled C); this MPC solves on "
+            f"{h.device}: use 'ipm' (the batched interior point, any device) or leave it unset"
+        )
+    if h.device.type == "cpu" and choice in (None, "daqp"):
         compiled = daqp_active_set(
             H[rows],
             g[rows],

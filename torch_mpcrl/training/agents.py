@@ -89,8 +89,8 @@ def explorer_groups(
         explorer = make_explorer(
             name,
             sigma,
-            action_low=task.action_low,
-            action_high=task.action_high,
+            action_low=task.action_low.to(theta0),
+            action_high=task.action_high.to(theta0),
             scale=scale,
             value=value,
             datasets=own,

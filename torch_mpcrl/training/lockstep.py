@@ -47,7 +47,7 @@ from torch_mpcrl.training.qlearning import (
     gauss_newton_step,
     td_error,
 )
-from torch_mpcrl.training.steps import StepSolves, greedy_rollout
+from torch_mpcrl.training.steps import StepSolves, greedy_rollout, task_step
 
 __all__ = ["LockstepQLearning"]
 
@@ -214,7 +214,7 @@ class LockstepQLearning:
         self.global_step = 0
         self.batch = 0
         self.exploration_cost = torch.zeros(A, dtype=theta0.dtype, device=theta0.device)
-        self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32)
+        self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32, on the CPU)
         self.previous_states = self.state[:, None, :].clone()  # (A, K, n) for variance_states
         self.solves = StepSolves(self.mpc, update)  # the MPC solves of each step
 
@@ -281,9 +281,9 @@ class LockstepQLearning:
         s = self.state
         for j in range(b):
             a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
-            s_next = task.step(s, a)
-            cost = task.stage_cost(s, a)
+            s_next, cost = task_step(task, s, a)
             check_task_outputs(self.task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
+            s_next, cost = s_next.to(s), cost.to(s)  # back from the task's device (a no-op when it is the MPC's)
             for record, x in zip((states_k, actions_k, costs_k, values_k), (s, a, cost, v_bar)):
                 record.append(x)
             last = j == b - 1
@@ -331,7 +331,7 @@ class LockstepQLearning:
         var_mean, var_std, n_points = collect_targets(
             self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
         )
-        self.history.append({"states": states.float(), "actions": actions.float()})
+        self.history.append({"states": states.float().cpu(), "actions": actions.float().cpu()})  # for the figures
         self.previous_states = states
         self.batch += 1
         self.solves.end_batch()  # only a batch that ran to its end hands its solver on
@@ -403,14 +403,21 @@ class LockstepQLearning:
             "agents": [dataclasses.asdict(a) for a in self.agents],
             "solver_stats": dict(self.mpc.solver_stats),
             "optim": self.optim.state_dict(),
+            "device": self.theta.device.type,  # the random generators' kind: a run resumes on the same kind
         }
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`; the agents must be the same."""
         if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
             raise ValueError("checkpoint agents differ from this trainer's agents")
+        saved, device = sd.get("device", "cpu"), self.theta.device
+        if saved != device.type:
+            raise ValueError(
+                f"the checkpoint was trained on {saved} and this trainer is on {device.type}: the agents' random "
+                f"generators are {saved}'s, so the run resumes exactly only there (device={saved!r})"
+            )
         for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost", "previous_states"):
-            setattr(self, key, sd[key].clone())
+            setattr(self, key, sd[key].to(device, copy=True))
         self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
         for g, st in zip(self.generators, sd["generators"]):
             g.set_state(st)

@@ -67,6 +67,8 @@ def build_trainer(
 ) -> LockstepQLearning:
     """The :class:`LockstepQLearning` of a run; options left ``None`` take the task's defaults.
 
+    With ``options.device`` the task's MPC is moved there first (``task.mpc.to(device)``).
+
     ``trainer_options`` (e.g. ``lr_scheduler``, or an optimizer factory) are passed on as they are.
     """
     d = task.defaults
@@ -91,6 +93,8 @@ def build_trainer(
     unknown = sorted(set(extra) - _TRAINER_KEYWORDS)
     if unknown:
         raise ValueError(f"trainer_options: LockstepQLearning takes no {unknown}")
+    if o.device is not None:
+        task.mpc.to(o.device)  # theta and the model's buffers; the trainer follows the MPC's device
     return LockstepQLearning(task, agents, **{**kwargs, **extra})
 
 

@@ -32,6 +32,7 @@ import itertools
 import math
 import numbers
 import os
+import re
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
@@ -48,6 +49,7 @@ __all__ = [
     "explorer_names",
     "estimate_memory",
     "available_memory",
+    "device_problem",
 ]
 
 #: the explorers of :data:`torch_mpcrl.explore.EXPLORERS` (a test checks the two agree)
@@ -206,6 +208,13 @@ class TrainOptions:
         metavar="ADDRESS",
     )
     agents_per_worker: int = _option(1, "with ray: agents trained in lockstep in one trial (one CPU)", saved=False)
+    device: str | None = _option(
+        None,
+        "torch device of the MPC solves and the trainer's tensors (cpu, cuda, cuda:1, mps, ...); default: the "
+        "device of the task's MPC, the CPU for the built-in tasks. The task's step() and stage_cost() get and "
+        "return tensors on the task's own device (that of task.action_low)",
+        saved=False,
+    )
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__.__get__(self)  # frozen: normalise once, here
@@ -300,6 +309,8 @@ class TrainOptions:
                 out.append(f"{{{name}}} must be an integer >= 1; got {v!r}")
         if self.alpha is not None and not (math.isfinite(self.alpha) and self.alpha > 0):
             out.append(f"{{alpha}} must be a finite number > 0; got {self.alpha!r}")
+        if self.device is not None and not _DEVICE.fullmatch(self.device):
+            out.append(f"{{device}} must name a torch device such as cpu, cuda or cuda:1; got {_v(self.device)}")
         for name in ("beta_a", "omega", "gn_regularisation"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -369,6 +380,9 @@ class TrainOptions:
                 f"the task has {fixed} env(s), one per agent, but this run has {agents} agents (explorers x "
                 "sigmas x {seeds}); give from_gymnasium an env factory to match any run"
             )
+        device = device_problem(self.device) if self.device is not None else None
+        if device is not None:
+            out.append(device)
         p = self.p or task.defaults.p_step
         if not 1 <= p < b:
             out.append(f"{{p}} must satisfy 1 <= p < batch length {b}; got {p}")
@@ -384,6 +398,32 @@ class TrainOptions:
 
 SWEEPABLE: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(TrainOptions) if f.metadata["sweep"])
 """The options a sweep (``train(..., sweep=...)``, ``train.py --sweep``) may vary across the agents of one run."""
+
+
+def device_problem(device: str) -> str | None:
+    """Why torch cannot compute on ``device`` here (a message naming {device}), or None if it can."""
+    import torch  # not at the top: the CLI parses and checks its flags before torch is imported
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as err:
+        return f"{{device}} {device!r} is no torch device ({err})"
+    build = f"torch {torch.__version__}"
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        return (
+            f"{{device}} {device!r}: CUDA is not available to this torch ({build}); install a CUDA build of torch, "
+            "or leave {device} unset to train on the CPU"
+        )
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        return f"{{device}} {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+    if dev.type == "meta":
+        return "{device} 'meta' holds no data; name a device that computes (cpu, cuda, ...)"
+    try:
+        torch.empty(1, device=dev)
+    except (RuntimeError, AssertionError) as err:
+        reason = str(err).splitlines()[0].split(". ")[0]  # torch's first sentence; the rest lists its backends
+        return f"{{device}} {device!r} is not usable with {build}: {reason}"
+    return None
 
 
 def estimate_memory(task: Any, options: TrainOptions) -> int:
@@ -426,6 +466,7 @@ def available_memory() -> int | None:
 
 
 # ----------------------------------------------------------------------------- types of the fields
+_DEVICE = re.compile(r"[a-z][a-z_0-9]*(:[0-9]+)?")  # torch.device's spelling: type[:index]
 _HINTS: dict[str, Any] = {}
 
 

@@ -265,7 +265,7 @@ def _read_checkpoint(path: Path) -> tuple[Any, str | None]:
     except (OSError, IndexError, UnicodeDecodeError):  # no digest (written by an earlier version)
         expected = None
     try:
-        ckpt = torch.load(io.BytesIO(data), weights_only=False)
+        ckpt = torch.load(io.BytesIO(data), weights_only=False, map_location="cpu")  # the trainer moves it back
     except Exception as err:  # truncated or corrupted file
         return None, f"unreadable ({type(err).__name__})"
     if expected is not None and hashlib.sha256(data).hexdigest() != expected:

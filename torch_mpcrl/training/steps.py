@@ -17,7 +17,7 @@ import torch
 
 from torch_mpcrl.mpc import one_thread
 
-__all__ = ["StepSolves", "greedy_rollout"]
+__all__ = ["StepSolves", "greedy_rollout", "task_step"]
 
 
 class StepSolves:
@@ -119,13 +119,24 @@ def greedy_rollout(
     """
     A = theta.shape[0]
     s = task.initial_state(A).to(theta)
+    env = task.action_low.device
     states, actions = [s], []
     cost = torch.zeros(A, dtype=s.dtype, device=s.device)
     with torch.no_grad(), one_thread():
         for _ in range(steps):
             a = mpc(s, theta=theta).action
-            cost += task.stage_cost(s, a)
-            s = task.step(s, a)
+            s_env, a_env = s.to(env), a.to(env)  # the task's device (no-ops when it is the MPC's)
+            cost += task.stage_cost(s_env, a_env).to(cost)
+            s = task.step(s_env, a_env).to(s)
             states.append(s)
             actions.append(a)
     return cost, torch.stack(states, 1), torch.stack(actions, 1)
+
+
+def task_step(task: Any, s: torch.Tensor, a: torch.Tensor) -> tuple[Any, Any]:
+    """The true system's ``task.step(s, a)`` and ``task.stage_cost(s, a)``, called with ``s`` and ``a`` on the
+    task's own device (that of ``task.action_low``), which may differ from the MPC's (``train(device=...)``).
+    The results are the task's, unchecked and on its device."""
+    env = task.action_low.device
+    s, a = s.to(env), a.to(env)  # no-ops (the same tensors) when the task and the MPC share a device
+    return task.step(s, a), task.stage_cost(s, a)
