@@ -45,6 +45,7 @@ _EXPORTS = {
     "RunFolderError": "torch_mpcrl.training",
     "Interrupted": "torch_mpcrl.training",
     "LockstepQLearning": "torch_mpcrl.training",
+    "LockstepDPG": "torch_mpcrl.training",
     "AgentSpec": "torch_mpcrl.training",
 }
 _SUBPACKAGES = ("envs", "explore", "idw", "mpc", "qp", "task", "training")
@@ -71,6 +72,7 @@ __all__ = [
     "RunFolderError",
     "Interrupted",
     "LockstepQLearning",
+    "LockstepDPG",
     "AgentSpec",
     "envs",
 ]  # the names of _EXPORTS and envs (tests/test_architecture.py checks)
@@ -84,6 +86,7 @@ if TYPE_CHECKING:  # what type checkers and the API reference see
     from torch_mpcrl.training import (
         AgentSpec,
         Interrupted,
+        LockstepDPG,
         LockstepQLearning,
         OptionsError,
         RunFolderError,

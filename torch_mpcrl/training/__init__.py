@@ -9,6 +9,8 @@ Floors, lowest first (each module imports only from those above it in this list)
 ``optim``          the optimiser of theta_tilde
 ``steps``          the MPC solves of one step
 ``lockstep``       :class:`LockstepQLearning`, Algorithm 1 for agents in lockstep
+``dpg``            LSTD-DPG's equations: compatible and monomial features, LSTD solves, policy gradient
+``lockstep_dpg``   :class:`LockstepDPG`, LSTD-DPG with the MPC as actor for agents in lockstep
 ``results``        tables, results.json, figures, :class:`TrainResult`
 ``run_folder``     run folders, config.json, checkpoints, Ctrl-C
 ``logs``           TensorBoard scalars and figures
@@ -35,6 +37,7 @@ _EXPORTS = {
     "Interrupted": "run_folder",
     "GroupFailed": "cluster",
     "LockstepQLearning": "lockstep",
+    "LockstepDPG": "lockstep_dpg",
     "AgentSpec": "qlearning",
     "BatchLog": "qlearning",
 }
@@ -49,6 +52,7 @@ __all__ = [
     "Interrupted",
     "GroupFailed",
     "LockstepQLearning",
+    "LockstepDPG",
     "AgentSpec",
     "BatchLog",
 ]  # the names of _EXPORTS
@@ -57,6 +61,7 @@ if TYPE_CHECKING:
     from torch_mpcrl.training.api import train
     from torch_mpcrl.training.cluster import GroupFailed
     from torch_mpcrl.training.lockstep import LockstepQLearning
+    from torch_mpcrl.training.lockstep_dpg import LockstepDPG
     from torch_mpcrl.training.options import OptionsError, TrainOptions
     from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
     from torch_mpcrl.training.results import TrainResult

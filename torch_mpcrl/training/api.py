@@ -21,7 +21,6 @@ from typing import Any
 
 from torch_mpcrl.task import check_task
 from torch_mpcrl.training.cluster import is_cluster_run, train_on_ray
-from torch_mpcrl.training.lockstep import LockstepQLearning
 from torch_mpcrl.training.loop import run_context, run_local
 from torch_mpcrl.training.options import TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, BatchLog
@@ -37,7 +36,7 @@ def train(
     resume: str | os.PathLike | None = None,
     trainer_options: Mapping[str, Any] | None = None,
     run_config: Mapping[str, Any] | None = None,
-    on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
+    on_batch: Callable[[Any, BatchLog, Path], None] | None = None,
     agents: Sequence[AgentSpec] | None = None,
     **overrides: Any,
 ) -> TrainResult:
@@ -63,7 +62,8 @@ def train(
         must be the run's own (checked against its ``config.json``). A run that had
         finished is left as it is (``already_finished``).
     trainer_options : mapping, optional
-        Further keyword arguments of :class:`~torch_mpcrl.training.LockstepQLearning`
+        Further keyword arguments of :class:`~torch_mpcrl.training.LockstepQLearning` (or, with
+        ``learner="dpg"``, of :class:`~torch_mpcrl.training.LockstepDPG`, e.g. its value ``features``)
         passed as they are, e.g. ``{"lr_scheduler": lambda opt:
         torch.optim.lr_scheduler.StepLR(opt, 5)}`` (``config.json`` records a callable by
         its name).

@@ -27,6 +27,7 @@ import torch
 
 from torch_mpcrl.training.agents import agent_specs
 from torch_mpcrl.training.lockstep import LockstepQLearning
+from torch_mpcrl.training.lockstep_dpg import LockstepDPG
 from torch_mpcrl.training.logs import figures, log_batch
 from torch_mpcrl.training.options import TrainOptions
 from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError
@@ -64,14 +65,16 @@ def run_context(seed: int):
 
 def build_trainer(
     task: Any, agents: Sequence[AgentSpec], options: TrainOptions, trainer_options: Mapping[str, Any] | None = None
-) -> LockstepQLearning:
-    """The :class:`LockstepQLearning` of a run; options left ``None`` take the task's defaults.
+) -> LockstepQLearning | LockstepDPG:
+    """The trainer of a run, by ``options.learner``: :class:`LockstepQLearning` or :class:`LockstepDPG`;
+    options left ``None`` take the task's defaults.
 
-    ``trainer_options`` (e.g. ``lr_scheduler``, or an optimizer factory) are passed on as they are.
+    ``trainer_options`` (e.g. ``lr_scheduler``, an optimizer factory, or DPG's ``features``) are passed on
+    as they are.
     """
     d = task.defaults
     o = options
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         alpha=o.alpha or d.alpha,
         batch_length=task.batch_length,
         p=o.p or d.p_step,
@@ -87,14 +90,21 @@ def build_trainer(
         project_bounds=o.project_bounds,
         gn_regularisation=o.gn_regularisation,
     )
+    trainer_class: type[LockstepQLearning] | type[LockstepDPG] = LockstepQLearning
+    if o.learner == "dpg":
+        trainer_class = LockstepDPG
+        del kwargs["update"], kwargs["gn_regularisation"]  # Q-learning's (14); DPG updates once per batch
+        kwargs.update(dpg_ridge=o.dpg_ridge, dpg_degree=o.dpg_degree)
     extra = dict(trainer_options or {})
-    unknown = sorted(set(extra) - _TRAINER_KEYWORDS)
+    unknown = sorted(set(extra) - _TRAINER_KEYWORDS[trainer_class])
     if unknown:
-        raise ValueError(f"trainer_options: LockstepQLearning takes no {unknown}")
-    return LockstepQLearning(task, agents, **{**kwargs, **extra})
+        raise ValueError(f"trainer_options: {trainer_class.__name__} takes no {unknown}")
+    return trainer_class(task, agents, **{**kwargs, **extra})
 
 
-_TRAINER_KEYWORDS = set(inspect.signature(LockstepQLearning).parameters) - {"task", "agents"}
+_TRAINER_KEYWORDS = {
+    cls: set(inspect.signature(cls).parameters) - {"task", "agents"} for cls in (LockstepQLearning, LockstepDPG)
+}
 
 
 def run_local(
@@ -104,7 +114,7 @@ def run_local(
     *,
     trainer_options: Mapping[str, Any] | None = None,
     resume: str | os.PathLike | None = None,
-    on_batch: Callable[[LockstepQLearning, BatchLog, Path], None] | None = None,
+    on_batch: Callable[[Any, BatchLog, Path], None] | None = None,
     agents: Sequence[AgentSpec] | None = None,
     first_start_expected: bool = False,
 ) -> TrainResult:
@@ -261,6 +271,7 @@ def run_local(
             max_samples=next(iter(trainer.datasets.values())).max_samples if trainer.datasets else None,
             gamma=trainer.gamma,
             exploitation_steps=steps,
+            **({"learner": "dpg"} if options.learner == "dpg" else {}),
         )
         records = [
             dict(

@@ -76,10 +76,16 @@ def explorer_names(explore: str) -> tuple[str, ...]:
     return EXPLORE_GROUPS.get(explore, (explore,))
 
 
-def _option(default: Any, help: str, *, saved: bool = True, sweep: bool = False, **cli: Any) -> Any:
+def _option(
+    default: Any, help: str, *, saved: bool = True, sweep: bool = False, quiet: bool = False, **cli: Any
+) -> Any:
     """A :class:`TrainOptions` field: its default, its one-line help (also the CLI's), whether it defines the
-    run (``saved`` in config.json; the others say how to run it) and whether a sweep may vary it."""
-    return dataclasses.field(default=default, metadata={"help": help, "saved": saved, "sweep": sweep, "cli": cli})
+    run (``saved`` in config.json; the others say how to run it), whether a sweep may vary it, and whether
+    config.json leaves it out at its default (``quiet``: the options added with the DPG learner, so that a
+    Q-learning run's config.json, and the resume of an older run folder, stay as they were)."""
+    return dataclasses.field(
+        default=default, metadata={"help": help, "saved": saved, "sweep": sweep, "quiet": quiet, "cli": cli}
+    )
 
 
 class OptionsError(ValueError):
@@ -140,6 +146,12 @@ class TrainOptions:
     torch_mpcrl.training.options.OptionsError: alpha must be a finite number > 0; got 0.0
     """
 
+    learner: Literal["qlearning", "dpg"] = _option(
+        "qlearning",
+        "learning rule: Q-learning (14) as in the paper, or LSTD deterministic policy gradient with the MPC as "
+        "actor (Gros and Zanon 2019; one update per batch, docs/how-to/dpg.md)",
+        quiet=True,
+    )
     explore: ExploreName = _option(
         "variance",
         "explorer; 'all' runs the paper's three (variance, param, action) in lockstep, 'all+nograd' "
@@ -187,6 +199,12 @@ class TrainOptions:
     )
     project_bounds: bool = _option(False, "project theta~ onto the parameter bounds after each update", sweep=True)
     gn_regularisation: float = _option(1e-6, "relative regulariser of --update gauss-newton", sweep=True)
+    dpg_ridge: float = _option(
+        1e-6, "with --learner dpg: ridge regulariser of the LSTD solves for v and w", sweep=True, quiet=True
+    )
+    dpg_degree: int = _option(
+        2, "with --learner dpg: largest degree of the monomials of the state that are the critic's features", quiet=True
+    )
     exploitation_steps: int | None = _option(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
     save_every: int = _option(25, "write a checkpoint every this many batches (and at the end)")
     sweep: Mapping[str, tuple] | None = _option(
@@ -246,6 +264,8 @@ class TrainOptions:
         for f in dataclasses.fields(self):
             if f.metadata["saved"]:
                 v = getattr(self, f.name)
+                if f.metadata["quiet"] and v == f.default:
+                    continue
                 out[f.name] = (
                     list(v)
                     if isinstance(v, tuple)
@@ -300,7 +320,13 @@ class TrainOptions:
                 out.append(f"{{{name}}} must be an integer >= 1; got {v!r}")
         if self.alpha is not None and not (math.isfinite(self.alpha) and self.alpha > 0):
             out.append(f"{{alpha}} must be a finite number > 0; got {self.alpha!r}")
-        for name in ("beta_a", "omega", "gn_regularisation"):
+        if self.dpg_degree < 0:
+            out.append(f"{{dpg_degree}} must be an integer >= 0; got {self.dpg_degree!r}")
+        if self.learner == "dpg" and self.update is not None:
+            out.append(
+                f"{{update}} is an option of Q-learning; --learner dpg updates once per batch (got {self.update!r})"
+            )
+        for name in ("beta_a", "omega", "gn_regularisation", "dpg_ridge"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 out.append(f"{{{name}}} must be a finite number >= 0; got {v!r}")

@@ -1,0 +1,367 @@
+"""LSTD deterministic policy gradient with the MPC as actor, for agents in lockstep.
+
+The second learner beside :class:`~torch_mpcrl.training.LockstepQLearning`, with the
+same agents, explorers, optimisers, run folders, checkpoints and TensorBoard. One batch
+of b steps is one rollout (mpcrl's ``rollout_length``) and one update:
+
+* theta (the policy, fixed during the batch) is perturbed by the agent's explorer into
+  theta_bar (parameter noise (16), variance-based (29)-(30); the identity for action
+  noise), and each step acts with a_k = pi_theta_bar(s_k) (+ action noise (15)), one
+  batched MPC solve for all agents;
+* at the batch end one batched call gives pi_theta(s_k) and grad_theta pi_theta(s_k)
+  at every state of the rollout (exact, on the optimum's active set); the exploration
+  the critic sees is a_k - pi_theta(s_k), whichever explorer made it;
+* the equations of :mod:`torch_mpcrl.training.dpg`: compatible features, the LSTD
+  critic v, the advantage weights w, the policy gradient g = sum_k J_k J_k' w, and the
+  optimiser's step on g (SGD: theta <- theta - alpha g, mpcrl's ``GradientDescent``).
+
+Variance-based agents store the batch's p-step V-targets (26) of the MPC's own value
+V_theta_bar in their IDW data sets, as under Q-learning: the variance that drives
+(29)-(30) is that of the MPC's V (docs/how-to/dpg.md says why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import torch
+
+from torch_mpcrl.explore import gaussian_steps
+from torch_mpcrl.mpc import MPCSolveError, one_thread
+from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
+from torch_mpcrl.training.dpg import (
+    check_dpg_options,
+    compatible_features,
+    dpg_td_errors,
+    lstd_advantage_weights,
+    lstd_value_weights,
+    monomial_features,
+    policy_gradient,
+    policy_jacobian,
+)
+from torch_mpcrl.training.optim import ThetaOptimizer
+from torch_mpcrl.training.qlearning import (
+    AgentSpec,
+    BatchLog,
+    TrainingError,
+    all_finite,
+    check_task_outputs,
+    check_trainer_options,
+    collect_targets,
+    failure,
+)
+from torch_mpcrl.training.steps import greedy_rollout
+
+__all__ = ["LockstepDPG"]
+
+
+class LockstepDPG:
+    """LSTD-DPG (Gros and Zanon 2019) for several agents in one process, one batched MPC call per step.
+
+    Parameters
+    ----------
+    task : object
+        A task of :mod:`torch_mpcrl.envs` (the interface of :class:`LockstepQLearning`'s).
+    agents : sequence of AgentSpec
+        The agents; their rows keep this order in every tensor. Every explorer applies:
+        the critic sees a - pi_theta(s), from action noise or from acting with theta_bar.
+    alpha : float
+        Step size of the update theta <- theta - alpha g.
+    batch_length : int
+        b: the rollout of one update (an episode for episodic tasks).
+    p : int
+        Steps of the V-targets (26) of the variance explorers' IDW data sets, 1 <= p < b.
+    max_samples : int
+        M_max of the IDW data sets (27).
+    weighting, noise_scale, beta_a, omega, variance_states, saturation
+        The explorers' options, as for :class:`LockstepQLearning`.
+    optimizer : {"sgd", "momentum", "adam"} or callable
+        The optimiser of theta on the loss gradient g (one step per batch); ``"sgd"`` is
+        theta - alpha g, mpcrl's first-order ``GradientDescent``.
+    lr_scheduler : callable, optional
+        ``lr_scheduler(optimizer)``, stepped once at the end of every batch.
+    project_bounds : bool
+        Clip theta to ``task.theta_bounds()`` after every step.
+    dpg_ridge : float
+        Ridge regulariser of both least-squares solves (mpcrl's 1e-6).
+    dpg_degree : int
+        Largest degree of the default value features (all monomials of the state).
+    features : callable, optional
+        Phi: states (..., n) -> features (..., F), replacing the monomials.
+
+    Attributes
+    ----------
+    last_td, last_psi, last_w, last_v, last_gradient : torch.Tensor
+        Of the last batch: the critic's TD errors (A, b), compatible features (A, b, p),
+        advantage weights (A, p), critic weights (A, F) and policy gradient (A, p).
+    """
+
+    update = "dpg"  #: what results.json records as the run's update
+
+    def __init__(
+        self,
+        task: Any,
+        agents: Sequence[AgentSpec],
+        alpha: float,
+        batch_length: int,
+        p: int,
+        max_samples: int = 5000,
+        weighting: Literal["exp", "inverse"] = "exp",
+        noise_scale: Literal["absolute", "normalised"] = "absolute",
+        beta_a: float = 1.0,
+        omega: float = 0.0,
+        variance_states: Literal["batch_start", "previous_batch"] = "batch_start",
+        saturation: Literal["componentwise", "norm", "max"] = "componentwise",
+        optimizer: str | Callable[[list[torch.Tensor]], torch.optim.Optimizer] = "sgd",
+        lr_scheduler: Callable[[torch.optim.Optimizer], Any] | None = None,
+        project_bounds: bool = False,
+        dpg_ridge: float = 1e-6,
+        dpg_degree: int = 2,
+        features: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> None:
+        check_trainer_options(
+            agents,
+            batch_length,
+            p,
+            update="batch",
+            variance_states=variance_states,
+            noise_scale=noise_scale,
+            saturation=saturation,
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
+            gn_regularisation=0.0,
+        )
+        check_dpg_options(dpg_ridge, dpg_degree, features)
+        self.task, self.mpc = task, task.mpc
+        self.agents = list(agents)
+        self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
+        self.variance_states, self.project_bounds = variance_states, bool(project_bounds)
+        self.ridge, self.degree, self.features = float(dpg_ridge), int(dpg_degree), features
+        self.gamma = float(task.gamma)
+        A = len(self.agents)
+        theta0 = self.mpc.theta.detach()
+        self.generators = [torch.Generator(device=theta0.device).manual_seed(agent_seed(a)) for a in self.agents]
+        self.groups, self.datasets = explorer_groups(
+            task,
+            self.agents,
+            lambda s, th: self.mpc.value(s, theta=th),
+            weighting=weighting,
+            max_samples=max_samples,
+            noise_scale=noise_scale,
+            beta_a=beta_a,
+            omega=omega,
+            saturation=saturation,
+        )
+        self._action_noise: dict[tuple[str, float], torch.Tensor] = {}
+        self.theta = theta0.expand(A, -1).clone()
+        self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns: theta after the next boundary
+        low, high = task.theta_bounds()
+        self.optim = ThetaOptimizer(
+            self._theta_tilde,
+            optimizer,
+            self.alpha,
+            lr_scheduler,
+            (low.to(theta0), high.to(theta0)) if self.project_bounds else None,
+        )
+        self.theta_bar = self.theta.clone()
+        self.state = task.initial_state(A).to(theta0)
+        self.global_step = 0
+        self.batch = 0
+        self.exploration_cost = torch.zeros(A, dtype=theta0.dtype, device=theta0.device)
+        self.history: list[dict[str, torch.Tensor]] = []
+        self.previous_states = self.state[:, None, :].clone()
+
+    @property
+    def theta_tilde(self) -> torch.Tensor:
+        """(A, p) the learned parameters (the optimiser's tensor): theta of the next batch."""
+        return self._theta_tilde
+
+    @theta_tilde.setter
+    def theta_tilde(self, value: torch.Tensor) -> None:
+        with torch.no_grad():
+            self._theta_tilde.copy_(value)
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer:
+        """The torch optimiser of theta."""
+        return self.optim.optimizer
+
+    @property
+    def explorers(self) -> dict[tuple[str, float], Any]:
+        """(explorer name, sigma) -> explorer object."""
+        return {key: ex for key, (ex, _) in self.groups.items()}
+
+    def value_features(self, states: torch.Tensor) -> torch.Tensor:
+        """Phi(s) of the critic: the user's ``features`` or the monomials of degree <= ``dpg_degree``."""
+        return self.features(states) if self.features is not None else monomial_features(states, self.degree)
+
+    # ---------------------------------------------------------------- batch
+    def run_batch(self) -> BatchLog:
+        """One rollout of b steps and its LSTD-DPG update.
+
+        Raises
+        ------
+        TrainingError
+            If an MPC solve fails, theta stops being finite, or the task's ``step`` /
+            ``stage_cost`` give a wrong shape or a non-finite value; the trainer is then
+            back at the state of the batch start.
+        """
+        snapshot = {k: getattr(self, k).clone() for k in ("theta", "theta_tilde", "theta_bar", "state")}
+        optim = self.optim.state_dict()
+        rng = [g.get_state() for g in self.generators]
+        try:
+            with one_thread():
+                return self._run_batch()
+        except TrainingError:
+            for k, v in snapshot.items():
+                setattr(self, k, v)
+            self.optim.load_state_dict(optim)
+            for g, st in zip(self.generators, rng):
+                g.set_state(st)
+            raise
+
+    def _rollout(self) -> tuple[torch.Tensor, ...]:
+        """The batch's b steps under theta_bar: states (A, b + 1, n), actions (A, b, m), costs, V_theta_bar (A, b)."""
+        task, mpc = self.task, self.mpc
+        fixed = mpc.at(self.theta_bar) if mpc.structured else None
+        s = self.state
+        states, actions, costs, values = [s], [], [], []
+        for j in range(self.b):
+            try:
+                if fixed is not None:
+                    v, greedy, _ = fixed.solve(s, validate=False)
+                else:
+                    with torch.no_grad():
+                        sol = mpc(s, theta=self.theta_bar)
+                    v, greedy = sol.value, sol.action
+            except MPCSolveError as err:
+                self._fail(err, err.rows, s, j)
+            a = self._act(greedy, j)
+            s_next = task.step(s, a)
+            cost = task.stage_cost(s, a)
+            check_task_outputs(task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
+            actions.append(a)
+            costs.append(cost)
+            values.append(v)
+            states.append(s_next)
+            s = s_next
+        return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(costs, 1), torch.stack(values, 1)
+
+    def _run_batch(self) -> BatchLog:
+        t0 = time.perf_counter()
+        A, b, task = len(self.agents), self.b, self.task
+        self.theta = self.theta_tilde.detach().clone()
+        if not task.continuing:
+            self.state = task.initial_state(A).to(self.theta)
+        try:
+            where = self.state if self.variance_states == "batch_start" else self.previous_states
+            self.theta_bar = perturb(self.groups, self.generators, self.theta, where, self.global_step)
+        except MPCSolveError as err:
+            self._fail(err, err.rows, self.state, 0)
+        states_all, actions, costs, values = self._rollout()
+        states = states_all[:, :-1]
+        # the update: pi_theta and its Jacobian at the rollout's states, then (DPG-psi, v, w, g)
+        try:
+            pi, jac = policy_jacobian(self.mpc.policy, states, self.theta)
+        except MPCSolveError as err:
+            self._fail(err, sorted({r // b for r in err.rows}), states[:, -1], b - 1)
+        psi = compatible_features(jac, actions - pi)
+        phi = self.value_features(states_all)
+        v = lstd_value_weights(phi, costs, self.gamma, self.ridge)
+        w = lstd_advantage_weights(phi, psi, costs, v, self.gamma, self.ridge)
+        grad = policy_gradient(jac, w)
+        if not all_finite(grad):
+            self._fail(None, torch.nonzero(~torch.isfinite(grad).all(1)).flatten().tolist(), states[:, -1], b - 1)
+        self.optim.step(grad)
+        if not all_finite(self._theta_tilde):
+            bad = ~torch.isfinite(self._theta_tilde).all(1)
+            self._fail(None, torch.nonzero(bad).flatten().tolist(), states[:, -1], b - 1)
+        self.optim.end_batch()
+        tds = dpg_td_errors(phi, costs, v, self.gamma)
+        self.last_td, self.last_psi, self.last_w, self.last_v, self.last_gradient = tds, psi, w, v, grad
+        self.state = states_all[:, -1]
+        self.global_step += b
+        self.exploration_cost += costs.sum(1)
+        var_mean, var_std, n_points = collect_targets(
+            self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
+        )
+        self.history.append({"states": states.float(), "actions": actions.float()})
+        self.previous_states = states
+        self.batch += 1
+        return BatchLog(
+            batch=self.batch - 1,
+            global_step=self.global_step,
+            cost=costs.sum(1),
+            update_norm=(self.theta_tilde - self.theta).norm(dim=1),
+            perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
+            td_mean=tds.mean(1),
+            td_abs=tds.abs().mean(1),
+            variance_mean=var_mean,
+            variance_std=var_std,
+            n_points=n_points,
+            theta=self.theta_tilde.detach().clone(),
+            state_mean=states.mean(1),
+            action_mean=actions.mean(1),
+            seconds=time.perf_counter() - t0,
+        )
+
+    def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
+        raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err
+
+    def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
+        """The greedy action of theta_bar, with action noise (15) where chosen (drawn as Q-learning draws it)."""
+        action = greedy
+        for key, (explorer, rows) in self.groups.items():
+            if explorer.name == "action":
+                action = action.clone()
+                gens = [self.generators[i] for i in rows.tolist()]
+                if j == 0:
+                    self._action_noise[key] = gaussian_steps(self.b, greedy.shape[1:], gens, greedy)
+                action[rows] = explorer.act(greedy[rows], gens, noise=self._action_noise[key][:, j])
+        return action
+
+    # ----------------------------------------------------------- evaluation
+    def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each agent's learned theta run greedily from the task's initial state (:func:`greedy_rollout`)."""
+        return greedy_rollout(self.task, self.mpc, self.theta_tilde.detach(), steps)
+
+    # --------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly: parameters, state, RNGs, data sets, optimiser (copies)."""
+        return {
+            "learner": "dpg",
+            "theta": self.theta,
+            "theta_tilde": self.theta_tilde.detach().clone(),
+            "theta_bar": self.theta_bar,
+            "state": self.state,
+            "global_step": self.global_step,
+            "batch": self.batch,
+            "exploration_cost": self.exploration_cost,
+            "previous_states": self.previous_states,
+            "generators": [g.get_state() for g in self.generators],
+            "datasets": {i: {k: v.clone() for k, v in ds.state_dict().items()} for i, ds in self.datasets.items()},
+            "history": list(self.history),
+            "agents": [dataclasses.asdict(a) for a in self.agents],
+            "solver_stats": dict(self.mpc.solver_stats),
+            "optim": self.optim.state_dict(),
+        }
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; the agents (and the learner) must be the same."""
+        if sd.get("learner") != "dpg":
+            raise ValueError("checkpoint is not of a DPG trainer")
+        if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
+            raise ValueError("checkpoint agents differ from this trainer's agents")
+        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost", "previous_states"):
+            setattr(self, key, sd[key].clone())
+        self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
+        for g, st in zip(self.generators, sd["generators"]):
+            g.set_state(st)
+        for i, ds in self.datasets.items():
+            ds.load_state_dict(sd["datasets"][i])
+        self.history = list(sd["history"])
+        self.mpc.solver_stats.update(sd["solver_stats"])
+        self.optim.load_state_dict(sd["optim"])
