@@ -155,7 +155,8 @@ class LockstepDPG:
             omega=omega,
             saturation=saturation,
         )
-        self._action_noise: dict[tuple[str, float], torch.Tensor] = {}
+        self._noise: torch.Tensor | None = None  # the batch's action noise sigma zeta (A, b, m), zero off action rows
+        self._clip = self._action_clip()
         self.theta = theta0.expand(A, -1).clone()
         self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns: theta after the next boundary
         low, high = task.theta_bounds()
@@ -312,16 +313,38 @@ class LockstepDPG:
         raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err
 
     def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
-        """The greedy action of theta_bar, with action noise (15) where chosen (drawn as Q-learning draws it)."""
-        action = greedy
-        for key, (explorer, rows) in self.groups.items():
-            if explorer.name == "action":
-                action = action.clone()
-                gens = [self.generators[i] for i in rows.tolist()]
-                if j == 0:
-                    self._action_noise[key] = gaussian_steps(self.b, greedy.shape[1:], gens, greedy)
-                action[rows] = explorer.act(greedy[rows], gens, noise=self._action_noise[key][:, j])
+        """The greedy action of theta_bar, with action noise (15) where chosen: a = pi + sigma zeta, clipped
+        to the action bounds (:class:`~torch_mpcrl.explore.ActionNoise`), the normals drawn for the whole batch
+        at j = 0 as Q-learning draws them; one addition for all agents (zero noise on the other rows)."""
+        if j == 0:
+            self._noise = None
+            for explorer, rows in self.groups.values():
+                if explorer.name == "action":
+                    gens = [self.generators[i] for i in rows.tolist()]
+                    if self._noise is None:
+                        self._noise = greedy.new_zeros(len(self.agents), self.b, greedy.shape[1])
+                    self._noise[rows] = explorer.sigma * gaussian_steps(self.b, greedy.shape[1:], gens, greedy)
+        if self._noise is None:
+            return greedy
+        action = greedy + self._noise[:, j]
+        if self._clip is not None:  # (A, m) bounds: the action rows' own, +-inf on the others
+            action = torch.minimum(torch.maximum(action, self._clip[0]), self._clip[1])
         return action
+
+    def _action_clip(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(low, high), each (A, m): the action explorers' clipping bounds on their rows, +-inf elsewhere
+        (None where no bound is finite: nothing to clip)."""
+        theta0 = self.mpc.theta.detach()
+        m, A = self.mpc.n_action, len(self.agents)
+        low = torch.full((A, m), -torch.inf, dtype=theta0.dtype, device=theta0.device)
+        high = torch.full((A, m), torch.inf, dtype=theta0.dtype, device=theta0.device)
+        for explorer, rows in self.groups.values():
+            if explorer.name == "action":
+                if explorer.low is not None:
+                    low[rows] = explorer.low.to(low)
+                if explorer.high is not None:
+                    high[rows] = explorer.high.to(high)
+        return (low, high) if bool(torch.isfinite(low).any() or torch.isfinite(high).any()) else None
 
     # ----------------------------------------------------------- evaluation
     def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
