@@ -29,6 +29,7 @@ nav:
       - The MPC layer in a torch model: how-to/mpc-layer.md
       - Ray and clusters: how-to/ray.md
       - Resume a run: how-to/resume.md
+      - "Policy gradient (LSTD-DPG)": how-to/dpg.md
   - Reference:
       - Command line and run folder: cli.md
       - API: api.md

@@ -50,7 +50,7 @@ try:  # casadi's legacy numpy behaviour, what mpcrl 1.4.1 is written for
     cs.GlobalOptions.setNumpyMode(-1)
 except AttributeError:
     pass
-ROUNDS = 5
+ROUNDS = 7
 UPDATES = 5
 IPOPT = {
     "expand": True,
