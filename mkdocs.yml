@@ -30,6 +30,7 @@ nav:
       - Ray and clusters: how-to/ray.md
       - Resume a run: how-to/resume.md
       - Choose the device: how-to/device.md
+      - "Policy gradient (LSTD-DPG)": how-to/dpg.md
   - Reference:
       - Command line and run folder: cli.md
       - API: api.md
