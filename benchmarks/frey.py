@@ -511,7 +511,8 @@ def cvxpylayers_default(p: Problem) -> Solver:
     def run(adjoint: bool) -> Result:
         A, B, b, H = (torch.tensor(m, dtype=DT, requires_grad=adjoint) for m in (p.A, p.B, p.b, p.H))
         C_sqrt = torch.linalg.cholesky(H, upper=True)
-        (t,) = layer(A, B, b, C_sqrt, x0, solver_args={"n_jobs_forward": 1, "n_jobs_backward": 1})
+        jobs = {"n_jobs_forward": 1, "n_jobs_backward": 1} if adjoint else {"n_jobs_forward": 1}
+        (t,) = layer(A, B, b, C_sqrt, x0, solver_args=jobs)
         u0 = t[:, NX:, 0]
         g = None
         if adjoint:
@@ -617,6 +618,10 @@ def main() -> None:
                     fails[key, mode] = str(e)
                     print(f"- {s.name}, {mode}: FAILS: {e}")
                     continue
+                except Exception as e:  # a peer's error is its failure, not the benchmark's
+                    fails[key, mode] = f"{type(e).__name__}: {e}"
+                    print(f"- {s.name}, {mode}: FAILS: {fails[key, mode]}")
+                    continue
                 dt = time.perf_counter() - t0
                 du = np.abs(r.u0 - u_ref).max()
                 msg = f"- {s.name}, {mode} (warm-up {dt:.2f} s): max|u0 - ref| {du:.1e}"
@@ -638,8 +643,8 @@ def main() -> None:
                     t0 = time.perf_counter()
                     try:
                         getattr(s, mode)()
-                    except Failure as e:
-                        fails[key, mode] = str(e)
+                    except Exception as e:
+                        fails[key, mode] = f"{type(e).__name__}: {e}" if not isinstance(e, Failure) else str(e)
                         continue
                     cell.append(time.perf_counter() - t0)
             print(f"round {rnd + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
