@@ -30,7 +30,9 @@ compared with the reference. Solvers (each skipped with the reason when it canno
 * acados v0.5.1 (``benchmarks/acados/build.sh``): as ``diff_acados.py``: SQP with one iteration,
   PARTIAL_CONDENSING_HPIPM, exact Hessian (for the adjoint), ``p_global`` with
   ``set_p_global_and_precompute_dependencies``, ``AcadosOcpBatchSolver`` with one thread,
-  ``setup_qp_matrices_and_factorize`` + ``eval_adjoint_solution_sensitivity``;
+  ``setup_qp_matrices_and_factorize`` + ``eval_adjoint_solution_sensitivity``; and a second row
+  with HPIPM's tolerance at 1e-12 and 200 QP iterations (not the paper's settings: with HPIPM's own
+  tolerance acados' u_0 is 1e-6 and its adjoint 4e-3 off at umax = 1);
 * mpc.pytorch (``mpc``) as ``solve_using_mpc_pytorch``: lqr_iter=100, eps=1e-6;
 * cvxpygen (OSQP, eps 1e-6, gradient=True) + cvxpylayers, row by row as ``solve_using_cvxpy``;
 * cvxpylayers' default (diffcp: SCS, backward mode lsqr) on the same cvxpy program, batched over the
@@ -311,7 +313,7 @@ class Skip(Exception):
     """A peer is not available (the message says why)."""
 
 
-def acados(p: Problem, workdir: Path) -> Solver:
+def acados(p: Problem, workdir: Path, tight: bool = False) -> Solver:
     if not os.environ.get("ACADOS_SOURCE_DIR"):
         raise Skip("ACADOS_SOURCE_DIR not set (bash benchmarks/acados/build.sh; source /work/acados_build/env.sh)")
     try:
@@ -321,7 +323,7 @@ def acados(p: Problem, workdir: Path) -> Solver:
         raise Skip(f"acados_template not importable ({e})") from e
 
     def build(sens: bool):
-        tag = f"frey_{'sens' if sens else 'nom'}_{'1e4' if p.umax > 1 else 'u1'}"
+        tag = f"frey_{'sens' if sens else 'nom'}_{'1e4' if p.umax > 1 else 'u1'}{'_tight' if tight else ''}"
         ocp = AcadosOcp()
         model = ocp.model
         model.x = ca.SX.sym("x", NX)
@@ -355,6 +357,9 @@ def acados(p: Problem, workdir: Path) -> Solver:
         ocp.solver_options.with_batch_functionality = True
         ocp.solver_options.tol = 1e-7
         ocp.solver_options.nlp_solver_max_iter = 1
+        if tight:  # not the paper's settings: HPIPM to 1e-12 with up to 200 iterations (default: its own, 50)
+            ocp.solver_options.qp_tol = 1e-12
+            ocp.solver_options.qp_solver_iter_max = 200
         ocp.code_export_directory = str(workdir / f"c_generated_code_{tag}")
         cwd = os.getcwd()
         os.chdir(workdir)  # acados writes its json and build files relative to the cwd
@@ -387,7 +392,8 @@ def acados(p: Problem, workdir: Path) -> Solver:
         return Result(u[:, 0].copy(), g, f"status {dict(status)}")
 
     return Solver(
-        "acados 0.5.1 (SQP 1 it, PARTIAL_CONDENSING_HPIPM, batch solver 1 thread)",
+        "acados 0.5.1 (SQP 1 it, PARTIAL_CONDENSING_HPIPM, batch solver 1 thread)"
+        + (", QP tol 1e-12, 200 QP its" if tight else ""),
         lambda: run(nom, ocp_n, False),
         lambda: run(sen, ocp_s, True),
     )
@@ -680,6 +686,7 @@ MAKERS: dict[str, Callable[[Problem, Path], Solver]] = {
     "torch_mpcrl_constant": lambda p, w: torch_mpcrl_constant(p),
     "torch_mpcrl_core": lambda p, w: torch_mpcrl_core(p),
     "acados": acados,
+    "acados_tight": lambda p, w: acados(p, w, tight=True),
     "mpc_pytorch": lambda p, w: mpc_pytorch(p),
     "cvxpygen": cvxpygen_layers,
     "cvxpylayers": lambda p, w: cvxpylayers_default(p),
