@@ -229,11 +229,13 @@ class LockstepDPG:
         task, mpc = self.task, self.mpc
         fixed = mpc.at(self.theta_bar) if mpc.structured else None
         s = self.state
+        # V rows only: no action is fixed (given, so that the solve allocates none per step)
+        no_action, v_rows = s.new_zeros(s.shape[0], mpc.n_action), s.new_zeros(s.shape[0], dtype=torch.bool)
         states, actions, costs, values = [s], [], [], []
         for j in range(self.b):
             try:
                 if fixed is not None:
-                    v, greedy, _ = fixed.solve(s, validate=False)
+                    v, greedy, _ = fixed.solve(s, no_action, v_rows, validate=False)
                 else:
                     with torch.no_grad():
                         sol = mpc(s, theta=self.theta_bar)
