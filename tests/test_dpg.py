@@ -166,6 +166,10 @@ def test_every_explorer_trains_and_the_unstructured_path_agrees(float64):
     moved = (thetas[0] - _user_task().mpc.theta.detach()).norm(dim=1)
     assert (moved[:3] > 1e-8).all() and moved[3] < 1e-30  # no exploration: psi ~ round-off, no step
     assert (log.perturbation_norm[1:3] > 0).all() and log.perturbation_norm[0] == 0
+    loud = LockstepDPG(_user_task(), [AgentSpec("action", 0, 5.0), AgentSpec("none", 0, 0.0)], 0.05, 10, 3)
+    loud.run_batch()
+    actions = loud.history[0]["actions"]
+    assert actions.abs().max() <= 1.0 and (actions[0].abs() == 1.0).any()  # action noise clipped to |u| <= 1
 
 
 def test_users_features_replace_the_monomials(float64):
