@@ -157,6 +157,7 @@ class LockstepDPG:
         )
         self._noise: torch.Tensor | None = None  # the batch's action noise sigma zeta (A, b, m), zero off action rows
         self._clip = self._action_clip()
+        self._reusable: Any = None  # the fixed-theta solver of the last whole batch (structured MPCs)
         self.theta = theta0.expand(A, -1).clone()
         self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns: theta after the next boundary
         low, high = task.theta_bounds()
@@ -227,7 +228,13 @@ class LockstepDPG:
     def _rollout(self) -> tuple[torch.Tensor, ...]:
         """The batch's b steps under theta_bar: states (A, b + 1, n), actions (A, b, m), costs, V_theta_bar (A, b)."""
         task, mpc = self.task, self.mpc
-        fixed = mpc.at(self.theta_bar) if mpc.structured else None
+        fixed, self._reusable = self._reusable, None  # the solver of the last batch that ran to its end
+        if not mpc.structured:
+            fixed = None
+        elif fixed is not None and mpc.cost_affine:  # same rows, an affine cost: move it (LQR: 3 ms -> 30 us)
+            fixed.update(self.theta_bar)
+        else:
+            fixed = mpc.at(self.theta_bar)
         s = self.state
         # V rows only: no action is fixed (given, so that the solve allocates none per step)
         no_action, v_rows = s.new_zeros(s.shape[0], mpc.n_action), s.new_zeros(s.shape[0], dtype=torch.bool)
@@ -251,6 +258,7 @@ class LockstepDPG:
             values.append(v)
             states.append(s_next)
             s = s_next
+        self._reusable = fixed  # a whole batch: its solver may serve the next one
         return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(costs, 1), torch.stack(values, 1)
 
     def _run_batch(self) -> BatchLog:
@@ -388,5 +396,6 @@ class LockstepDPG:
         for i, ds in self.datasets.items():
             ds.load_state_dict(sd["datasets"][i])
         self.history = list(sd["history"])
+        self._reusable = None  # the next batch forms its solver anew, as a fresh trainer would
         self.mpc.solver_stats.update(sd["solver_stats"])
         self.optim.load_state_dict(sd["optim"])
