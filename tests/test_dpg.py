@@ -172,6 +172,18 @@ def test_every_explorer_trains_and_the_unstructured_path_agrees(float64):
     assert actions.abs().max() <= 1.0 and (actions[0].abs() == 1.0).any()  # action noise clipped to |u| <= 1
 
 
+def test_the_natural_gradient_steps_along_w(float64):
+    task = _user_task()
+    tr = LockstepDPG(task, [AgentSpec("action", 0, 0.1)], alpha=0.05, batch_length=10, p=3, dpg_natural=True)
+    tr.run_batch()
+    assert torch.equal(tr.last_gradient, tr.last_w)
+    assert torch.allclose(tr.theta_tilde - tr.theta, -0.05 * tr.last_w, atol=1e-15)
+    jac, _, _, _ = _rollout(seed=5, A=1, b=30, p=3)  # F w = g for a full-rank Fisher matrix
+    w = torch.randn(1, 3, dtype=D)
+    fisher = torch.einsum("akim,akjm->aij", jac, jac) / 30
+    assert torch.allclose(torch.linalg.solve(fisher, policy_gradient(jac, w)), w, atol=1e-10)
+
+
 def test_users_features_replace_the_monomials(float64):
     task = _user_task()
     tr = LockstepDPG(task, [AgentSpec("action", 0, 0.1)], alpha=0.05, batch_length=10, p=3, features=lambda s: s**2)

@@ -91,12 +91,17 @@ class LockstepDPG:
         Largest degree of the default value features (all monomials of the state).
     features : callable, optional
         Phi: states (..., n) -> features (..., F), replacing the monomials.
+    dpg_natural : bool
+        Step along the natural policy gradient instead of g: the advantage weights w
+        themselves (g = F w with the Fisher matrix F = mean_k J_k J_k', so F^-1 g = w;
+        Peters and Schaal's natural actor-critic with compatible features).
 
     Attributes
     ----------
     last_td, last_psi, last_w, last_v, last_gradient : torch.Tensor
         Of the last batch: the critic's TD errors (A, b), compatible features (A, b, p),
-        advantage weights (A, p), critic weights (A, F) and policy gradient (A, p).
+        advantage weights (A, p), critic weights (A, F) and the step's direction (A, p)
+        (the policy gradient g, or w with ``dpg_natural``).
     """
 
     update = "dpg"  #: what results.json records as the run's update
@@ -121,6 +126,7 @@ class LockstepDPG:
         dpg_ridge: float = 1e-6,
         dpg_degree: int = 2,
         features: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        dpg_natural: bool = False,
     ) -> None:
         check_trainer_options(
             agents,
@@ -140,6 +146,7 @@ class LockstepDPG:
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
         self.variance_states, self.project_bounds = variance_states, bool(project_bounds)
         self.ridge, self.degree, self.features = float(dpg_ridge), int(dpg_degree), features
+        self.natural = bool(dpg_natural)
         self.gamma = float(task.gamma)
         A = len(self.agents)
         theta0 = self.mpc.theta.detach()
@@ -283,7 +290,7 @@ class LockstepDPG:
         phi = self.value_features(states_all)
         v = lstd_value_weights(phi, costs, self.gamma, self.ridge)
         w = lstd_advantage_weights(phi, psi, costs, v, self.gamma, self.ridge)
-        grad = policy_gradient(jac, w)
+        grad = w if self.natural else policy_gradient(jac, w)
         if not all_finite(grad):
             self._fail(None, torch.nonzero(~torch.isfinite(grad).all(1)).flatten().tolist(), states[:, -1], b - 1)
         self.optim.step(grad)

@@ -94,7 +94,7 @@ def build_trainer(
     if o.learner == "dpg":
         trainer_class = LockstepDPG
         del kwargs["update"], kwargs["gn_regularisation"]  # Q-learning's (14); DPG updates once per batch
-        kwargs.update(dpg_ridge=o.dpg_ridge, dpg_degree=o.dpg_degree)
+        kwargs.update(dpg_ridge=o.dpg_ridge, dpg_degree=o.dpg_degree, dpg_natural=o.dpg_natural)
     extra = dict(trainer_options or {})
     unknown = sorted(set(extra) - _TRAINER_KEYWORDS[trainer_class])
     if unknown:

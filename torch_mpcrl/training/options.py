@@ -205,6 +205,13 @@ class TrainOptions:
     dpg_degree: int = _option(
         2, "with --learner dpg: largest degree of the monomials of the state that are the critic's features", quiet=True
     )
+    dpg_natural: bool = _option(
+        False,
+        "with --learner dpg: step along the natural policy gradient, the advantage weights w (the Fisher matrix "
+        "mean J J' maps w to the gradient)",
+        sweep=True,
+        quiet=True,
+    )
     exploitation_steps: int | None = _option(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
     save_every: int = _option(25, "write a checkpoint every this many batches (and at the end)")
     sweep: Mapping[str, tuple] | None = _option(
