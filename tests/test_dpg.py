@@ -246,6 +246,8 @@ def test_options_of_the_learner():
         TrainOptions(learner="dpg", update="batch")
     with pytest.raises(OptionsError, match="dpg_ridge must be a finite number >= 0"):
         TrainOptions(learner="dpg", dpg_ridge=-1.0)
+    with pytest.raises(OptionsError, match="dpg_degree is an option of learner dpg"):
+        TrainOptions(dpg_degree=1)
     with pytest.raises(OptionsError, match="learner must be one of 'qlearning', 'dpg'"):
         TrainOptions(learner="sarsa")
 
@@ -259,3 +261,5 @@ def test_cli_learner_dpg_runs_and_a_wrong_learner_exits_2(tmp_path):
     assert "--learner" in line and "invalid choice" in line
     line = one_line_error(run_cli(*TINY, "--learner", "dpg", "--update", "batch", "--logdir", str(tmp_path)))
     assert "--update is an option of Q-learning" in line
+    line = one_line_error(run_cli(*TINY, "--dpg-natural", "--logdir", str(tmp_path)))
+    assert "--dpg-natural is an option of --learner dpg" in line

@@ -329,6 +329,10 @@ class TrainOptions:
             out.append(f"{{alpha}} must be a finite number > 0; got {self.alpha!r}")
         if self.dpg_degree < 0:
             out.append(f"{{dpg_degree}} must be an integer >= 0; got {self.dpg_degree!r}")
+        if self.learner == "qlearning":
+            dpg = [f for f in dataclasses.fields(self) if f.name.startswith("dpg_")]
+            changed = [f.name for f in dpg if getattr(self, f.name) != f.default]
+            out += [f"{{{name}}} is an option of {{learner}} dpg (the learner is qlearning)" for name in changed]
         if self.learner == "dpg" and self.update is not None:
             out.append(
                 f"{{update}} is an option of Q-learning; --learner dpg updates once per batch (got {self.update!r})"
