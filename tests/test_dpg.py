@@ -166,6 +166,22 @@ def test_every_explorer_trains_and_the_unstructured_path_agrees(float64):
     moved = (thetas[0] - _user_task().mpc.theta.detach()).norm(dim=1)
     assert (moved[:3] > 1e-8).all() and moved[3] < 1e-30  # no exploration: psi ~ round-off, no step
     assert (log.perturbation_norm[1:3] > 0).all() and log.perturbation_norm[0] == 0
+    loud = LockstepDPG(_user_task(), [AgentSpec("action", 0, 5.0), AgentSpec("none", 0, 0.0)], 0.05, 10, 3)
+    loud.run_batch()
+    actions = loud.history[0]["actions"]
+    assert actions.abs().max() <= 1.0 and (actions[0].abs() == 1.0).any()  # action noise clipped to |u| <= 1
+
+
+def test_the_natural_gradient_steps_along_w(float64):
+    task = _user_task()
+    tr = LockstepDPG(task, [AgentSpec("action", 0, 0.1)], alpha=0.05, batch_length=10, p=3, dpg_natural=True)
+    tr.run_batch()
+    assert torch.equal(tr.last_gradient, tr.last_w)
+    assert torch.allclose(tr.theta_tilde - tr.theta, -0.05 * tr.last_w, atol=1e-15)
+    jac, _, _, _ = _rollout(seed=5, A=1, b=30, p=3)  # F w = g for a full-rank Fisher matrix
+    w = torch.randn(1, 3, dtype=D)
+    fisher = torch.einsum("akim,akjm->aij", jac, jac) / 30
+    assert torch.allclose(torch.linalg.solve(fisher, policy_gradient(jac, w)), w, atol=1e-10)
 
 
 def test_users_features_replace_the_monomials(float64):
@@ -230,6 +246,8 @@ def test_options_of_the_learner():
         TrainOptions(learner="dpg", update="batch")
     with pytest.raises(OptionsError, match="dpg_ridge must be a finite number >= 0"):
         TrainOptions(learner="dpg", dpg_ridge=-1.0)
+    with pytest.raises(OptionsError, match="dpg_degree is an option of learner dpg"):
+        TrainOptions(dpg_degree=1)
     with pytest.raises(OptionsError, match="learner must be one of 'qlearning', 'dpg'"):
         TrainOptions(learner="sarsa")
 
@@ -243,3 +261,5 @@ def test_cli_learner_dpg_runs_and_a_wrong_learner_exits_2(tmp_path):
     assert "--learner" in line and "invalid choice" in line
     line = one_line_error(run_cli(*TINY, "--learner", "dpg", "--update", "batch", "--logdir", str(tmp_path)))
     assert "--update is an option of Q-learning" in line
+    line = one_line_error(run_cli(*TINY, "--dpg-natural", "--logdir", str(tmp_path)))
+    assert "--dpg-natural is an option of --learner dpg" in line

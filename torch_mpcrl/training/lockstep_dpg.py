@@ -91,12 +91,17 @@ class LockstepDPG:
         Largest degree of the default value features (all monomials of the state).
     features : callable, optional
         Phi: states (..., n) -> features (..., F), replacing the monomials.
+    dpg_natural : bool
+        Step along the natural policy gradient instead of g: the advantage weights w
+        themselves (g = F w with the Fisher matrix F = mean_k J_k J_k', so F^-1 g = w;
+        Peters and Schaal's natural actor-critic with compatible features).
 
     Attributes
     ----------
     last_td, last_psi, last_w, last_v, last_gradient : torch.Tensor
         Of the last batch: the critic's TD errors (A, b), compatible features (A, b, p),
-        advantage weights (A, p), critic weights (A, F) and policy gradient (A, p).
+        advantage weights (A, p), critic weights (A, F) and the step's direction (A, p)
+        (the policy gradient g, or w with ``dpg_natural``).
     """
 
     update = "dpg"  #: what results.json records as the run's update
@@ -121,6 +126,7 @@ class LockstepDPG:
         dpg_ridge: float = 1e-6,
         dpg_degree: int = 2,
         features: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        dpg_natural: bool = False,
     ) -> None:
         check_trainer_options(
             agents,
@@ -140,6 +146,7 @@ class LockstepDPG:
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
         self.variance_states, self.project_bounds = variance_states, bool(project_bounds)
         self.ridge, self.degree, self.features = float(dpg_ridge), int(dpg_degree), features
+        self.natural = bool(dpg_natural)
         self.gamma = float(task.gamma)
         A = len(self.agents)
         theta0 = self.mpc.theta.detach()
@@ -157,6 +164,7 @@ class LockstepDPG:
         )
         self._noise: torch.Tensor | None = None  # the batch's action noise sigma zeta (A, b, m), zero off action rows
         self._clip = self._action_clip()
+        self._reusable: Any = None  # the fixed-theta solver of the last whole batch (structured MPCs)
         self.theta = theta0.expand(A, -1).clone()
         self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns: theta after the next boundary
         low, high = task.theta_bounds()
@@ -227,13 +235,21 @@ class LockstepDPG:
     def _rollout(self) -> tuple[torch.Tensor, ...]:
         """The batch's b steps under theta_bar: states (A, b + 1, n), actions (A, b, m), costs, V_theta_bar (A, b)."""
         task, mpc = self.task, self.mpc
-        fixed = mpc.at(self.theta_bar) if mpc.structured else None
+        fixed, self._reusable = self._reusable, None  # the solver of the last batch that ran to its end
+        if not mpc.structured:
+            fixed = None
+        elif fixed is not None and mpc.cost_affine:  # same rows, an affine cost: move it (LQR: 3 ms -> 30 us)
+            fixed.update(self.theta_bar)
+        else:
+            fixed = mpc.at(self.theta_bar)
         s = self.state
+        # V rows only: no action is fixed (given, so that the solve allocates none per step)
+        no_action, v_rows = s.new_zeros(s.shape[0], mpc.n_action), s.new_zeros(s.shape[0], dtype=torch.bool)
         states, actions, costs, values = [s], [], [], []
         for j in range(self.b):
             try:
                 if fixed is not None:
-                    v, greedy, _ = fixed.solve(s, validate=False)
+                    v, greedy, _ = fixed.solve(s, no_action, v_rows, validate=False)
                 else:
                     with torch.no_grad():
                         sol = mpc(s, theta=self.theta_bar)
@@ -249,6 +265,7 @@ class LockstepDPG:
             values.append(v)
             states.append(s_next)
             s = s_next
+        self._reusable = fixed  # a whole batch: its solver may serve the next one
         return torch.stack(states, 1), torch.stack(actions, 1), torch.stack(costs, 1), torch.stack(values, 1)
 
     def _run_batch(self) -> BatchLog:
@@ -273,7 +290,7 @@ class LockstepDPG:
         phi = self.value_features(states_all)
         v = lstd_value_weights(phi, costs, self.gamma, self.ridge)
         w = lstd_advantage_weights(phi, psi, costs, v, self.gamma, self.ridge)
-        grad = policy_gradient(jac, w)
+        grad = w if self.natural else policy_gradient(jac, w)
         if not all_finite(grad):
             self._fail(None, torch.nonzero(~torch.isfinite(grad).all(1)).flatten().tolist(), states[:, -1], b - 1)
         self.optim.step(grad)
@@ -386,5 +403,6 @@ class LockstepDPG:
         for i, ds in self.datasets.items():
             ds.load_state_dict(sd["datasets"][i])
         self.history = list(sd["history"])
+        self._reusable = None  # the next batch forms its solver anew, as a fresh trainer would
         self.mpc.solver_stats.update(sd["solver_stats"])
         self.optim.load_state_dict(sd["optim"])

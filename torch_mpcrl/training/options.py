@@ -207,6 +207,13 @@ class TrainOptions:
     dpg_degree: int = _option(
         2, "with --learner dpg: largest degree of the monomials of the state that are the critic's features", quiet=True
     )
+    dpg_natural: bool = _option(
+        False,
+        "with --learner dpg: step along the natural policy gradient, the advantage weights w (the Fisher matrix "
+        "mean J J' maps w to the gradient)",
+        sweep=True,
+        quiet=True,
+    )
     exploitation_steps: int | None = _option(None, "steps of the final noise-free run (LQR 20, cartpole 100)")
     save_every: int = _option(25, "write a checkpoint every this many batches (and at the end)")
     sweep: Mapping[str, tuple] | None = _option(
@@ -333,6 +340,10 @@ class TrainOptions:
             out.append(f"{{device}} must name a torch device such as cpu, cuda or cuda:1; got {_v(self.device)}")
         if self.dpg_degree < 0:
             out.append(f"{{dpg_degree}} must be an integer >= 0; got {self.dpg_degree!r}")
+        if self.learner == "qlearning":
+            dpg = [f for f in dataclasses.fields(self) if f.name.startswith("dpg_")]
+            changed = [f.name for f in dpg if getattr(self, f.name) != f.default]
+            out += [f"{{{name}}} is an option of {{learner}} dpg (the learner is qlearning)" for name in changed]
         if self.learner == "dpg" and self.update is not None:
             out.append(
                 f"{{update}} is an option of Q-learning; --learner dpg updates once per batch (got {self.update!r})"
