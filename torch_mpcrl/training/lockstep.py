@@ -24,7 +24,6 @@ Algorithm 1, which reads the data set only at batch starts.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -32,13 +31,12 @@ from typing import Any, Literal
 import torch
 
 from torch_mpcrl.explore import gaussian_steps
-from torch_mpcrl.mpc import MPCSolveError, one_thread
+from torch_mpcrl.mpc import MPCSolveError
 from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
 from torch_mpcrl.training.optim import ThetaOptimizer
 from torch_mpcrl.training.qlearning import (
     AgentSpec,
     BatchLog,
-    TrainingError,
     all_finite,
     check_task_outputs,
     check_trainer_options,
@@ -48,6 +46,7 @@ from torch_mpcrl.training.qlearning import (
     td_error,
 )
 from torch_mpcrl.training.steps import StepSolves, greedy_rollout, task_step
+from torch_mpcrl.training.trainer_state import load_trainer_state, run_or_roll_back, trainer_state
 
 __all__ = ["LockstepQLearning"]
 
@@ -245,19 +244,7 @@ class LockstepQLearning:
             or a non-finite value; the trainer is then back at the state of the
             batch start.
         """
-        snapshot = {k: getattr(self, k).clone() for k in ("theta", "theta_tilde", "theta_bar", "state")}
-        optim = self.optim.state_dict()
-        rng = [g.get_state() for g in self.generators]
-        try:
-            with one_thread():  # small kernels: torch's thread pool only costs here (benchmarks/README.md)
-                return self._run_batch()
-        except TrainingError:
-            for k, v in snapshot.items():
-                setattr(self, k, v)
-            self.optim.load_state_dict(optim)
-            for g, st in zip(self.generators, rng):
-                g.set_state(st)
-            raise
+        return run_or_roll_back(self, self._run_batch)
 
     def _run_batch(self) -> BatchLog:
         t0 = time.perf_counter()
@@ -385,49 +372,12 @@ class LockstepQLearning:
 
         The tensors are copies: training on after this call does not change them.
         """
-        return {
-            "theta": self.theta,
-            "theta_tilde": self.theta_tilde.detach().clone(),
-            "theta_bar": self.theta_bar,
-            "state": self.state,
-            "global_step": self.global_step,
-            "batch": self.batch,
-            "exploration_cost": self.exploration_cost,
-            "previous_states": self.previous_states,
-            "generators": [g.get_state() for g in self.generators],
-            "datasets": {
-                i: {k: v.clone() for k, v in ds.state_dict().items()}  # buffers change in place
-                for i, ds in self.datasets.items()
-            },
-            "history": list(self.history),
-            "agents": [dataclasses.asdict(a) for a in self.agents],
-            "solver_stats": dict(self.mpc.solver_stats),
-            "optim": self.optim.state_dict(),
-            "device": self.theta.device.type,  # the random generators' kind: a run resumes on the same kind
-        }
+        return trainer_state(self)
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`; the agents must be the same."""
-        if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
-            raise ValueError("checkpoint agents differ from this trainer's agents")
-        saved, device = sd.get("device", "cpu"), self.theta.device
-        if saved != device.type:
-            raise ValueError(
-                f"the checkpoint was trained on {saved} and this trainer is on {device.type}: the agents' random "
-                f"generators are {saved}'s, so the run resumes exactly only there (device={saved!r})"
-            )
-        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost", "previous_states"):
-            setattr(self, key, sd[key].to(device, copy=True))
-        self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
-        for g, st in zip(self.generators, sd["generators"]):
-            g.set_state(st)
-        for i, ds in self.datasets.items():
-            ds.load_state_dict(sd["datasets"][i])
-        self.history = list(sd["history"])
+        load_trainer_state(self, sd, "qlearning")
         self.solves.forget()  # the next batch forms its solver anew, as a fresh trainer would
-        self.mpc.solver_stats.update(sd["solver_stats"])
-        if "optim" in sd:
-            self.optim.load_state_dict(sd["optim"])
 
     @property
     def explorers(self) -> dict[tuple[str, float], Any]:

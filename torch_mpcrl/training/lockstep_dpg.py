@@ -22,7 +22,6 @@ V_theta_bar in their IDW data sets, as under Q-learning: the variance that drive
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
@@ -30,7 +29,7 @@ from typing import Any, Literal
 import torch
 
 from torch_mpcrl.explore import gaussian_steps
-from torch_mpcrl.mpc import MPCSolveError, one_thread
+from torch_mpcrl.mpc import MPCSolveError
 from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
 from torch_mpcrl.training.dpg import (
     check_dpg_options,
@@ -46,14 +45,14 @@ from torch_mpcrl.training.optim import ThetaOptimizer
 from torch_mpcrl.training.qlearning import (
     AgentSpec,
     BatchLog,
-    TrainingError,
     all_finite,
     check_task_outputs,
     check_trainer_options,
     collect_targets,
     failure,
 )
-from torch_mpcrl.training.steps import greedy_rollout
+from torch_mpcrl.training.steps import greedy_rollout, task_step
+from torch_mpcrl.training.trainer_state import load_trainer_state, run_or_roll_back, trainer_state
 
 __all__ = ["LockstepDPG"]
 
@@ -218,19 +217,7 @@ class LockstepDPG:
             ``stage_cost`` give a wrong shape or a non-finite value; the trainer is then
             back at the state of the batch start.
         """
-        snapshot = {k: getattr(self, k).clone() for k in ("theta", "theta_tilde", "theta_bar", "state")}
-        optim = self.optim.state_dict()
-        rng = [g.get_state() for g in self.generators]
-        try:
-            with one_thread():
-                return self._run_batch()
-        except TrainingError:
-            for k, v in snapshot.items():
-                setattr(self, k, v)
-            self.optim.load_state_dict(optim)
-            for g, st in zip(self.generators, rng):
-                g.set_state(st)
-            raise
+        return run_or_roll_back(self, self._run_batch)
 
     def _rollout(self) -> tuple[torch.Tensor, ...]:
         """The batch's b steps under theta_bar: states (A, b + 1, n), actions (A, b, m), costs, V_theta_bar (A, b)."""
@@ -257,9 +244,9 @@ class LockstepDPG:
             except MPCSolveError as err:
                 self._fail(err, err.rows, s, j)
             a = self._act(greedy, j)
-            s_next = task.step(s, a)
-            cost = task.stage_cost(s, a)
+            s_next, cost = task_step(task, s, a)
             check_task_outputs(task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
+            s_next, cost = s_next.to(s), cost.to(s)  # back from the task's device (a no-op when it is the MPC's)
             actions.append(a)
             costs.append(cost)
             values.append(v)
@@ -306,7 +293,7 @@ class LockstepDPG:
         var_mean, var_std, n_points = collect_targets(
             self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
         )
-        self.history.append({"states": states.float(), "actions": actions.float()})
+        self.history.append({"states": states.float().cpu(), "actions": actions.float().cpu()})  # for the figures
         self.previous_states = states
         self.batch += 1
         return BatchLog(
@@ -371,38 +358,9 @@ class LockstepDPG:
     # --------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly: parameters, state, RNGs, data sets, optimiser (copies)."""
-        return {
-            "learner": "dpg",
-            "theta": self.theta,
-            "theta_tilde": self.theta_tilde.detach().clone(),
-            "theta_bar": self.theta_bar,
-            "state": self.state,
-            "global_step": self.global_step,
-            "batch": self.batch,
-            "exploration_cost": self.exploration_cost,
-            "previous_states": self.previous_states,
-            "generators": [g.get_state() for g in self.generators],
-            "datasets": {i: {k: v.clone() for k, v in ds.state_dict().items()} for i, ds in self.datasets.items()},
-            "history": list(self.history),
-            "agents": [dataclasses.asdict(a) for a in self.agents],
-            "solver_stats": dict(self.mpc.solver_stats),
-            "optim": self.optim.state_dict(),
-        }
+        return {"learner": "dpg", **trainer_state(self)}
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`; the agents (and the learner) must be the same."""
-        if sd.get("learner") != "dpg":
-            raise ValueError("checkpoint is not of a DPG trainer")
-        if sd["agents"] != [dataclasses.asdict(a) for a in self.agents]:
-            raise ValueError("checkpoint agents differ from this trainer's agents")
-        for key in ("theta", "theta_tilde", "theta_bar", "state", "exploration_cost", "previous_states"):
-            setattr(self, key, sd[key].clone())
-        self.global_step, self.batch = int(sd["global_step"]), int(sd["batch"])
-        for g, st in zip(self.generators, sd["generators"]):
-            g.set_state(st)
-        for i, ds in self.datasets.items():
-            ds.load_state_dict(sd["datasets"][i])
-        self.history = list(sd["history"])
+        load_trainer_state(self, sd, "dpg")
         self._reusable = None  # the next batch forms its solver anew, as a fresh trainer would
-        self.mpc.solver_stats.update(sd["solver_stats"])
-        self.optim.load_state_dict(sd["optim"])
