@@ -25,6 +25,7 @@ __version__ = "0.1.0"
 #: public name -> the module that defines it
 _EXPORTS = {
     "MPC": "torch_mpcrl.mpc",
+    "NonlinearMPC": "torch_mpcrl.mpc",
     "MPCSolution": "torch_mpcrl.mpc",
     "MPCSolveError": "torch_mpcrl.mpc",
     "QuadraticCost": "torch_mpcrl.mpc",
@@ -51,6 +52,7 @@ _SUBPACKAGES = ("envs", "explore", "idw", "mpc", "qp", "task", "training")
 
 __all__ = [
     "MPC",
+    "NonlinearMPC",
     "MPCSolution",
     "MPCSolveError",
     "QuadraticCost",
@@ -78,7 +80,16 @@ __all__ = [
 if TYPE_CHECKING:  # what type checkers and the API reference see
     from torch_mpcrl import envs
     from torch_mpcrl.idw import IDWVariance
-    from torch_mpcrl.mpc import MPC, Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, SoftConstraints
+    from torch_mpcrl.mpc import (
+        MPC,
+        Bounds,
+        LinearModel,
+        MPCSolution,
+        MPCSolveError,
+        NonlinearMPC,
+        QuadraticCost,
+        SoftConstraints,
+    )
     from torch_mpcrl.qp import NativeQP, QPSolveError
     from torch_mpcrl.task import Task, TaskDefaults, check_task
     from torch_mpcrl.training import (

@@ -14,6 +14,8 @@ Modules, from the top:
 * :mod:`~torch_mpcrl.mpc.sparse`: backend "sparse", theta in the model (5b) or the
   bounds (5c)-(5d), (5) reduced per row.
 * :mod:`~torch_mpcrl.mpc.sensitivity`: the envelope-theorem gradients of the value.
+* :mod:`~torch_mpcrl.mpc.nonlinear`: :class:`NonlinearMPC`, (5) with a nonlinear model and costs,
+  solved by the SQP of :mod:`~torch_mpcrl.mpc.sqp` on the stage-wise QP core.
 * :mod:`~torch_mpcrl.mpc.problem`: the data types, :class:`MPCSolveError`, input checks
   and :func:`one_thread`.
 
@@ -26,6 +28,7 @@ on the solution's active set.
 
 from torch_mpcrl.mpc.fixed import FixedThetaMPC
 from torch_mpcrl.mpc.module import MPC
+from torch_mpcrl.mpc.nonlinear import NonlinearMPC
 from torch_mpcrl.mpc.problem import (
     Bounds,
     LinearModel,
@@ -38,6 +41,7 @@ from torch_mpcrl.mpc.problem import (
 
 __all__ = [
     "MPC",
+    "NonlinearMPC",
     "FixedThetaMPC",
     "MPCSolution",
     "MPCSolveError",

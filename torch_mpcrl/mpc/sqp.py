@@ -1,0 +1,311 @@
+"""Sequential quadratic programming for the nonlinear MPC (5), on the stage-wise QP core.
+
+One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of the last step:
+
+* derivatives, batched over rows and stages by autograd (one forward pass of f and l over the
+  B N stage rows, one batched backward pass for A_k = df/dx, B_k = df/du and the cost gradient,
+  one batched second backward pass for the Hessian of the stage Lagrangian
+  gamma^k l + pi_k' f, or of gamma^k l alone for Gauss-Newton);
+* the QP in (dx, du) as an :class:`~torch_mpcrl.qp.OCPQP`: A_k, B_k, the defects
+  c_k = f(x_k, u_k) - x_{k+1}, the cost gradient, the stage Hessian blocks projected on the
+  positive-definite cone where they are not positive definite (eigenvalues below
+  ``delta = 1e-8 (1 + |H_k|)`` raised to delta, acados' "PROJECT"; the terminal block to >= 0),
+  the input bounds shifted by u and the soft constraints by C x + D u; solved by
+  :func:`~torch_mpcrl.qp.solve_ocp`, whose multipliers are the new multipliers;
+* an Armijo backtracking line search on the l1 merit
+  ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, C x + D u - e)),
+  mu = max(mu, 2 |pi|_inf) per row.
+
+Convergence: the KKT residual of the NLP (stationarity of its Lagrangian, defects, the
+complementarity of bounds and soft constraints, psi - lambda - lambda_sigma) below ``tol``
+(scaled). The bounds and soft constraints are linear, so the QP's complementarity is the NLP's.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+
+from torch_mpcrl.qp import OCPQP, OCPSolution, solve_ocp
+
+__all__ = ["Stages", "Iterate", "Derivatives", "derivatives", "sqp", "shifted", "cold_start", "slacks"]
+
+
+class Stages(NamedTuple):
+    """The data of (5) that the SQP needs, for a batch of B rows."""
+
+    f: Any  #: f(x (R, n), u (R, m), theta (R, p)) -> (R, n)
+    cost: Any  #: l(x, u, theta) -> (R,)
+    T: Any  #: T(x (B, n), theta (B, p)) -> (B,)
+    theta: torch.Tensor  #: (B, p), detached
+    discount: torch.Tensor  #: (N + 1,) gamma^k
+    u_lo: torch.Tensor  #: (B, N, m); u_lo == u_hi fixes an input (u_0 = a of (7))
+    u_hi: torch.Tensor  #: (B, N, m)
+    C: torch.Tensor  #: (n_c, n)
+    D: torch.Tensor  #: (n_c, m)
+    e: torch.Tensor  #: (n_c,)
+    psi: torch.Tensor  #: (n_c,)
+    C_N: torch.Tensor  #: (n_cN, n)
+    e_N: torch.Tensor  #: (n_cN,)
+    psi_N: torch.Tensor  #: (n_cN,)
+
+
+class Iterate(NamedTuple):
+    """Primal and dual iterate of the SQP (detached)."""
+
+    x: torch.Tensor  #: (B, N+1, n), x_0 = s
+    u: torch.Tensor  #: (B, N, m)
+    pi: torch.Tensor  #: (B, N, n), multipliers of f(x_k, u_k) - x_{k+1} = 0
+    z_hi: torch.Tensor  #: (B, N, m)
+    z_lo: torch.Tensor  #: (B, N, m)
+    lam: torch.Tensor  #: (B, N, n_c)
+    lam_s: torch.Tensor  #: (B, N, n_c)
+    lam_N: torch.Tensor  #: (B, n_cN)
+    lam_sN: torch.Tensor  #: (B, n_cN)
+
+
+class Derivatives(NamedTuple):
+    """f, the costs and their derivatives at an iterate (detached)."""
+
+    fx: torch.Tensor  #: (B, N, n)
+    A: torch.Tensor  #: (B, N, n, n)
+    B: torch.Tensor  #: (B, N, n, m)
+    cost: torch.Tensor  #: (B, N) gamma^k l
+    gx: torch.Tensor  #: (B, N, n)
+    gu: torch.Tensor  #: (B, N, m)
+    H: torch.Tensor  #: (B, N, n+m, n+m), the Hessian asked for (exact or Gauss-Newton)
+    cost_N: torch.Tensor  #: (B,) gamma^N T
+    gN: torch.Tensor  #: (B, n)
+    HN: torch.Tensor  #: (B, n, n)
+
+
+def _batched_grad(out: torch.Tensor, wrt: torch.Tensor, basis: torch.Tensor, create_graph: bool) -> torch.Tensor:
+    """Vector-Jacobian products of ``out`` with every cotangent of ``basis`` (k, *out.shape): (k, *wrt.shape).
+
+    One batched backward pass (``is_grads_batched``); a loop over the basis where the function is not
+    vmap-compatible; zeros where ``out`` does not depend on ``wrt``."""
+    if not out.requires_grad:
+        return wrt.new_zeros(basis.shape[0], *wrt.shape)
+    try:
+        (g,) = torch.autograd.grad(
+            out, wrt, basis, retain_graph=True, create_graph=create_graph, is_grads_batched=True, allow_unused=True
+        )
+    except RuntimeError:
+        parts = [
+            torch.autograd.grad(out, wrt, b, retain_graph=True, create_graph=create_graph, allow_unused=True)[0]
+            for b in basis
+        ]
+        g = None if parts[0] is None else torch.stack([torch.zeros_like(wrt) if p is None else p for p in parts])
+    return wrt.new_zeros(basis.shape[0], *wrt.shape) if g is None else g
+
+
+def derivatives(st: Stages, x: torch.Tensor, u: torch.Tensor, pi: torch.Tensor, exact: bool) -> Derivatives:
+    """f, A_k, B_k, gamma^k l and its gradient, and the stage Hessian (of gamma^k l + pi_k' f if ``exact``,
+    else of gamma^k l), with T's gradient and Hessian; all rows and stages in one batched pass."""
+    Bsz, N, m = u.shape
+    n = x.shape[2]
+    R = Bsz * N
+    th = st.theta[:, None].expand(Bsz, N, -1).reshape(R, -1)
+    w = st.discount[:N].repeat(Bsz)
+    like = x
+    with torch.enable_grad():
+        z = torch.cat([x[:, :N].reshape(R, n), u.reshape(R, m)], 1).requires_grad_(True)
+        y = st.f(z[:, :n], z[:, n:], th)
+        c = w * st.cost(z[:, :n], z[:, n:], th)
+        eye = torch.eye(n + 1, dtype=like.dtype, device=like.device)
+        basis_y = eye[:, None, :n].expand(n + 1, R, n)
+        basis_c = eye[:, None, n].expand(n + 1, R)
+        try:
+            (g,) = torch.autograd.grad(
+                (y, c), z, (basis_y, basis_c), retain_graph=True, create_graph=True, is_grads_batched=True
+            )
+        except RuntimeError:  # not vmap-compatible, or c independent of z: one pass per row of the basis
+            g = torch.stack(
+                [
+                    _batched_grad(y, z, basis_y[i : i + 1], True)[0] + _batched_grad(c, z, basis_c[i : i + 1], True)[0]
+                    for i in range(n + 1)
+                ]
+            )
+        J, gc = g[:n].permute(1, 0, 2), g[n]
+        gL = gc + (pi.reshape(R, n, 1) * J).sum(1) if exact else gc
+        basis_z = torch.eye(n + m, dtype=like.dtype, device=like.device)[:, None].expand(n + m, R, n + m)
+        H = _batched_grad(gL, z, basis_z, False).permute(1, 0, 2)
+        xN = x[:, N].detach().clone().requires_grad_(True)
+        cN = st.discount[N] * st.T(xN, st.theta)
+        (gN,) = torch.autograd.grad(cN.sum(), xN, create_graph=True, allow_unused=True)
+        gN = torch.zeros_like(xN) if gN is None else gN
+        basis_n = torch.eye(n, dtype=like.dtype, device=like.device)[:, None].expand(n, Bsz, n)
+        HN = _batched_grad(gN, xN, basis_n, False).permute(1, 0, 2)
+    J = J.detach().reshape(Bsz, N, n, n + m)
+    H = H.detach().reshape(Bsz, N, n + m, n + m)
+    gc = gc.detach().reshape(Bsz, N, n + m)
+    return Derivatives(
+        y.detach().reshape(Bsz, N, n), J[..., :n], J[..., n:], c.detach().reshape(Bsz, N), gc[..., :n], gc[..., n:],
+        0.5 * (H + H.mT), cN.detach(), gN.detach(), 0.5 * (HN.detach() + HN.detach().mT),
+    )  # fmt: skip
+
+
+def project(H: torch.Tensor, floor: float) -> torch.Tensor:
+    """H (..., k, k) with the eigenvalues below ``floor (1 + max |eig|)`` raised to it, where there are such
+    (the positive-definite ones are left untouched, bit for bit)."""
+    evals, evecs = torch.linalg.eigh(H)
+    delta = floor * (1.0 + evals.abs().amax(-1, keepdim=True))
+    bad = (evals < delta).any(-1)
+    if not bool(bad.any()):
+        return H
+    fixed = (evecs * torch.maximum(evals, delta)[..., None, :]) @ evecs.mT
+    return torch.where(bad[..., None, None], 0.5 * (fixed + fixed.mT), H)
+
+
+def slacks(st: Stages, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The optimal slacks sigma = max(0, C x + D u - e) of (5c)-(5d) at (x, u): (B, N, n_c), (B, n_cN)."""
+    g = x[:, :-1] @ st.C.mT + u @ st.D.mT - st.e
+    gN = x[:, -1] @ st.C_N.mT - st.e_N
+    return g.clamp(min=0.0), gN.clamp(min=0.0)
+
+
+def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
+    """The QP of one SQP step in (dx, du) (module docstring); ``convexify`` projects the Hessian blocks."""
+    n = it.x.shape[2]
+    H = project(d.H, 1e-8) if convexify else d.H
+    HN = project(d.HN, 0.0) if convexify else d.HN
+    Bsz, N = it.u.shape[:2]
+    e = (st.e - it.x[:, :-1] @ st.C.mT - it.u @ st.D.mT).expand(Bsz, N, -1)
+    e_N = (st.e_N - it.x[:, -1] @ st.C_N.mT).expand(Bsz, -1)
+    return OCPQP(
+        d.A, d.B, d.fx - it.x[:, 1:], H[..., :n, :n], H[..., n:, :n], H[..., n:, n:], d.gx, d.gu, HN, d.gN,
+        torch.zeros_like(it.x[:, 0]), st.u_lo - it.u, st.u_hi - it.u, st.C, st.D, e, st.psi, st.C_N, e_N, st.psi_N,
+    )  # fmt: skip
+
+
+def kkt_residual(st: Stages, it: Iterate, d: Derivatives) -> torch.Tensor:
+    """Scaled KKT residual of the NLP (5) per row (B,): stationarity, defects, complementarity, dual slack."""
+    Bsz, N, m = it.u.shape
+    mv = lambda M, v: (M @ v[..., None])[..., 0]  # noqa: E731
+    rx = d.gx + mv(d.A.mT, it.pi) + it.lam @ st.C
+    rx = torch.cat([rx[:, 1:] - it.pi[:, :-1], (d.gN - it.pi[:, -1] + it.lam_N @ st.C_N)[:, None]], 1)
+    free = (st.u_lo < st.u_hi).to(it.u.dtype)
+    ru = free * (d.gu + mv(d.B.mT, it.pi) + it.lam @ st.D + it.z_hi - it.z_lo)
+    scale_d = 1.0 + torch.cat([d.gx.reshape(Bsz, -1), d.gu.reshape(Bsz, -1), d.gN], 1).abs().amax(1)
+    stat = torch.cat([rx.reshape(Bsz, -1), ru.reshape(Bsz, -1)], 1).abs().amax(1) / scale_d
+    defect = (d.fx - it.x[:, 1:]).reshape(Bsz, -1).abs().amax(1) / (1.0 + it.x.reshape(Bsz, -1).abs().amax(1))
+    sig, sigN = slacks(st, it.x, it.u)
+    t = sig - (it.x[:, :-1] @ st.C.mT + it.u @ st.D.mT - st.e)
+    tN = sigN - (it.x[:, -1] @ st.C_N.mT - st.e_N)
+    hi = torch.where(torch.isfinite(st.u_hi), st.u_hi - it.u, 0.0)
+    lo = torch.where(torch.isfinite(st.u_lo), it.u - st.u_lo, 0.0)
+    comp = [it.z_hi * hi, it.z_lo * lo, it.lam * t, it.lam_s * sig, it.lam_N * tN, it.lam_sN * sigN]
+    comp += [st.psi - it.lam - it.lam_s, st.psi_N - it.lam_N - it.lam_sN]
+    comp_max = torch.cat([c.reshape(Bsz, -1).abs() for c in comp] + [it.u.new_zeros(Bsz, 1)], 1).amax(1)
+    return torch.maximum(torch.maximum(stat, defect), comp_max)
+
+
+def merit(
+    st: Stages, x: torch.Tensor, u: torch.Tensor, mu: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(l1 merit, objective J with the optimal slacks, |defects|_1) per row at (x, u)."""
+    Bsz, N, m = u.shape
+    n = x.shape[2]
+    R = Bsz * N
+    th = st.theta[:, None].expand(Bsz, N, -1).reshape(R, -1)
+    xk, uk = x[:, :N].reshape(R, n), u.reshape(R, m)
+    cost = (st.discount[:N] * st.cost(xk, uk, th).reshape(Bsz, N)).sum(1) + st.discount[N] * st.T(x[:, N], st.theta)
+    sig, sigN = slacks(st, x, u)
+    cost = cost + (sig * st.psi).sum((1, 2)) + (sigN * st.psi_N).sum(1)
+    viol = (st.f(xk, uk, th).reshape(Bsz, N, n) - x[:, 1:]).abs().sum((1, 2))
+    return cost + mu * viol, cost, viol
+
+
+def _step(it: Iterate, sol: OCPSolution, alpha: torch.Tensor) -> Iterate:
+    """The iterate moved by alpha (B,) towards the QP's solution (primal step and multipliers)."""
+    a = lambda t: alpha.reshape(-1, *([1] * (t.dim() - 1)))  # noqa: E731
+    qp_mult = (sol.pi, sol.z_hi, sol.z_lo, sol.lam, sol.lam_s, sol.lam_N, sol.lam_sN)
+    mult = [old + a(old) * (new - old) for old, new in zip(it[2:], qp_mult, strict=True)]
+    return Iterate(it.x + a(it.x) * sol.x, it.u + a(it.u) * sol.u, *mult)
+
+
+def line_search(
+    st: Stages, it: Iterate, d: Derivatives, sol: OCPSolution, mu: torch.Tensor, active: torch.Tensor
+) -> torch.Tensor:
+    """Armijo backtracking (factor 1/2, eta = 1e-4, at most 30 halvings) on the l1 merit: alpha (B,), 0 for the
+    rows not ``active``. A row whose directional derivative is not below roundoff takes the full step."""
+    dx, du = sol.x, sol.u
+    sig, sigN = slacks(st, it.x, it.u)
+    D = (d.gx * dx[:, :-1]).sum((1, 2)) + (d.gu * du).sum((1, 2)) + (d.gN * dx[:, -1]).sum(1)
+    D = D + ((sol.sigma - sig) * st.psi).sum((1, 2)) + ((sol.sigma_N - sigN) * st.psi_N).sum(1)
+    phi0, cost0, viol0 = merit(st, it.x, it.u, mu)
+    D = D - mu * viol0
+    flat = D.abs() <= 1e-13 * (1.0 + phi0.abs())
+    alpha = torch.where(active, 1.0, 0.0).to(phi0.dtype)
+    todo = active & ~flat
+    for _ in range(30):
+        if not bool(todo.any()):
+            break
+        a = alpha.reshape(-1, 1, 1)
+        phi, _, _ = merit(st, it.x + a * dx, it.u + a * du, mu)
+        ok = phi <= phi0 + 1e-4 * alpha * D
+        todo = todo & ~ok
+        alpha = torch.where(todo, 0.5 * alpha, alpha)
+    return alpha
+
+
+def sqp(
+    st: Stages, it: Iterate, exact: bool, tol: float, max_iter: int, qp_tol: float, qp_max_iter: int,
+    rti: bool = False,
+) -> tuple[Iterate, Derivatives, list[str], int]:  # fmt: skip
+    """Run the SQP from ``it``: (iterate, derivatives at it, status per row, iterations).
+
+    Status: ``"solved"`` (KKT residual <= tol), ``"max_iter"``, ``"qp_<status>"`` (a QP subproblem not
+    solved: its status from :func:`~torch_mpcrl.qp.solve_ocp`) or ``"non_finite"``. With ``rti`` one SQP
+    step is taken (no convergence asked: status ``"solved"`` unless its QP failed).
+    """
+    Bsz = it.x.shape[0]
+    status = ["max_iter"] * Bsz
+    done = torch.zeros(Bsz, dtype=torch.bool, device=it.x.device)
+    mu = it.x.new_zeros(Bsz)
+    d = derivatives(st, it.x, it.u, it.pi, exact)
+    k = 0
+    while True:
+        res = kkt_residual(st, it, d)
+        bad = ~torch.isfinite(res)
+        conv = (res <= tol) & ~done
+        for i in torch.nonzero(conv | (bad & ~done)).flatten().tolist():
+            status[i] = "non_finite" if bool(bad[i]) else "solved"
+        done = done | conv | bad
+        if bool(done.all()) or k >= max_iter or (rti and k == 1):
+            break
+        k += 1
+        sol = solve_ocp(qp_at(st, it, d, convexify=True), qp_tol, qp_max_iter)
+        failed = torch.tensor([s != "solved" for s in sol.status], device=done.device) & ~done
+        for i in torch.nonzero(failed).flatten().tolist():
+            status[i] = f"qp_{sol.status[i]}"
+        done = done | failed
+        mu = torch.maximum(mu, 2.0 * sol.pi.reshape(Bsz, -1).abs().amax(1) + 1e-8)
+        alpha = line_search(st, it, d, sol, mu, ~done)
+        it = _step(it, sol, alpha)
+        d = derivatives(st, it.x, it.u, it.pi, exact)
+    if rti:
+        status = [s if s.startswith("qp_") or s == "non_finite" else "solved" for s in status]
+    return it, d, status, k
+
+
+def cold_start(st: Stages, state: torch.Tensor, n_c: int, n_cN: int) -> Iterate:
+    """x_k = s for every k, u = 0 projected on the input box (u_0 = a where fixed), zero multipliers."""
+    Bsz, N, m = st.u_lo.shape
+    n = state.shape[1]
+    u = torch.minimum(torch.maximum(state.new_zeros(Bsz, N, m), st.u_lo), st.u_hi)
+    x = state[:, None].expand(Bsz, N + 1, n).clone()
+    z = state.new_zeros
+    return Iterate(x, u, z(Bsz, N, n), z(Bsz, N, m), z(Bsz, N, m), z(Bsz, N, n_c), z(Bsz, N, n_c), z(Bsz, n_cN),
+                   z(Bsz, n_cN))  # fmt: skip
+
+
+def shifted(st: Stages, prev: Iterate, state: torch.Tensor) -> Iterate:
+    """The last solution shifted by one stage (the last stage repeated), x_0 = s, u clipped to the box."""
+    sh = lambda t: torch.cat([t[:, 1:], t[:, -1:]], 1)  # noqa: E731
+    x = sh(prev.x)
+    x[:, 0] = state
+    u = torch.minimum(torch.maximum(sh(prev.u), st.u_lo), st.u_hi)
+    return Iterate(x, u, sh(prev.pi), sh(prev.z_hi), sh(prev.z_lo), sh(prev.lam), sh(prev.lam_s), prev.lam_N,
+                   prev.lam_sN)  # fmt: skip
