@@ -27,7 +27,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
 
-from torch_mpcrl.mpc import MPC
+from torch_mpcrl.mpc import MPC, NonlinearMPC
 
 __all__ = ["Task", "TaskDefaults", "check_task"]
 
@@ -193,8 +193,8 @@ def check_task(task: Any, probe: bool = True) -> None:
             typed.append(f"{name} must be {what}, got {type(getattr(task, name)).__name__}")
     if not hasattr(task, "mpc"):
         missing.append("mpc")
-    elif not isinstance(task.mpc, MPC):
-        typed.append(f"mpc must be a torch_mpcrl.MPC, got {type(task.mpc).__name__}")
+    elif not isinstance(task.mpc, (MPC, NonlinearMPC)):
+        typed.append(f"mpc must be a torch_mpcrl.MPC, got {type(task.mpc).__name__} (or a NonlinearMPC)")
     for name in _METHODS:
         if not hasattr(task, name):
             missing.append(f"{name}()")

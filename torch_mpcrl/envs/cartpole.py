@@ -86,6 +86,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.linalg
@@ -100,6 +101,7 @@ from torch_mpcrl.envs._common import (
     _task_defaults,
     _theta_bounds,
 )
+from torch_mpcrl.envs.cartpole_nonlinear import PHYSICS_NAMES, nonlinear_mpc
 from torch_mpcrl.mpc import MPC, QuadraticCost
 from torch_mpcrl.task import TaskDefaults
 
@@ -162,6 +164,12 @@ class Config:
     """Lower corner of the IDW state box (18)."""
     state_high: tuple[float, float, float, float] = (2.0, 2.0, 0.3, 2.0)
     """Upper corner of the IDW state box (18)."""
+    prediction: Literal["linear", "nonlinear"] = "linear"
+    """The MPC's model: the paper's linearisation (40b), or (37) itself by RK4 (a NonlinearMPC, SQP)."""
+    learn_physics: bool = False
+    """With ``prediction="nonlinear"``: the model's M, m, l are three more entries of theta (p = 20)."""
+    model_physics_scale: float = 1.0
+    """With ``prediction="nonlinear"``: the model's M, m, l (initial values if learnt) are the true ones times this."""
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -183,6 +191,12 @@ class Config:
             raise ValueError(f"m_eps must lie in (0, {min(weights)}) (the least cost weight); got {self.m_eps}")
         if any(lo >= hi for lo, hi in zip(self.state_low, self.state_high)):
             raise ValueError(f"state_low must be below state_high; got {self.state_low}, {self.state_high}")
+        if self.prediction not in ("linear", "nonlinear"):
+            raise ValueError(f"prediction must be 'linear' or 'nonlinear'; got {self.prediction!r}")
+        if self.learn_physics and self.prediction != "nonlinear":
+            raise ValueError("learn_physics needs prediction='nonlinear' (the linear model has no physical parameters)")
+        if not self.model_physics_scale > 0.0:
+            raise ValueError(f"model_physics_scale must be positive; got {self.model_physics_scale}")
         if self.initial_state_noise < 0.0:
             raise ValueError(f"initial_state_noise must be >= 0; got {self.initial_state_noise}")
 
@@ -270,6 +284,10 @@ class CartPole:
         rows, cols = self._tril.numpy()
         self.theta0 = torch.tensor(np.concatenate([[0.0], L0[rows, cols], [cfg.theta_c0]]), dtype=torch.float64)
         self.theta_names = ["V0"] + [f"L_{i}_{j}" for i, j in zip(rows, cols)] + ["theta_c"]
+        if cfg.learn_physics:  # the nonlinear model's M, m, l (cartpole_nonlinear)
+            physics = [cfg.model_physics_scale * v for v in (cfg.cart_mass, cfg.pole_mass, cfg.pole_length)]
+            self.theta0 = torch.cat([self.theta0, torch.tensor(physics, dtype=torch.float64)])
+            self.theta_names = self.theta_names + PHYSICS_NAMES
 
     state_names = ["z", "z_dot", "phi", "phi_dot"]
     """Labels of the state entries (figures)."""
@@ -413,7 +431,7 @@ class CartPole:
         torch.Tensor, shape (B, 5, 5)
             Symmetric, least eigenvalue >= ``config.m_eps``.
         """
-        _check_batch(theta, 17, "theta")
+        _check_batch(theta, self.theta0.numel(), "theta")
         rows, cols = self._tril.to(theta.device)
         L = theta.new_zeros(theta.shape[0], 5, 5)
         L[:, rows, cols] = theta[:, 1:16]
@@ -424,11 +442,17 @@ class CartPole:
     def theta_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Parameter box of the IDW scaling (18): theta0 +- max(0.5, |theta0|).
 
+        With ``learn_physics``, the physical entries get [0.5, 1.5] times their initial values.
+
         Returns
         -------
-        low, high : torch.Tensor, shape (17,), float64
+        low, high : torch.Tensor, shape (p,), float64
         """
-        return _theta_bounds(self.theta0)
+        if not self.config.learn_physics:
+            return _theta_bounds(self.theta0)
+        low, high = _theta_bounds(self.theta0[:17])
+        phys = self.theta0[17:]
+        return torch.cat([low, 0.5 * phys]), torch.cat([high, 1.5 * phys])
 
     def state_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         """State box of the IDW scaling (18): ``config.state_low``, ``config.state_high``.
@@ -477,7 +501,11 @@ class CartPole:
 
     @functools.cached_property
     def mpc(self):
-        """The parametric MPC (40) as a ``torch_mpcrl.mpc.MPC`` (built once, cached)."""
+        """The parametric MPC (40) as a ``torch_mpcrl.mpc.MPC`` (built once, cached); with
+        ``prediction="nonlinear"`` a :class:`~torch_mpcrl.mpc.NonlinearMPC` on (37) itself
+        (:mod:`~torch_mpcrl.envs.cartpole_nonlinear`)."""
+        if self.config.prediction == "nonlinear":
+            return nonlinear_mpc(self)
         A, B = self.prediction_model()
         u_max = [self.config.action_max]
         return MPC(

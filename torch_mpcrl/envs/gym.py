@@ -71,7 +71,7 @@ import torch
 from gymnasium import spaces
 
 from torch_mpcrl.envs.registry import make
-from torch_mpcrl.mpc import MPC
+from torch_mpcrl.mpc import MPC, NonlinearMPC
 from torch_mpcrl.task import TaskDefaults
 
 __all__ = ["from_gymnasium", "GymnasiumTask", "TaskEnv", "LQREnv", "CartPendulumEnv", "GYM_IDS"]
@@ -326,8 +326,8 @@ def from_gymnasium(
         For mismatched sizes (observation vs ``mpc.n_state``, action space vs ``mpc.n_action``,
         bounds), a ``VectorEnv`` that resets on the next step, or a bad option.
     """
-    if not isinstance(mpc, MPC):
-        raise TypeError(f"mpc must be a torch_mpcrl.MPC; got {type(mpc).__name__}")
+    if not isinstance(mpc, (MPC, NonlinearMPC)):
+        raise TypeError(f"mpc must be a torch_mpcrl.MPC (or NonlinearMPC); got {type(mpc).__name__}")
     if isinstance(envs, gymnasium.Env):
         envs = [envs]
     if callable(envs) and not isinstance(envs, gymnasium.vector.VectorEnv):

@@ -10,7 +10,10 @@ One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of 
   c_k = f(x_k, u_k) - x_{k+1}, the cost gradient, the stage Hessian blocks projected on the
   positive-definite cone where they are not positive definite (eigenvalues below
   ``delta = 1e-8 (1 + |H_k|)`` raised to delta, acados' "PROJECT"; the terminal block to >= 0),
-  the input bounds shifted by u and the soft constraints by C x + D u; solved by
+  the input bounds shifted by u and the soft constraints by C x + D u; the projection is applied
+  only to the rows whose QP with the exact Hessian is not strictly convex on its model (a Riccati
+  recursion with a Cholesky check, :func:`convex_rows`), so that near a solution with positive
+  definite reduced Hessians the SQP keeps the exact Hessian and converges quadratically; solved by
   :func:`~torch_mpcrl.qp.solve_ocp`, whose multipliers are the new multipliers;
 * an Armijo backtracking line search on the l1 merit
   ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, C x + D u - e)),
@@ -29,7 +32,7 @@ import torch
 
 from torch_mpcrl.qp import OCPQP, OCPSolution, solve_ocp
 
-__all__ = ["Stages", "Iterate", "Derivatives", "derivatives", "sqp", "shifted", "cold_start", "slacks"]
+__all__ = ["Stages", "Iterate", "Derivatives", "derivatives", "convex_rows", "qp_at", "sqp", "shifted", "cold_start", "slacks"]
 
 
 class Stages(NamedTuple):
@@ -165,11 +168,36 @@ def slacks(st: Stages, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, 
     return g.clamp(min=0.0), gN.clamp(min=0.0)
 
 
+def convex_rows(d: Derivatives, free: torch.Tensor) -> torch.Tensor:
+    """(B,) True where the QP with the exact Hessian is strictly convex on its model (every reduced input
+    Hessian R_k + B_k'P_{k+1}B_k of the Riccati recursion positive definite on the free inputs, P_N = H_N)."""
+    n = d.gx.shape[2]
+    P = d.HN
+    ok = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
+    for k in range(d.A.shape[1] - 1, -1, -1):
+        A, Bk, H, M = d.A[:, k], d.B[:, k], d.H[:, k], free[:, k]
+        BtP = Bk.mT @ P
+        Re = H[:, n:, n:] + BtP @ Bk
+        Se = H[:, n:, :n] + BtP @ A
+        Re = M[..., :, None] * Re * M[..., None, :] + torch.diag_embed(1.0 - M)
+        L, info = torch.linalg.cholesky_ex(Re)
+        ok &= info == 0
+        K = -torch.cholesky_solve(M[..., :, None] * Se, L)
+        P = H[:, :n, :n] + A.mT @ P @ A + (M[..., :, None] * Se).mT @ K
+        P = 0.5 * (P + P.mT)
+    return ok
+
+
 def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
-    """The QP of one SQP step in (dx, du) (module docstring); ``convexify`` projects the Hessian blocks."""
+    """The QP of one SQP step in (dx, du) (module docstring). With ``convexify``, the rows whose QP is not
+    strictly convex with the exact Hessian (:func:`convex_rows`) get their stage blocks projected."""
     n = it.x.shape[2]
-    H = project(d.H, 1e-8) if convexify else d.H
-    HN = project(d.HN, 0.0) if convexify else d.HN
+    H, HN = d.H, d.HN
+    if convexify:
+        keep = convex_rows(d, (st.u_lo < st.u_hi).to(H.dtype)) & (torch.linalg.eigvalsh(HN)[:, 0] >= 0)
+        if not bool(keep.all()):
+            H = torch.where(keep[:, None, None, None], H, project(H, 1e-8))
+            HN = torch.where(keep[:, None, None], HN, project(HN, 0.0))
     Bsz, N = it.u.shape[:2]
     e = (st.e - it.x[:, :-1] @ st.C.mT - it.u @ st.D.mT).expand(Bsz, N, -1)
     e_N = (st.e_N - it.x[:, -1] @ st.C_N.mT).expand(Bsz, -1)
