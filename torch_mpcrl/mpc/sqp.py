@@ -32,7 +32,18 @@ import torch
 
 from torch_mpcrl.qp import OCPQP, OCPSolution, solve_ocp
 
-__all__ = ["Stages", "Iterate", "Derivatives", "derivatives", "convex_rows", "qp_at", "sqp", "shifted", "cold_start", "slacks"]
+__all__ = [
+    "Stages",
+    "Iterate",
+    "Derivatives",
+    "derivatives",
+    "convex_rows",
+    "qp_at",
+    "sqp",
+    "shifted",
+    "cold_start",
+    "slacks",
+]
 
 
 class Stages(NamedTuple):
@@ -207,8 +218,9 @@ def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
     )  # fmt: skip
 
 
-def kkt_residual(st: Stages, it: Iterate, d: Derivatives) -> torch.Tensor:
-    """Scaled KKT residual of the NLP (5) per row (B,): stationarity, defects, complementarity, dual slack."""
+def kkt_residual(st: Stages, it: Iterate, d: Derivatives, comp_scale: float = 1.0) -> torch.Tensor:
+    """Scaled KKT residual of the NLP (5) per row (B,): stationarity, defects, complementarity and dual slack
+    (those two times ``comp_scale``: the QP core's interior point leaves them at its own tolerance)."""
     Bsz, N, m = it.u.shape
     mv = lambda M, v: (M @ v[..., None])[..., 0]  # noqa: E731
     rx = d.gx + mv(d.A.mT, it.pi) + it.lam @ st.C
@@ -226,7 +238,7 @@ def kkt_residual(st: Stages, it: Iterate, d: Derivatives) -> torch.Tensor:
     comp = [it.z_hi * hi, it.z_lo * lo, it.lam * t, it.lam_s * sig, it.lam_N * tN, it.lam_sN * sigN]
     comp += [st.psi - it.lam - it.lam_s, st.psi_N - it.lam_N - it.lam_sN]
     comp_max = torch.cat([c.reshape(Bsz, -1).abs() for c in comp] + [it.u.new_zeros(Bsz, 1)], 1).amax(1)
-    return torch.maximum(torch.maximum(stat, defect), comp_max)
+    return torch.maximum(torch.maximum(stat, defect), comp_max * comp_scale)
 
 
 def merit(
@@ -295,7 +307,7 @@ def sqp(
     d = derivatives(st, it.x, it.u, it.pi, exact)
     k = 0
     while True:
-        res = kkt_residual(st, it, d)
+        res = kkt_residual(st, it, d, min(1.0, 0.01 * tol / qp_tol))
         bad = ~torch.isfinite(res)
         conv = (res <= tol) & ~done
         for i in torch.nonzero(conv | (bad & ~done)).flatten().tolist():
