@@ -142,8 +142,9 @@ def main() -> None:
     for _ in range(ROUNDS):
         for B in BATCHES:
             S, A = data[B]
-            for name, fn in (("mpcrl", lambda: mpcrl_rows(agent, th, S, A)), ("warm", lambda: torch_rows(warm, th, S, A)),
-                             ("cold", lambda: torch_rows(cold, th, S, A))):  # fmt: skip
+            calls = {"mpcrl": lambda: mpcrl_rows(agent, th, S, A), "warm": lambda: torch_rows(warm, th, S, A),
+                     "cold": lambda: torch_rows(cold, th, S, A)}  # fmt: skip
+            for name, fn in calls.items():
                 t0 = time.perf_counter()
                 fn()
                 times.setdefault((name, B), []).append((time.perf_counter() - t0) / B * 1e3)
