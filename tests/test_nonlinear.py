@@ -84,16 +84,17 @@ def ipopt(s, theta, a=None, soft=True):
 STATES = [[0.5, 0.0], [2.0, 0.0], [-0.2, 0.9]]  # free; the input bound binds; the soft constraint binds
 
 
+@pytest.mark.parametrize("soft", [True, False])  # without soft constraints the SQP's QPs go by active sets
 @pytest.mark.parametrize("s", STATES)
-def test_value_and_action_equal_ipopt(s):
-    mpc = make_mpc()
+def test_value_and_action_equal_ipopt(s, soft):
+    mpc = make_mpc(soft=SOFT if soft else None)
     sol = mpc(torch.tensor(s, dtype=torch.float64))
-    v, u0, u, x = ipopt(s, THETA0)
+    v, u0, u, x = ipopt(s, THETA0, soft=soft)
     assert abs(float(sol.value.detach()) - v) <= 1e-7 * (1 + abs(v))
     assert abs(float(sol.action[0].detach()) - u0) <= 1e-7
     np.testing.assert_allclose(sol.inputs[:, 0].detach().numpy(), u, atol=1e-7)
     q = mpc.q_value(torch.tensor(s, dtype=torch.float64), torch.tensor([0.3], dtype=torch.float64))
-    assert abs(float(q.detach()) - ipopt(s, THETA0, a=0.3)[0]) <= 1e-7 * (1 + abs(v))
+    assert abs(float(q.detach()) - ipopt(s, THETA0, a=0.3, soft=soft)[0]) <= 1e-7 * (1 + abs(v))
 
 
 def test_cases_bind():
@@ -115,7 +116,7 @@ def _fd(fn, x, h=1e-6):
 
 @pytest.mark.parametrize("s", STATES)
 def test_gradients_equal_finite_differences(s):
-    mpc = make_mpc(solver_options={"tol": 1e-11})
+    mpc = make_mpc(solver_options={"tol": 1e-10})
     state = torch.tensor([s], dtype=torch.float64)
     a = torch.tensor([[0.3]], dtype=torch.float64)
     th = torch.tensor([THETA0], dtype=torch.float64, requires_grad=True)
@@ -207,6 +208,8 @@ def test_gauss_newton_and_exact_hessian_same_optimum():
 
 
 def test_bad_options_raise():
+    with pytest.raises(ValueError, match="must be >= 'qp_tol'"):
+        make_mpc(solver_options={"tol": 1e-12})
     with pytest.raises(ValueError, match="hessian must be"):
         make_mpc(hessian="newton")
     with pytest.raises(ValueError, match="unknown solver_options"):

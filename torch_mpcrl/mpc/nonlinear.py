@@ -91,8 +91,8 @@ class NonlinearMPC(torch.nn.Module):
         Start each call from the last solution of the same batch size and kind (V or Q), shifted
         by one stage; rows that fail from it are retried from a cold start.
     solver_options : dict, optional
-        ``tol`` (scaled KKT residual, 1e-8), ``max_iter`` (SQP iterations, 50), ``qp_tol`` (1e-10) and
-        ``qp_max_iter`` (100) of the QP core.
+        ``tol`` (scaled KKT residual, 1e-8; >= ``qp_tol``), ``max_iter`` (SQP iterations, 50), ``qp_tol``
+        (1e-10) and ``qp_max_iter`` (100) of the QP core's interior point.
     dtype : torch.dtype
         float64 by default.
 
@@ -159,6 +159,11 @@ class NonlinearMPC(torch.nn.Module):
         if unknown:
             raise ValueError(f"unknown solver_options {unknown}; expected {', '.join(_OPTIONS)}")
         self.solver_options = {**_OPTIONS, **(solver_options or {})}
+        if not float(self.solver_options["tol"]) >= float(self.solver_options["qp_tol"]):
+            raise ValueError(
+                f"solver_options['tol'] must be >= 'qp_tol' (the QP core's accuracy bounds the KKT residual); "
+                f"got {self.solver_options['tol']} < {self.solver_options['qp_tol']}"
+            )
         u_lo = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(-1)
         u_hi = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(-1)
         if u_lo.shape != (m,) or u_hi.shape != (m,) or np.isnan(u_lo).any() or np.isnan(u_hi).any():

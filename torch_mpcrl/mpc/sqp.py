@@ -13,8 +13,10 @@ One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of 
   the input bounds shifted by u and the soft constraints by C x + D u; the projection is applied
   only to the rows whose QP with the exact Hessian is not strictly convex on its model (a Riccati
   recursion with a Cholesky check, :func:`convex_rows`), so that near a solution with positive
-  definite reduced Hessians the SQP keeps the exact Hessian and converges quadratically; solved by
-  :func:`~torch_mpcrl.qp.solve_ocp`, whose multipliers are the new multipliers;
+  definite reduced Hessians the SQP keeps the exact Hessian and converges quadratically; solved on
+  the iterate's active set by one Riccati factorisation and solve where that satisfies the QP's KKT
+  conditions (its optimum, then), else by :func:`~torch_mpcrl.qp.solve_ocp` (always with soft
+  constraints); the QP's multipliers are the new multipliers;
 * an Armijo backtracking line search on the l1 merit
   ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, C x + D u - e)),
   mu = max(mu, 2 |pi|_inf) per row.
@@ -30,7 +32,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import OCPQP, OCPSolution, solve_ocp
+from torch_mpcrl.qp import OCPQP, OCPSolution, riccati_factor, riccati_solve, solve_ocp
 
 __all__ = [
     "Stages",
@@ -265,6 +267,14 @@ def _step(it: Iterate, sol: OCPSolution, alpha: torch.Tensor) -> Iterate:
     return Iterate(it.x + a(it.x) * sol.x, it.u + a(it.u) * sol.u, *mult)
 
 
+def _snap(st: Stages, it: Iterate) -> Iterate:
+    """Inputs within 1e-9 (1 + |bound|) of a bound whose multiplier is positive put on it (the interior point
+    leaves them a slack of its tolerance), so that the next QP can hold them there."""
+    near = lambda b, z: (z > 0) & ((it.u - b).abs() <= 1e-9 * (1.0 + b.abs())) & torch.isfinite(b)  # noqa: E731
+    u = torch.where(near(st.u_hi, it.z_hi), st.u_hi, torch.where(near(st.u_lo, it.z_lo), st.u_lo, it.u))
+    return it._replace(u=u)
+
+
 def line_search(
     st: Stages, it: Iterate, d: Derivatives, sol: OCPSolution, mu: torch.Tensor, active: torch.Tensor
 ) -> torch.Tensor:
@@ -288,6 +298,75 @@ def line_search(
         todo = todo & ~ok
         alpha = torch.where(todo, 0.5 * alpha, alpha)
     return alpha
+
+
+def solve_on_guess(
+    qp: OCPQP, at_hi: torch.Tensor, at_lo: torch.Tensor
+) -> tuple[OCPSolution, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The QP (no soft constraints) on a guessed active set: the inputs ``at_hi``/``at_lo`` (B, N, m) held on
+    their bound, the others free; one Riccati factorisation and solve (the held inputs' values moved into the
+    linear terms and the model's offsets). Returns the solution, (B,) ``ok`` (the KKT conditions of the QP
+    hold: free inputs inside their bounds, multipliers of the held ones >= 0, so it is the QP's optimum) and
+    the next guess (a primal-dual active-set update: violated bounds added, negative multipliers dropped)."""
+    Bsz = qp.x0.shape[0]
+    movable = (qp.u_lo < qp.u_hi).expand_as(at_hi)
+    at_hi, at_lo = at_hi & movable & torch.isfinite(qp.u_hi), at_lo & movable & torch.isfinite(qp.u_lo) & ~at_hi
+    free = (movable & ~at_hi & ~at_lo).to(qp.x0.dtype)
+    held = torch.where(at_hi, qp.u_hi, torch.where(at_lo, qp.u_lo, 0.0))
+    mv = lambda M, v: (M @ v[..., None])[..., 0]  # noqa: E731
+    q, r, c = qp.q + mv(qp.S.mT, held), qp.r + mv(qp.R, held), qp.c + mv(qp.B, held)
+    factors = riccati_factor(qp.A, qp.B, qp.Q, qp.S, qp.R, qp.QN, free)
+    dx, dv, pi = riccati_solve(factors, qp.A, qp.B, q, r * free, qp.qN, c, free)
+    du = dv * free + held
+    g = mv(qp.S, dx[:, :-1]) + mv(qp.R, du) + qp.r + mv(qp.B.mT, pi)
+    z_hi, z_lo = -g * at_hi, g * at_lo
+    tol = 1e-9 * (1.0 + du.abs().reshape(Bsz, -1).amax(1) + g.abs().reshape(Bsz, -1).amax(1))[:, None, None]
+    over, under = (du > qp.u_hi + tol) & (free > 0), (du < qp.u_lo - tol) & (free > 0)
+    wrong_hi, wrong_lo = at_hi & (z_hi < -tol), at_lo & (z_lo < -tol)
+    ok = ~(over | under | wrong_hi | wrong_lo).reshape(Bsz, -1).any(1) & torch.isfinite(dx).reshape(Bsz, -1).all(1)
+    du = torch.minimum(torch.maximum(du, qp.u_lo), qp.u_hi)
+    t_hi = torch.where(torch.isfinite(qp.u_hi), qp.u_hi - du, 1.0)
+    t_lo = torch.where(torch.isfinite(qp.u_lo), du - qp.u_lo, 1.0)
+    e, eN = qp.x0.new_zeros(Bsz, du.shape[1], 0), qp.x0.new_zeros(Bsz, 0)
+    sol = OCPSolution(dx, du, e, eN, pi, z_hi.clamp(min=0.0), z_lo.clamp(min=0.0), e, e, eN, eN, t_hi, t_lo, e, eN,
+                      ["solved" if o else "guess_failed" for o in ok.tolist()], 1)  # fmt: skip
+    return sol, ok, (at_hi & ~wrong_hi) | over, (at_lo & ~wrong_lo) | under
+
+
+def _qp_rows(qp: OCPQP, rows: torch.Tensor) -> OCPQP:
+    constant = ("C", "D", "psi", "C_N", "psi_N")
+    return OCPQP(*(t if name in constant else t[rows] for name, t in zip(OCPQP._fields, qp, strict=True)))
+
+
+def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tuple[OCPSolution, int]:
+    """The SQP step's QP: from the active set of the iterate (inputs on a bound with a positive multiplier)
+    by up to four primal-dual active-set steps (:func:`solve_on_guess`) where they reach its optimum, else
+    by the interior point
+    (:func:`~torch_mpcrl.qp.solve_ocp`) for the rows where it does not (and always with soft constraints).
+    Returns the solution and the number of rows the interior point solved."""
+    if qp.C.shape[0] or qp.C_N.shape[0]:
+        return solve_ocp(qp, qp_tol, qp_max_iter), qp.x0.shape[0]
+    at_hi, at_lo = (qp.u_hi == 0) & (it.z_hi > 0), (qp.u_lo == 0) & (it.z_lo > 0)
+    sol, ok, at_hi, at_lo = solve_on_guess(qp, at_hi, at_lo)
+    for _ in range(3):  # primal-dual active-set steps, all rows (the solved ones stay solved)
+        if bool(ok.all()):
+            break
+        nxt, ok2, at_hi2, at_lo2 = solve_on_guess(qp, at_hi, at_lo)
+        take = ok2 & ~ok
+        sol = OCPSolution(*(torch.where(take.reshape(-1, *([1] * (a.dim() - 1))), b, a) for a, b in
+                            zip(sol[:-2], nxt[:-2], strict=True)), sol.status, 1)  # type: ignore[arg-type, call-arg]  # fmt: skip
+        ok = ok | ok2
+        at_hi, at_lo = at_hi2, at_lo2
+    sol = sol._replace(status=["solved" if o else "guess_failed" for o in ok.tolist()])
+    if bool(ok.all()):
+        return sol, 0
+    rows = torch.nonzero(~ok).flatten()
+    sub = solve_ocp(_qp_rows(qp, rows), qp_tol, qp_max_iter)
+    fields = [a.index_copy(0, rows, b) for a, b in zip(sol[:-2], sub[:-2], strict=True)]
+    status = list(sol.status)
+    for j, i in enumerate(rows.tolist()):
+        status[i] = sub.status[j]
+    return OCPSolution(*fields, status, sub.iterations), rows.numel()  # type: ignore[arg-type, call-arg]
 
 
 def sqp(
@@ -316,14 +395,14 @@ def sqp(
         if bool(done.all()) or k >= max_iter or (rti and k == 1):
             break
         k += 1
-        sol = solve_ocp(qp_at(st, it, d, convexify=True), qp_tol, qp_max_iter)
+        sol, _ = solve_step_qp(qp_at(st, it, d, convexify=True), it, qp_tol, qp_max_iter)
         failed = torch.tensor([s != "solved" for s in sol.status], device=done.device) & ~done
         for i in torch.nonzero(failed).flatten().tolist():
             status[i] = f"qp_{sol.status[i]}"
         done = done | failed
         mu = torch.maximum(mu, 2.0 * sol.pi.reshape(Bsz, -1).abs().amax(1) + 1e-8)
         alpha = line_search(st, it, d, sol, mu, ~done)
-        it = _step(it, sol, alpha)
+        it = _snap(st, _step(it, sol, alpha))
         d = derivatives(st, it.x, it.u, it.pi, exact)
     if rti:
         status = [s if s.startswith("qp_") or s == "non_finite" else "solved" for s in status]
