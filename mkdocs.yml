@@ -26,6 +26,7 @@ nav:
   - How-to:
       - Your own gymnasium env: how-to/gymnasium-env.md
       - Theta in the model: how-to/theta-in-model.md
+      - A nonlinear MPC (SQP): how-to/nonlinear-mpc.md
       - The MPC layer in a torch model: how-to/mpc-layer.md
       - Ray and clusters: how-to/ray.md
       - Resume a run: how-to/resume.md

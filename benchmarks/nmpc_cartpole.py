@@ -11,8 +11,9 @@ dQ/dtheta, row by row. torch_mpcrl: ``mpc.q_value(s, a, theta=rows)`` and ``auto
 Timed, interleaved round by round in one process, one thread: Q + dQ/dtheta for B rows (B = 1 and
 27), states s0 + N(0, 0.05^2) near the upright equilibrium, actions U(-2, 2), theta = theta0;
 per row = the call's time / B. torch_mpcrl twice: warm (each call starts from the shifted last
-solution of the same batch size, here the same states: the closed-loop case) and cold
-(``warm_start=False``: x_k = s, u_k = 0). IPOPT starts from csnlp's default guess.
+solution of the same batch size; here the states are the same each round, so the shifted solution is
+a good but not an exact start: closed loop, where the state moves along the prediction, fits the shift
+better) and cold (``warm_start=False``: x_k = s, u_k = 0 clipped). IPOPT starts from csnlp's guess.
 
 Run:  python benchmarks/nmpc_cartpole.py      (a few minutes on 2 cores; needs the `bench` extra)
 """
