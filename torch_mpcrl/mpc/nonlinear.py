@@ -316,8 +316,6 @@ class NonlinearMPC(torch.nn.Module):
             self.solver_stats["failures"] += 1
             why = [status[i] for i in failed]
             raise MPCSolveError(failed, why, f"nonlinear MPC not solved in batch rows {failed} (status {why})")
-        if not exact:
-            d = derivatives(st, it.x, it.u, it.pi, True)  # the sensitivities need the exact Hessian
         return it, d
 
     def _solve(
@@ -382,6 +380,8 @@ class NonlinearMPC(torch.nn.Module):
         """(x, u) with the implicit-function derivative of the NLP's KKT system on its active set."""
         Bsz, N, m = it.u.shape
         n, R = self.n_state, Bsz * N
+        if self.hessian != "exact":  # the sensitivities need the exact Hessian
+            d = derivatives(st, it.x, it.u, it.pi, True)
         data = qp_at(st, it, d, convexify=False)  # the local QP with the exact Hessian at the optimum
         sol = self._solution(st, it)
         free, eq, eqN = active_set(sol, data)

@@ -39,6 +39,7 @@ __all__ = [
     "Iterate",
     "Derivatives",
     "derivatives",
+    "hessians",
     "convex_rows",
     "qp_at",
     "sqp",
@@ -90,10 +91,20 @@ class Derivatives(NamedTuple):
     cost: torch.Tensor  #: (B, N) gamma^k l
     gx: torch.Tensor  #: (B, N, n)
     gu: torch.Tensor  #: (B, N, m)
-    H: torch.Tensor  #: (B, N, n+m, n+m), the Hessian asked for (exact or Gauss-Newton)
+    H: torch.Tensor | None  #: (B, N, n+m, n+m), the Hessian asked for (exact or Gauss-Newton); see hessians
     cost_N: torch.Tensor  #: (B,) gamma^N T
     gN: torch.Tensor  #: (B, n)
-    HN: torch.Tensor  #: (B, n, n)
+    HN: torch.Tensor | None  #: (B, n, n)
+    later: Any = None  #: computes (H, HN) from the kept graph where they are not formed yet
+
+
+def hessians(d: Derivatives) -> Derivatives:
+    """``d`` with its Hessians formed (the second backward pass, on the graph :func:`derivatives` kept: a
+    convergence test or a value needs none)."""
+    if d.H is not None:
+        return d
+    H, HN = d.later()
+    return d._replace(H=H, HN=HN, later=None)
 
 
 def _batched_grad(out: torch.Tensor, wrt: torch.Tensor, basis: torch.Tensor, create_graph: bool) -> torch.Tensor:
@@ -117,8 +128,9 @@ def _batched_grad(out: torch.Tensor, wrt: torch.Tensor, basis: torch.Tensor, cre
 
 
 def derivatives(st: Stages, x: torch.Tensor, u: torch.Tensor, pi: torch.Tensor, exact: bool) -> Derivatives:
-    """f, A_k, B_k, gamma^k l and its gradient, and the stage Hessian (of gamma^k l + pi_k' f if ``exact``,
-    else of gamma^k l), with T's gradient and Hessian; all rows and stages in one batched pass."""
+    """f, A_k, B_k, gamma^k l and its gradient, T's gradient, all rows and stages in one batched pass; the
+    stage Hessian (of gamma^k l + pi_k' f if ``exact``, else of gamma^k l) and T's when asked for
+    (:func:`hessians`)."""
     Bsz, N, m = u.shape
     n = x.shape[2]
     R = Bsz * N
@@ -145,20 +157,23 @@ def derivatives(st: Stages, x: torch.Tensor, u: torch.Tensor, pi: torch.Tensor, 
             )
         J, gc = g[:n].permute(1, 0, 2), g[n]
         gL = gc + (pi.reshape(R, n, 1) * J).sum(1) if exact else gc
-        basis_z = torch.eye(n + m, dtype=like.dtype, device=like.device)[:, None].expand(n + m, R, n + m)
-        H = _batched_grad(gL, z, basis_z, False).permute(1, 0, 2)
         xN = x[:, N].detach().clone().requires_grad_(True)
         cN = st.discount[N] * st.T(xN, st.theta)
         (gN,) = torch.autograd.grad(cN.sum(), xN, create_graph=True, allow_unused=True)
         gN = torch.zeros_like(xN) if gN is None else gN
+
+    def later() -> tuple[torch.Tensor, torch.Tensor]:  # the second backward pass, on the graph kept above
+        basis_z = torch.eye(n + m, dtype=like.dtype, device=like.device)[:, None].expand(n + m, R, n + m)
+        H = _batched_grad(gL, z, basis_z, False).permute(1, 0, 2).detach().reshape(Bsz, N, n + m, n + m)
         basis_n = torch.eye(n, dtype=like.dtype, device=like.device)[:, None].expand(n, Bsz, n)
-        HN = _batched_grad(gN, xN, basis_n, False).permute(1, 0, 2)
+        HN = _batched_grad(gN, xN, basis_n, False).permute(1, 0, 2).detach()
+        return 0.5 * (H + H.mT), 0.5 * (HN + HN.mT)
+
     J = J.detach().reshape(Bsz, N, n, n + m)
-    H = H.detach().reshape(Bsz, N, n + m, n + m)
     gc = gc.detach().reshape(Bsz, N, n + m)
     return Derivatives(
         y.detach().reshape(Bsz, N, n), J[..., :n], J[..., n:], c.detach().reshape(Bsz, N), gc[..., :n], gc[..., n:],
-        0.5 * (H + H.mT), cN.detach(), gN.detach(), 0.5 * (HN.detach() + HN.detach().mT),
+        None, cN.detach(), gN.detach(), None, later,
     )  # fmt: skip
 
 
@@ -185,6 +200,7 @@ def convex_rows(d: Derivatives, free: torch.Tensor) -> torch.Tensor:
     """(B,) True where the QP with the exact Hessian is strictly convex on its model (every reduced input
     Hessian R_k + B_k'P_{k+1}B_k of the Riccati recursion positive definite on the free inputs, P_N = H_N)."""
     n = d.gx.shape[2]
+    assert d.H is not None and d.HN is not None  # hessians(d)
     P = d.HN
     ok = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
     for k in range(d.A.shape[1] - 1, -1, -1):
@@ -205,7 +221,9 @@ def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
     """The QP of one SQP step in (dx, du) (module docstring). With ``convexify``, the rows whose QP is not
     strictly convex with the exact Hessian (:func:`convex_rows`) get their stage blocks projected."""
     n = it.x.shape[2]
+    d = hessians(d)
     H, HN = d.H, d.HN
+    assert H is not None and HN is not None
     if convexify:
         keep = convex_rows(d, (st.u_lo < st.u_hi).to(H.dtype)) & (torch.linalg.eigvalsh(HN)[:, 0] >= 0)
         if not bool(keep.all()):
