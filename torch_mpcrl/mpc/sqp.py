@@ -225,7 +225,10 @@ def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
     H, HN = d.H, d.HN
     assert H is not None and HN is not None
     if convexify:
-        keep = convex_rows(d, (st.u_lo < st.u_hi).to(H.dtype)) & (torch.linalg.eigvalsh(HN)[:, 0] >= 0)
+        keep = torch.linalg.eigvalsh(HN)[:, 0] >= 0
+        blocks = (torch.linalg.cholesky_ex(H)[1] == 0).all(1)  # stage blocks positive definite: a convex QP
+        if not bool(blocks.all()):
+            keep = keep & (blocks | convex_rows(d, (st.u_lo < st.u_hi).to(H.dtype)))
         if not bool(keep.all()):
             H = torch.where(keep[:, None, None, None], H, project(H, 1e-8))
             HN = torch.where(keep[:, None, None], HN, project(HN, 0.0))
