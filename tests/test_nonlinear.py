@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import torch_mpcrl.mpc.sqp as sqp_module
 from torch_mpcrl import train
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, NonlinearMPC, QuadraticCost, SoftConstraints
@@ -168,6 +169,17 @@ def test_linear_model_equals_mpc():
     torch.testing.assert_close(got.value, ref.value, atol=1e-9, rtol=1e-9)
     torch.testing.assert_close(got.action, ref.action, atol=1e-8, rtol=0)
     torch.testing.assert_close(nl.q_value(s, a), lin.q_value(s, a), atol=1e-9, rtol=1e-9)
+
+
+def test_active_set_steps_and_the_interior_point_fallback_agree(monkeypatch):
+    """Without soft constraints the step QPs go by active-set steps; with one step allowed, the rows where
+    it does not reach the optimum go to the interior point: the same optimum."""
+    s = torch.tensor(STATES, dtype=torch.float64)
+    ref = make_mpc(soft=None)(s)
+    monkeypatch.setattr(sqp_module, "PDAS_STEPS", 1)
+    got = make_mpc(soft=None)(s)
+    torch.testing.assert_close(got.value, ref.value, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(got.inputs, ref.inputs, atol=1e-8, rtol=0)
 
 
 def test_not_converged_raises_with_rows():

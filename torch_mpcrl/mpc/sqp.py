@@ -34,6 +34,8 @@ import torch
 
 from torch_mpcrl.qp import OCPQP, OCPSolution, riccati_factor, riccati_solve, solve_ocp
 
+PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
+
 __all__ = [
     "Stages",
     "Iterate",
@@ -361,15 +363,15 @@ def _qp_rows(qp: OCPQP, rows: torch.Tensor) -> OCPQP:
 
 def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tuple[OCPSolution, int]:
     """The SQP step's QP: from the active set of the iterate (inputs on a bound with a positive multiplier)
-    by up to four primal-dual active-set steps (:func:`solve_on_guess`) where they reach its optimum, else
-    by the interior point
-    (:func:`~torch_mpcrl.qp.solve_ocp`) for the rows where it does not (and always with soft constraints).
-    Returns the solution and the number of rows the interior point solved."""
+    by up to ``PDAS_STEPS`` (8) primal-dual active-set steps (:func:`solve_on_guess`) where they reach its
+    optimum, else by the interior point (:func:`~torch_mpcrl.qp.solve_ocp`) for the rows where they do not
+    (and always with soft constraints). Returns the solution and the number of rows the interior point
+    solved."""
     if qp.C.shape[0] or qp.C_N.shape[0]:
         return solve_ocp(qp, qp_tol, qp_max_iter), qp.x0.shape[0]
     at_hi, at_lo = (qp.u_hi == 0) & (it.z_hi > 0), (qp.u_lo == 0) & (it.z_lo > 0)
     sol, ok, at_hi, at_lo = solve_on_guess(qp, at_hi, at_lo)
-    for _ in range(3):  # primal-dual active-set steps, all rows (the solved ones stay solved)
+    for _ in range(PDAS_STEPS - 1):  # primal-dual active-set steps, all rows (the solved ones stay solved)
         if bool(ok.all()):
             break
         nxt, ok2, at_hi2, at_lo2 = solve_on_guess(qp, at_hi, at_lo)
