@@ -32,8 +32,8 @@ import torch
 
 from torch_mpcrl.explore import gaussian_steps
 from torch_mpcrl.mpc import MPCSolveError
-from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
-from torch_mpcrl.training.optim import ThetaOptimizer
+from torch_mpcrl.training.agents import perturb
+from torch_mpcrl.training.lockstep_agents import LockstepAgents
 from torch_mpcrl.training.qlearning import (
     AgentSpec,
     BatchLog,
@@ -41,12 +41,10 @@ from torch_mpcrl.training.qlearning import (
     check_task_outputs,
     check_trainer_options,
     collect_targets,
-    failure,
     gauss_newton_step,
     td_error,
 )
-from torch_mpcrl.training.steps import StepSolves, greedy_rollout, task_step
-from torch_mpcrl.training.trainer_state import load_trainer_state, run_or_roll_back, trainer_state
+from torch_mpcrl.training.steps import StepSolves, task_step
 
 __all__ = ["LockstepQLearning"]
 
@@ -78,7 +76,7 @@ def _keep_freed_memory() -> None:
         pass
 
 
-class LockstepQLearning:
+class LockstepQLearning(LockstepAgents):
     """Algorithm 1 for several agents in one process, one batched MPC call per step.
 
     Parameters
@@ -143,6 +141,8 @@ class LockstepQLearning:
         TD errors (A, b) and gradients grad_theta Q (A, b, p) of the last batch.
     """
 
+    learner = "qlearning"
+
     def __init__(
         self,
         task: Any,
@@ -176,20 +176,16 @@ class LockstepQLearning:
             gn_regularisation=gn_regularisation,
         )
         _keep_freed_memory()
-        self.task, self.mpc = task, task.mpc
-        self.agents = list(agents)
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
         self.update, self.variance_states = update, variance_states
         self.saturation, self.project_bounds = saturation, bool(project_bounds)
         self.gn_regularisation = float(gn_regularisation)
         self.gamma = float(task.gamma)
-        A = len(self.agents)
-        theta0 = self.mpc.theta.detach()
-        self.generators = [torch.Generator(device=theta0.device).manual_seed(agent_seed(a)) for a in self.agents]
-        self.groups, self.datasets = explorer_groups(
+        self._start_agents(
             task,
-            self.agents,
-            lambda s, th: self.mpc.value(s, theta=th),
+            agents,
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
             weighting=weighting,
             max_samples=max_samples,
             noise_scale=noise_scale,
@@ -198,39 +194,7 @@ class LockstepQLearning:
             saturation=saturation,
         )
         self._action_noise: dict[tuple[str, float], torch.Tensor] = {}  # a batch's normals per action group
-        self.theta = theta0.expand(A, -1).clone()
-        self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns, updated in place
-        low, high = task.theta_bounds()
-        self.optim = ThetaOptimizer(
-            self._theta_tilde,
-            optimizer,
-            self.alpha,
-            lr_scheduler,
-            (low.to(theta0), high.to(theta0)) if self.project_bounds else None,
-        )
-        self.theta_bar = self.theta.clone()
-        self.state = task.initial_state(A).to(theta0)
-        self.global_step = 0
-        self.batch = 0
-        self.exploration_cost = torch.zeros(A, dtype=theta0.dtype, device=theta0.device)
-        self.history: list[dict[str, torch.Tensor]] = []  # per batch: states, actions (float32, on the CPU)
-        self.previous_states = self.state[:, None, :].clone()  # (A, K, n) for variance_states
         self.solves = StepSolves(self.mpc, update)  # the MPC solves of each step
-
-    @property
-    def theta_tilde(self) -> torch.Tensor:
-        """(A, p) learning parameters theta_tilde, the tensor the optimiser updates in place."""
-        return self._theta_tilde
-
-    @theta_tilde.setter
-    def theta_tilde(self, value: torch.Tensor) -> None:
-        with torch.no_grad():
-            self._theta_tilde.copy_(value)
-
-    @property
-    def optimizer(self) -> torch.optim.Optimizer:
-        """The torch optimiser of theta_tilde."""
-        return self.optim.optimizer
 
     # ---------------------------------------------------------------- batch
     def run_batch(self) -> BatchLog:
@@ -244,7 +208,7 @@ class LockstepQLearning:
             or a non-finite value; the trainer is then back at the state of the
             batch start.
         """
-        return run_or_roll_back(self, self._run_batch)
+        return self._run_or_roll_back()
 
     def _run_batch(self) -> BatchLog:
         t0 = time.perf_counter()
@@ -344,9 +308,6 @@ class LockstepQLearning:
             bad = ~torch.isfinite(self._theta_tilde).all(1)
             self._fail(None, torch.nonzero(bad).flatten().tolist(), s, j)
 
-    def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
-        raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err
-
     def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
         """Line 9 at step j of the batch: the greedy action, with action noise (15) where chosen
         (its normals drawn for the whole batch at j = 0, the same numbers as step by step)."""
@@ -360,26 +321,6 @@ class LockstepQLearning:
                 action[rows] = explorer.act(greedy[rows], gens, noise=self._action_noise[key][:, j])
         return action
 
-    # ----------------------------------------------------------- evaluation
-    def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Each agent's learned theta_tilde run greedily from the task's initial state for ``steps`` steps:
-        (A,) summed stage costs, (A, steps + 1, n) states and (A, steps, m) actions (:func:`greedy_rollout`)."""
-        return greedy_rollout(self.task, self.mpc, self.theta_tilde, steps)
-
     # --------------------------------------------------------- checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly: parameters, state, RNGs, data sets, optimiser.
-
-        The tensors are copies: training on after this call does not change them.
-        """
-        return trainer_state(self)
-
-    def load_state_dict(self, sd: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`; the agents must be the same."""
-        load_trainer_state(self, sd, "qlearning")
+    def _forget(self) -> None:
         self.solves.forget()  # the next batch forms its solver anew, as a fresh trainer would
-
-    @property
-    def explorers(self) -> dict[tuple[str, float], Any]:
-        """(explorer name, sigma) -> explorer object."""
-        return {key: ex for key, (ex, _) in self.groups.items()}

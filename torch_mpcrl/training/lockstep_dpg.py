@@ -30,7 +30,7 @@ import torch
 
 from torch_mpcrl.explore import gaussian_steps
 from torch_mpcrl.mpc import MPCSolveError
-from torch_mpcrl.training.agents import agent_seed, explorer_groups, perturb
+from torch_mpcrl.training.agents import perturb
 from torch_mpcrl.training.dpg import (
     check_dpg_options,
     compatible_features,
@@ -41,7 +41,7 @@ from torch_mpcrl.training.dpg import (
     policy_gradient,
     policy_jacobian,
 )
-from torch_mpcrl.training.optim import ThetaOptimizer
+from torch_mpcrl.training.lockstep_agents import LockstepAgents
 from torch_mpcrl.training.qlearning import (
     AgentSpec,
     BatchLog,
@@ -49,15 +49,13 @@ from torch_mpcrl.training.qlearning import (
     check_task_outputs,
     check_trainer_options,
     collect_targets,
-    failure,
 )
-from torch_mpcrl.training.steps import greedy_rollout, task_step
-from torch_mpcrl.training.trainer_state import load_trainer_state, run_or_roll_back, trainer_state
+from torch_mpcrl.training.steps import task_step
 
 __all__ = ["LockstepDPG"]
 
 
-class LockstepDPG:
+class LockstepDPG(LockstepAgents):
     """LSTD-DPG (Gros and Zanon 2019) for several agents in one process, one batched MPC call per step.
 
     Parameters
@@ -103,6 +101,7 @@ class LockstepDPG:
         (the policy gradient g, or w with ``dpg_natural``).
     """
 
+    learner = "dpg"
     update = "dpg"  #: what results.json records as the run's update
 
     def __init__(
@@ -140,20 +139,16 @@ class LockstepDPG:
             gn_regularisation=0.0,
         )
         check_dpg_options(dpg_ridge, dpg_degree, features)
-        self.task, self.mpc = task, task.mpc
-        self.agents = list(agents)
         self.alpha, self.b, self.p = float(alpha), int(batch_length), int(p)
         self.variance_states, self.project_bounds = variance_states, bool(project_bounds)
         self.ridge, self.degree, self.features = float(dpg_ridge), int(dpg_degree), features
         self.natural = bool(dpg_natural)
         self.gamma = float(task.gamma)
-        A = len(self.agents)
-        theta0 = self.mpc.theta.detach()
-        self.generators = [torch.Generator(device=theta0.device).manual_seed(agent_seed(a)) for a in self.agents]
-        self.groups, self.datasets = explorer_groups(
+        self._start_agents(
             task,
-            self.agents,
-            lambda s, th: self.mpc.value(s, theta=th),
+            agents,
+            optimizer=optimizer,
+            lr_scheduler=lr_scheduler,
             weighting=weighting,
             max_samples=max_samples,
             noise_scale=noise_scale,
@@ -164,43 +159,6 @@ class LockstepDPG:
         self._noise: torch.Tensor | None = None  # the batch's action noise sigma zeta (A, b, m), zero off action rows
         self._clip = self._action_clip()
         self._reusable: Any = None  # the fixed-theta solver of the last whole batch (structured MPCs)
-        self.theta = theta0.expand(A, -1).clone()
-        self._theta_tilde = self.theta.clone()  # the leaf the optimiser owns: theta after the next boundary
-        low, high = task.theta_bounds()
-        self.optim = ThetaOptimizer(
-            self._theta_tilde,
-            optimizer,
-            self.alpha,
-            lr_scheduler,
-            (low.to(theta0), high.to(theta0)) if self.project_bounds else None,
-        )
-        self.theta_bar = self.theta.clone()
-        self.state = task.initial_state(A).to(theta0)
-        self.global_step = 0
-        self.batch = 0
-        self.exploration_cost = torch.zeros(A, dtype=theta0.dtype, device=theta0.device)
-        self.history: list[dict[str, torch.Tensor]] = []
-        self.previous_states = self.state[:, None, :].clone()
-
-    @property
-    def theta_tilde(self) -> torch.Tensor:
-        """(A, p) the learned parameters (the optimiser's tensor): theta of the next batch."""
-        return self._theta_tilde
-
-    @theta_tilde.setter
-    def theta_tilde(self, value: torch.Tensor) -> None:
-        with torch.no_grad():
-            self._theta_tilde.copy_(value)
-
-    @property
-    def optimizer(self) -> torch.optim.Optimizer:
-        """The torch optimiser of theta."""
-        return self.optim.optimizer
-
-    @property
-    def explorers(self) -> dict[tuple[str, float], Any]:
-        """(explorer name, sigma) -> explorer object."""
-        return {key: ex for key, (ex, _) in self.groups.items()}
 
     def value_features(self, states: torch.Tensor) -> torch.Tensor:
         """Phi(s) of the critic: the user's ``features`` or the monomials of degree <= ``dpg_degree``."""
@@ -217,7 +175,7 @@ class LockstepDPG:
             ``stage_cost`` give a wrong shape or a non-finite value; the trainer is then
             back at the state of the batch start.
         """
-        return run_or_roll_back(self, self._run_batch)
+        return self._run_or_roll_back()
 
     def _rollout(self) -> tuple[torch.Tensor, ...]:
         """The batch's b steps under theta_bar: states (A, b + 1, n), actions (A, b, m), costs, V_theta_bar (A, b)."""
@@ -313,9 +271,6 @@ class LockstepDPG:
             seconds=time.perf_counter() - t0,
         )
 
-    def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
-        raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err
-
     def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
         """The greedy action of theta_bar, with action noise (15) where chosen: a = pi + sigma zeta, clipped
         to the action bounds (:class:`~torch_mpcrl.explore.ActionNoise`), the normals drawn for the whole batch
@@ -350,17 +305,6 @@ class LockstepDPG:
                     high[rows] = explorer.high.to(high)
         return (low, high) if bool(torch.isfinite(low).any() or torch.isfinite(high).any()) else None
 
-    # ----------------------------------------------------------- evaluation
-    def exploit(self, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Each agent's learned theta run greedily from the task's initial state (:func:`greedy_rollout`)."""
-        return greedy_rollout(self.task, self.mpc, self.theta_tilde.detach(), steps)
-
     # --------------------------------------------------------- checkpoints
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue exactly: parameters, state, RNGs, data sets, optimiser (copies)."""
-        return {"learner": "dpg", **trainer_state(self)}
-
-    def load_state_dict(self, sd: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`; the agents (and the learner) must be the same."""
-        load_trainer_state(self, sd, "dpg")
+    def _forget(self) -> None:
         self._reusable = None  # the next batch forms its solver anew, as a fresh trainer would
