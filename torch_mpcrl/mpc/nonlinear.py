@@ -37,7 +37,9 @@ from torch_mpcrl.mpc.problem import (
     StorageFn,
     _batch_inputs,
     _check_finite,
+    _check_input_bounds,
     _check_soft,
+    _check_theta0,
     _discounts,
     one_thread,
 )
@@ -164,19 +166,9 @@ class NonlinearMPC(torch.nn.Module):
                 f"solver_options['tol'] must be >= 'qp_tol' (the QP core's accuracy bounds the KKT residual); "
                 f"got {self.solver_options['tol']} < {self.solver_options['qp_tol']}"
             )
-        u_lo = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(-1)
-        u_hi = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(-1)
-        if u_lo.shape != (m,) or u_hi.shape != (m,) or np.isnan(u_lo).any() or np.isnan(u_hi).any():
-            raise ValueError(f"u_min and u_max must have shape ({m},) and no NaN; got {u_lo}, {u_hi}")
-        if np.any(u_lo > u_hi):
-            raise ValueError(f"u_min must be <= u_max; got {u_lo} > {u_hi}")
+        u_lo, u_hi = _check_input_bounds(u_min, u_max, m)
         self.soft = None if soft is None else _check_soft(soft, n, m)
-        theta0_t = torch.as_tensor(np.asarray(theta0, dtype=float), dtype=dtype).reshape(-1)
-        if not torch.isfinite(theta0_t).all():
-            raise ValueError("theta0 must be finite")
-        names = list(theta_names) if theta_names is not None else [f"theta_{i}" for i in range(theta0_t.numel())]
-        if len(names) != theta0_t.numel():
-            raise ValueError(f"theta_names must have {theta0_t.numel()} entries; got {len(names)}")
+        theta0_t, names = _check_theta0(theta0, theta_names, dtype)
         self.n_state, self.n_action, self.horizon, self.gamma = n, m, int(horizon), float(gamma)
         self.dynamics, self.stage_cost, self.terminal_cost, self.storage = dynamics, stage_cost, terminal_cost, storage
         self.hessian, self.rti, self.warm_start = hessian, bool(rti), bool(warm_start)

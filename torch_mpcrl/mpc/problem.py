@@ -282,23 +282,39 @@ def _check_problem(
     for name, value in (("A", A), ("B", B), ("c", c)):
         if not np.isfinite(value).all():
             raise ValueError(f"{name} of the prediction model must be finite; got NaN or inf in {name}")
-    u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(-1)
-    u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(-1)
-    if u_min.shape != (m,) or u_max.shape != (m,):
-        raise ValueError(f"u_min and u_max must have shape ({m},); got {u_min.shape}, {u_max.shape}")
-    if np.isnan(u_min).any() or np.isnan(u_max).any():
-        raise ValueError(f"u_min and u_max must not be NaN (use -inf/inf for no bound); got {u_min}, {u_max}")
-    if np.any(u_min > u_max):
-        raise ValueError(f"u_min must be <= u_max; got {u_min} > {u_max}")
+    u_min, u_max = _check_input_bounds(u_min, u_max, m)
+    theta0_t, names = _check_theta0(theta0, theta_names, dtype)
+    if soft is not None:
+        soft = _check_soft(soft, n, m)
+    return A, B, c, u_min, u_max, theta0_t, names, soft
+
+
+def _check_input_bounds(
+    u_min: np.typing.ArrayLike | None, u_max: np.typing.ArrayLike | None, m: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The input bounds (5d) as (m,) arrays (None: unbounded), checked: shape, no NaN, u_min <= u_max."""
+    lo = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, float).reshape(-1)
+    hi = np.full(m, np.inf) if u_max is None else np.asarray(u_max, float).reshape(-1)
+    if lo.shape != (m,) or hi.shape != (m,):
+        raise ValueError(f"u_min and u_max must have shape ({m},); got {lo.shape}, {hi.shape}")
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise ValueError(f"u_min and u_max must not be NaN (use -inf/inf for no bound); got {lo}, {hi}")
+    if np.any(lo > hi):
+        raise ValueError(f"u_min must be <= u_max; got {lo} > {hi}")
+    return lo, hi
+
+
+def _check_theta0(
+    theta0: np.typing.ArrayLike, theta_names: Sequence[str] | None, dtype: torch.dtype
+) -> tuple[torch.Tensor, list[str]]:
+    """theta0 as a finite (p,) tensor of ``dtype`` and its p names (default ``theta_0, ...``)."""
     theta0_t = torch.as_tensor(np.asarray(theta0, dtype=float), dtype=dtype).reshape(-1)
     if not torch.isfinite(theta0_t).all():
         raise ValueError("theta0 must be finite")
     names = list(theta_names) if theta_names is not None else [f"theta_{i}" for i in range(theta0_t.numel())]
     if len(names) != theta0_t.numel():
         raise ValueError(f"theta_names must have {theta0_t.numel()} entries; got {len(names)}")
-    if soft is not None:
-        soft = _check_soft(soft, n, m)
-    return A, B, c, u_min, u_max, theta0_t, names, soft
+    return theta0_t, names
 
 
 def _check_solver_options(options: dict[str, Any]) -> None:
