@@ -1,4 +1,4 @@
-"""theta in the model (5b) and the bounds (5c)-(5d): the sparse path of MPC.
+"""theta in the model (5b) and the bounds (5c)-(5d): the stage-wise core of MPC (backend "ocp", the default there).
 
 References: the same QP solved by cvxpy + Clarabel at the numeric model and bounds
 of each row; central finite differences for dV/dtheta, dQ/dtheta, du_0/dtheta,
@@ -202,7 +202,7 @@ def test_constant_model_function_equals_the_structured_path_on_cartpole():
         u_max=u_max.numpy(),
         model=const_model,
     )
-    assert mpc.backend == "sparse" and ref.backend == "native"
+    assert mpc.backend == "ocp" and ref.backend == "native"
     gen = torch.Generator().manual_seed(3)
     s = task.initial_state(6).to(DT) + 0.1 * torch.randn(6, 4, generator=gen, dtype=DT)
     th = ref.theta.detach().expand(6, -1).clone()
@@ -244,7 +244,7 @@ def test_training_with_a_learnable_model_moves_the_model_entries(tmp_path):
     import torch_mpcrl
 
     task = make("lqr", learn_model=True, batch_length=20)
-    assert task.mpc.backend == "sparse" and task.theta0.numel() == 15
+    assert task.mpc.backend == "ocp" and task.theta0.numel() == 15
     res = torch_mpcrl.train(
         task, explore="all", seeds=1, batches=2, p=5, update="gauss-newton", logdir=tmp_path, progress=False
     )
@@ -259,12 +259,12 @@ def test_a_requested_backend_is_used_or_refused_never_swapped():
     """backend=None chooses (and says what); an explicit backend runs as asked or raises why."""
     s = torch.as_tensor(STATES, dtype=DT)
     th = torch.as_tensor(THETA, dtype=DT)
-    assert make_mpc().backend == "sparse" and not make_mpc().structured  # None: theta in model and bounds
+    assert make_mpc().backend == "ocp" and not make_mpc().structured  # None: theta in model and bounds
     for backend in ("native", "native-layer", "diffcp"):
         with pytest.raises(
             ValueError,
             match=r"needs constraints that do not depend on theta.*model and the bounds"
-            r".*backend='sparse'",
+            r".*backend='ocp'",
         ):
             make_mpc(backend=backend)
         with pytest.raises(ValueError, match=r"theta enters the bounds \(bounds=\)"):
@@ -280,13 +280,14 @@ def test_a_requested_backend_is_used_or_refused_never_swapped():
         MPC(A0, B0, backend="osqp", **plain)
     hard = MPC(A0, B0, **plain)
     assert hard.backend == "native" and hard.structured
-    for backend in ("native", "native-layer", "diffcp", "sparse"):  # each runs what was asked
+    for backend in ("native", "native-layer", "diffcp", "sparse", "ocp"):  # each runs what was asked
         mpc = MPC(A0, B0, backend=backend, **plain)
         assert mpc.backend == backend and mpc.structured == (backend == "native")
         np.testing.assert_allclose(
             mpc.value(s, th).detach().numpy(), hard.value(s, th).detach().numpy(), rtol=1e-7, atol=1e-8
         )
-    sparse_soft = MPC(A0, B0, soft=SOFT, backend="sparse", **plain)
-    np.testing.assert_allclose(
-        sparse_soft.value(s, th).detach().numpy(), soft.value(s, th).detach().numpy(), rtol=1e-7, atol=1e-8
-    )
+    for backend in ("sparse", "ocp"):
+        other_soft = MPC(A0, B0, soft=SOFT, backend=backend, **plain)
+        np.testing.assert_allclose(
+            other_soft.value(s, th).detach().numpy(), soft.value(s, th).detach().numpy(), rtol=1e-7, atol=1e-8
+        )

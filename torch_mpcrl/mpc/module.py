@@ -27,6 +27,7 @@ import torch
 
 from torch_mpcrl.mpc.fixed import FixedThetaMPC
 from torch_mpcrl.mpc.layer import solve_layer
+from torch_mpcrl.mpc.ocp import solve_ocp_path
 from torch_mpcrl.mpc.problem import (
     BoundsFn,
     CostFn,
@@ -183,7 +184,7 @@ class MPC(torch.nn.Module):
         u_max: np.typing.ArrayLike | None = None,
         soft: SoftConstraints | None = None,
         storage: StorageFn | None = None,
-        backend: Literal["native", "native-layer", "diffcp", "sparse"] | None = None,
+        backend: Literal["native", "native-layer", "diffcp", "sparse", "ocp"] | None = None,
         model: ModelFn | None = None,
         bounds: BoundsFn | None = None,
         solver_options: dict | None = None,
@@ -324,6 +325,9 @@ class MPC(torch.nn.Module):
     ) -> MPCSolution:
         with one_thread():
             state, action, theta, fixed, B, unbatched = _batch_inputs(self, state, action, theta, fixed)
+            if self.backend == "ocp":  # forms cost(theta) itself (once for a shared theta)
+                sol = solve_ocp_path(self, state, theta, action, fixed, differentiable_action)
+                return MPCSolution(*(t[0] for t in sol)) if unbatched and B == 1 else sol
             qc = self._cost(theta, B)
             if self.backend == "sparse":
                 sol = solve_sparse(self, state, theta, action, fixed, qc, differentiable_action)

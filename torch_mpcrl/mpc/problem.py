@@ -214,7 +214,7 @@ def _check_soft(soft: SoftConstraints, n: int, m: int) -> SoftConstraints:
     return SoftConstraints(C, D, e, psi, C_N, e_N, psi_N)
 
 
-BACKENDS = ("native", "native-layer", "diffcp", "sparse")
+BACKENDS = ("native", "native-layer", "diffcp", "sparse", "ocp")
 
 
 def _choose_backend(
@@ -222,27 +222,29 @@ def _choose_backend(
 ) -> str:
     """The backend that solves (5): the requested one, or a ValueError that says why not.
 
-    ``None`` chooses: ``"sparse"`` when theta enters the model or the bounds (the
-    constraint matrix then varies row by row), else ``"native-layer"`` with soft
+    ``None`` chooses: ``"ocp"`` (the stage-wise Riccati core) when theta enters the model
+    or the bounds (the constraint matrix then varies row by row), else ``"native-layer"`` with soft
     constraints (the slacks have no curvature, so the structured reduction's Hessian
     would be singular), else ``"native"``.
     """
     varying = [name for name, fn in (("model", model), ("bounds", bounds)) if fn is not None]
     if backend is None:
-        return "sparse" if varying else ("native-layer" if soft is not None else "native")
+        return "ocp" if varying else ("native-layer" if soft is not None else "native")
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be 'native', 'native-layer', 'diffcp', 'sparse' or None; got {backend!r}")
-    if varying and backend != "sparse":
+        raise ValueError(
+            f"backend must be 'native', 'native-layer', 'diffcp', 'sparse', 'ocp' or None; got {backend!r}"
+        )
+    if varying and backend not in ("sparse", "ocp"):
         raise ValueError(
             f"backend {backend!r} needs constraints that do not depend on theta, but theta enters "
-            f"the {' and the '.join(varying)} ({'=, '.join(varying)}=); use backend='sparse' "
-            "(or None to choose)"
+            f"the {' and the '.join(varying)} ({'=, '.join(varying)}=); use backend='ocp' "
+            "(or 'sparse', or None to choose)"
         )
     if backend == "native" and soft is not None:
         raise ValueError(
             "backend 'native' (the structured reduction) cannot solve soft constraints: the slacks "
             "have no curvature and its reduced Hessian would be singular; use backend='native-layer' "
-            "(or 'diffcp', 'sparse', or None to choose)"
+            "(or 'ocp', 'diffcp', 'sparse', or None to choose)"
         )
     return backend
 

@@ -14,6 +14,10 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
 * :mod:`~torch_mpcrl.qp.active_set`: :func:`solve_active_set` (warm-started primal-dual
   active set), :func:`solve_on_active_set` (the exact Schur solve on a given active set),
   :func:`daqp_active_set` (the compiled cold solve) and :func:`active_order`.
+* :mod:`~torch_mpcrl.qp.riccati`: :func:`solve_ocp`, the batched interior point for the
+  stage-wise (OCP-structured) QP :class:`OCPQP` whose Newton step is a Riccati recursion
+  (:func:`riccati_factor`, :func:`riccati_solve`), and :class:`OCPSensitivity`, the
+  implicit-function derivative of its optimum on the active set (:func:`kkt_solve`).
 * :mod:`~torch_mpcrl.qp._cvxpylayers`: the one module that imports cvxpylayers' private
   names (:data:`SUPPORTED` says which release), with :func:`native_layer_call`.
 * :mod:`~torch_mpcrl.qp.base`: :class:`QPSolveError`, :data:`STATUS`, :func:`bmv` and
@@ -28,6 +32,16 @@ from torch_mpcrl.qp.active_set import active_order, daqp_active_set, solve_activ
 from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
+from torch_mpcrl.qp.riccati import (
+    OCPQP,
+    OCPSensitivity,
+    OCPSolution,
+    active_set,
+    kkt_solve,
+    riccati_factor,
+    riccati_solve,
+    solve_ocp,
+)
 
 __all__ = [
     "NativeQP",
@@ -44,4 +58,12 @@ __all__ = [
     "solve_on_active_set",
     "daqp_active_set",
     "active_order",
+    "OCPQP",
+    "OCPSolution",
+    "OCPSensitivity",
+    "solve_ocp",
+    "kkt_solve",
+    "riccati_factor",
+    "riccati_solve",
+    "active_set",
 ]

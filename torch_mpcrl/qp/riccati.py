@@ -1,0 +1,462 @@
+"""A batched interior point for stage-wise (OCP-structured) QPs, its Newton step a Riccati recursion.
+
+Per batch row and stage k < N the QP (the MPC (5) of the paper in its sparse form)
+
+    min  sum_k 1/2 [x_k; u_k]' [[Q_k, S_k'], [S_k, R_k]] [x_k; u_k] + q_k'x_k + r_k'u_k + psi'sigma_k
+         + 1/2 x_N' Q_N x_N + q_N'x_N + psi_N'sigma_N                                       (5a)
+    s.t. x_0 = s,  x_{k+1} = A_k x_k + B_k u_k + c_k                                        (5b)
+         C x_k + D u_k <= e_k + sigma_k,  C_N x_N <= e_N + sigma_N                          (5c)
+         sigma >= 0,  u_lo_k <= u_k <= u_hi_k                                               (5d)
+
+(:class:`OCPQP`; a component with ``u_lo == u_hi`` is fixed, which gives u_0 = a of (7)).
+:func:`solve_ocp` solves it by Mehrotra's predictor-corrector primal-dual interior point.
+Each Newton step eliminates the slacks sigma (a diagonal, per constraint) and the
+inequality multipliers, and solves the remaining equality-constrained QP in (dx, du) by a
+backward Riccati recursion and a forward rollout (:func:`riccati_factor`,
+:func:`riccati_solve`): O(N) in the horizon, batched over rows with ``torch.linalg``
+(Cholesky factors of (B, m, m) matrices), on any device. The predictor and the corrector
+share one factorisation. The costates of the recursion are the model's multipliers.
+
+:class:`OCPSensitivity` is the exact derivative of the optimum (x, u) by the implicit
+function theorem on the KKT system of the optimum's active set (7)-(6): active input
+bounds and fixed inputs are masked out of the Riccati recursion per row and stage, soft
+constraints that hold with sigma = 0 and a multiplier strictly between 0 and psi are
+equalities (solved by a few augmented-Lagrangian sweeps on one factorisation), the others
+drop out. Its backward pass is one more Riccati factorisation and solve, for any number of
+parameters behind the QP data.
+
+Every input except the constant C, D, psi may have a leading dimension 1 (shared by the
+batch: a theta shared by all rows forms its model once) or B.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+
+__all__ = [
+    "OCPQP",
+    "OCPSolution",
+    "OCPSensitivity",
+    "solve_ocp",
+    "kkt_solve",
+    "riccati_factor",
+    "riccati_solve",
+    "active_set",
+]
+
+
+class OCPQP(NamedTuple):
+    """The stage-wise QP (5) of a batch; dimension ``b`` is 1 (shared) or B, ``B`` the batch."""
+
+    A: torch.Tensor  #: (b, N, n, n)
+    B: torch.Tensor  #: (b, N, n, m)
+    c: torch.Tensor  #: (b, N, n)
+    Q: torch.Tensor  #: (b, N, n, n)
+    S: torch.Tensor  #: (b, N, m, n)
+    R: torch.Tensor  #: (b, N, m, m), positive definite
+    q: torch.Tensor  #: (b, N, n)
+    r: torch.Tensor  #: (b, N, m)
+    QN: torch.Tensor  #: (b, n, n), positive semidefinite
+    qN: torch.Tensor  #: (b, n)
+    x0: torch.Tensor  #: (B, n)
+    u_lo: torch.Tensor  #: (b, N, m), -inf for none; u_lo == u_hi fixes the input
+    u_hi: torch.Tensor  #: (b, N, m), +inf for none
+    C: torch.Tensor  #: (n_c, n)
+    D: torch.Tensor  #: (n_c, m)
+    e: torch.Tensor  #: (b, N, n_c)
+    psi: torch.Tensor  #: (n_c,), >= 0
+    C_N: torch.Tensor  #: (n_cN, n)
+    e_N: torch.Tensor  #: (b, n_cN)
+    psi_N: torch.Tensor  #: (n_cN,), >= 0
+
+
+class OCPSolution(NamedTuple):
+    """The optimum of each row and its multipliers (all detached), with the status per row."""
+
+    x: torch.Tensor  #: (B, N+1, n)
+    u: torch.Tensor  #: (B, N, m)
+    sigma: torch.Tensor  #: (B, N, n_c)
+    sigma_N: torch.Tensor  #: (B, n_cN)
+    pi: torch.Tensor  #: (B, N, n), multipliers of x_{k+1} = A_k x_k + B_k u_k + c_k
+    z_hi: torch.Tensor  #: (B, N, m), multipliers of u <= u_hi (0 where none)
+    z_lo: torch.Tensor  #: (B, N, m), multipliers of u >= u_lo
+    lam: torch.Tensor  #: (B, N, n_c), multipliers of C x + D u <= e + sigma
+    lam_s: torch.Tensor  #: (B, N, n_c), multipliers of sigma >= 0
+    lam_N: torch.Tensor  #: (B, n_cN)
+    lam_sN: torch.Tensor  #: (B, n_cN)
+    t_hi: torch.Tensor  #: (B, N, m), slacks u_hi - u
+    t_lo: torch.Tensor  #: (B, N, m)
+    t: torch.Tensor  #: (B, N, n_c), slacks e + sigma - C x - D u
+    t_N: torch.Tensor  #: (B, n_cN)
+    status: list[str]  #: per row: "solved", "max_iter", "infeasible" or "non_finite"
+    iterations: int
+
+
+def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def riccati_factor(
+    A: torch.Tensor, Bm: torch.Tensor, Q: torch.Tensor, S: torch.Tensor, R: torch.Tensor, QN: torch.Tensor,
+    free: torch.Tensor,
+) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:  # fmt: skip
+    """Backward Riccati recursion of the Newton / KKT system of (5): (P_k, K_k, L_k) for k = 0..N.
+
+    ``A`` (b, N, n, n), ``Bm`` (b, N, n, m), ``Q``, ``S``, ``R`` (B, N, .), ``QN`` (B, n, n);
+    ``free`` (B, N, m) is 1.0 for the inputs that move and 0.0 for those fixed (their step is
+    zero: the masked rows and columns of R_k + B_k'P B_k become the identity). Returns the
+    cost-to-go Hessians P (list of N+1, P[N] = QN), the feedback gains K_k (du = K_k dx + k_k)
+    and the Cholesky factors L_k of the masked R_k + B_k'P_{k+1}B_k. A row whose factor fails
+    gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with R_k positive
+    definite, which the MPC checks).
+    """
+    N = Q.shape[1]
+    P = QN
+    Ps, Ks, Ls = [P] * (N + 1), [P] * N, [P] * N
+    for k in range(N - 1, -1, -1):
+        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
+        BtP = Bk.mT @ P
+        Re = R[:, k] + BtP @ Bk
+        Se = S[:, k] + BtP @ Ak
+        Re = Mk[..., :, None] * Re * Mk[..., None, :] + torch.diag_embed(1.0 - Mk)
+        Se = Mk[..., :, None] * Se
+        L, info = torch.linalg.cholesky_ex(Re)
+        if bool((info != 0).any()):
+            eps = 1e-10 * (1.0 + Re.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
+            L, _ = torch.linalg.cholesky_ex(
+                Re + eps[:, None, None] * torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
+            )
+        K = -torch.cholesky_solve(Se, L)
+        P = Q[:, k] + Ak.mT @ P @ Ak + Se.mT @ K
+        P = 0.5 * (P + P.mT)
+        Ps[k], Ks[k], Ls[k] = P, K, L
+    return Ps, Ks, Ls
+
+
+def riccati_solve(
+    factors: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
+    A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor, b: torch.Tensor,
+    free: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """The Newton / KKT step of (5) on the factors of :func:`riccati_factor`: (dx, du, pi).
+
+    Minimises sum_k 1/2 [dx;du]'H_k[dx;du] + q_k'dx_k + r_k'du_k + 1/2 dx_N'Q_N dx_N + q_N'dx_N
+    subject to dx_0 = 0, dx_{k+1} = A_k dx_k + B_k du_k + b_k (5b; b_k = the model's residual
+    A_k x_k + B_k u_k + c_k - x_{k+1} in the interior point, so that a full step satisfies it) and du = 0 where ``free``
+    is 0; pi_k (B, N, n) are the multipliers of the model (the costates, P_{k+1} dx_{k+1} + p_{k+1}).
+    """
+    Ps, Ks, Ls = factors
+    N = q.shape[1]
+    p = qN
+    ps, kff = [p] * (N + 1), [p] * N
+    for k in range(N - 1, -1, -1):
+        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
+        w = _mv(Ps[k + 1], b[:, k]) + p
+        ge = Mk * (r[:, k] + _mv(Bk.mT, w))
+        kk = -torch.cholesky_solve(ge.unsqueeze(-1), Ls[k]).squeeze(-1)
+        p = q[:, k] + _mv(Ak.mT, w) + _mv(Ks[k].mT, ge)
+        ps[k], kff[k] = p, kk
+    dx = [torch.zeros_like(qN)]
+    du, pi = [], []
+    for k in range(N):
+        duk = _mv(Ks[k], dx[k]) + kff[k]
+        nxt = _mv(A[:, k], dx[k]) + _mv(Bm[:, k], duk) + b[:, k]
+        du.append(duk)
+        dx.append(nxt)
+        pi.append(_mv(Ps[k + 1], nxt) + ps[k + 1])
+    return torch.stack(dx, 1), torch.stack(du, 1), torch.stack(pi, 1)
+
+
+def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Largest alpha in (0, 1] per row with v + alpha dv >= 0 on the masked entries; v, dv (B, ...)."""
+    ratio = torch.where((dv < 0) & mask, -v / dv.clamp(max=-1e-300), torch.ones_like(v))
+    return -_rowmax(-ratio.reshape(v.shape[0], -1).clamp(max=1.0), -1.0)
+
+
+def _rowmax(t: torch.Tensor, floor: float = 0.0) -> torch.Tensor:
+    """max over dim 1 of a (B, k) tensor, ``floor`` where k = 0 or below it."""
+    return torch.cat([t, t.new_full((t.shape[0], 1), floor)], 1).amax(1)
+
+
+def _cx(C: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return x @ C.mT
+
+
+def _residuals(qp: OCPQP, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Gradients of the objective, model and inequality residuals of the current iterate."""
+    x, u, pi = v["x"], v["u"], v["pi"]
+    xk = x[:, :-1]
+    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q
+    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r
+    gN = _mv(qp.QN, x[:, -1]) + qp.qN
+    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
+    out = {"gx": gx, "gu": gu, "gN": gN, "dyn": dyn}
+    out["p_hi"] = u - v["hi"] + v["t_hi"]
+    out["p_lo"] = v["lo"] - u + v["t_lo"]
+    out["p1"] = _cx(qp.C, xk) + _cx(qp.D, u) - v["sig"] + v["t1"] - qp.e
+    out["pN"] = _cx(qp.C_N, x[:, -1]) - v["sigN"] + v["tN"] - qp.e_N
+    # dual residuals (x_0 is fixed, so its row is left out; fixed inputs too)
+    rx = gx + _mv(qp.A.mT, pi) + v["lam1"] @ qp.C
+    rx = torch.cat([rx[:, 1:] - pi[:, :-1], (gN - pi[:, -1] + v["lamN"] @ qp.C_N)[:, None]], 1)
+    ru = v["free"] * (gu + _mv(qp.B.mT, pi) + v["lam1"] @ qp.D + v["z_hi"] - v["z_lo"])
+    rs = qp.psi - v["lam1"] - v["lam2"]
+    rsN = qp.psi_N - v["lamN"] - v["lam2N"]
+    out["dual"] = torch.cat([t.reshape(t.shape[0], -1) for t in (rx, ru, rs, rsN)], 1)
+    return out
+
+
+def _pairs(v: dict[str, torch.Tensor]) -> list[tuple[str, str, str]]:
+    """(slack, multiplier, mask) of each inequality family."""
+    return [("t_hi", "z_hi", "m_hi"), ("t_lo", "z_lo", "m_lo"), ("t1", "lam1", "m1"), ("sig", "lam2", "m1"),
+            ("tN", "lamN", "mN"), ("sigN", "lam2N", "mN")]  # fmt: skip
+
+
+def _newton(
+    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], rc: dict[str, torch.Tensor],
+    factors: Any, W: dict[str, torch.Tensor],
+) -> dict[str, torch.Tensor]:  # fmt: skip
+    """One Newton direction of the interior point for complementarity residuals ``rc`` (per multiplier)."""
+    # v = (lam r_p - r_c) / t for each family (r_p of sigma >= 0 is zero: its slack is sigma)
+    pr = {"z_hi": res["p_hi"], "z_lo": res["p_lo"], "lam1": res["p1"], "lamN": res["pN"]}
+    vv = {}
+    for t, lam, mask in _pairs(v):
+        rp = pr.get(lam, torch.zeros_like(v[t]))
+        vv[lam] = v[mask] * (v[lam] * rp - rc[lam]) / v[t]
+    d1, dN = W["lam1"] + W["lam2"], W["lamN"] + W["lam2N"]
+    gs = qp.psi - (v["lam1"] + vv["lam1"]) - (v["lam2"] + vv["lam2"])
+    gsN = qp.psi_N - (v["lamN"] + vv["lamN"]) - (v["lam2N"] + vv["lam2N"])
+    coef = v["m1"] * ((v["lam1"] + vv["lam1"]) + W["lam1"] * gs / d1)
+    coefN = v["mN"] * ((v["lamN"] + vv["lamN"]) + W["lamN"] * gsN / dN)
+    qt = res["gx"] + coef @ qp.C
+    rt = res["gu"] + coef @ qp.D + (v["z_hi"] + vv["z_hi"]) - (v["z_lo"] + vv["z_lo"])
+    qNt = res["gN"] + coefN @ qp.C_N
+    dx, du, pi_new = riccati_solve(factors, qp.A, qp.B, qt, rt * v["free"], qNt, res["dyn"], v["free"])
+    a1 = _cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)
+    aN = _cx(qp.C_N, dx[:, -1])
+    dsig = v["m1"] * (W["lam1"] * a1 - gs) / d1
+    dsigN = v["mN"] * (W["lamN"] * aN - gsN) / dN
+    d = {"x": dx, "u": du, "pi": pi_new - v["pi"], "sig": dsig, "sigN": dsigN}
+    d["t_hi"] = v["m_hi"] * (-res["p_hi"] - du)
+    d["z_hi"] = v["m_hi"] * (vv["z_hi"] + W["z_hi"] * du)
+    d["t_lo"] = v["m_lo"] * (-res["p_lo"] + du)
+    d["z_lo"] = v["m_lo"] * (vv["z_lo"] - W["z_lo"] * du)
+    d["t1"] = v["m1"] * (-res["p1"] - (a1 - dsig))
+    d["lam1"] = v["m1"] * (vv["lam1"] + W["lam1"] * (a1 - dsig))
+    d["lam2"] = v["m1"] * (vv["lam2"] - W["lam2"] * dsig)
+    d["tN"] = v["mN"] * (-res["pN"] - (aN - dsigN))
+    d["lamN"] = v["mN"] * (vv["lamN"] + W["lamN"] * (aN - dsigN))
+    d["lam2N"] = v["mN"] * (vv["lam2N"] - W["lam2N"] * dsigN)
+    return d
+
+
+def _start(qp: OCPQP) -> dict[str, torch.Tensor]:
+    """A strictly interior start: inputs inside their box, x_0 = s and the other states 0 (an
+    unstable model rolled out over the horizon would start from huge states), slacks >= 1."""
+    Bsz, (N, m), n_c, n_cN = qp.x0.shape[0], qp.R.shape[-3:-1], qp.C.shape[0], qp.C_N.shape[0]
+    like = qp.x0
+    shape_u = (Bsz, N, m)
+    lo, hi = qp.u_lo.expand(shape_u), qp.u_hi.expand(shape_u)
+    fin_lo, fin_hi = torch.isfinite(lo), torch.isfinite(hi)
+    free = lo < hi
+    v: dict[str, torch.Tensor] = {"free": free.to(like.dtype)}
+    v["m_hi"] = (fin_hi & free).to(like.dtype)
+    v["m_lo"] = (fin_lo & free).to(like.dtype)
+    v["lo"], v["hi"] = torch.where(fin_lo, lo, 0.0), torch.where(fin_hi, hi, 0.0)
+    width = torch.where(fin_lo & fin_hi, hi - lo, torch.ones_like(lo))
+    delta = (0.25 * width).clamp(max=1.0)
+    u = torch.minimum(
+        torch.maximum(torch.zeros_like(lo), v["lo"] + delta), torch.where(fin_hi, v["hi"] - delta, torch.inf)
+    )
+    u = torch.where(fin_lo | fin_hi, u, 0.0)
+    u = torch.where(free, u, torch.where(fin_lo, lo, 0.0))
+    x = torch.cat([qp.x0[:, None], qp.x0.new_zeros(Bsz, N, qp.x0.shape[1])], 1)
+    v.update(x=x, u=u, pi=like.new_zeros(Bsz, N, like.shape[1]))
+    one = torch.ones_like(u)
+    v["t_hi"] = torch.where(v["m_hi"] > 0, (v["hi"] - u).clamp(min=1e-8), one)
+    v["t_lo"] = torch.where(v["m_lo"] > 0, (u - v["lo"]).clamp(min=1e-8), one)
+    v["z_hi"], v["z_lo"] = v["m_hi"].clone(), v["m_lo"].clone()
+    viol = _cx(qp.C, x[:, :-1]) + _cx(qp.D, u) - qp.e
+    violN = _cx(qp.C_N, x[:, -1]) - qp.e_N
+    v["m1"] = like.new_ones(Bsz, N, n_c)
+    v["mN"] = like.new_ones(Bsz, n_cN)
+    v["sig"] = viol.clamp(min=0.0) + 1.0
+    v["t1"] = v["sig"] - viol
+    v["sigN"] = violN.clamp(min=0.0) + 1.0
+    v["tN"] = v["sigN"] - violN
+    half, halfN = (0.5 * qp.psi).clamp(min=1e-2), (0.5 * qp.psi_N).clamp(min=1e-2)
+    v["lam1"], v["lam2"] = half.expand(Bsz, N, n_c).clone(), half.expand(Bsz, N, n_c).clone()
+    v["lamN"], v["lam2N"] = halfN.expand(Bsz, n_cN).clone(), halfN.expand(Bsz, n_cN).clone()
+    return v
+
+
+def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None, alpha: Any = None) -> torch.Tensor:
+    """Mean complementarity t'lam per row (of the point v + alpha * extra when given)."""
+    Bsz = v["x"].shape[0]
+    total, count = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
+    for t, lam, mask in _pairs(v):
+        tt, ll = v[t], v[lam]
+        if extra is not None:
+            a = alpha.reshape(-1, *([1] * (tt.dim() - 1)))
+            tt, ll = tt + a * extra[t], ll + a * extra[lam]
+        total = total + (v[mask] * tt * ll).reshape(Bsz, -1).sum(1)
+        count = count + v[mask].reshape(Bsz, -1).sum(1)
+    return total / count.clamp(min=1.0)
+
+
+@torch.no_grad()
+def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
+    """Solve the stage-wise QP (5) of every row by a Mehrotra predictor-corrector interior point.
+
+    Status per row: ``"solved"`` (scaled residuals of (5b)-(5d), of stationarity and the
+    mean complementarity all <= ``tol``), ``"max_iter"``, ``"infeasible"`` (a fixed or
+    boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
+    constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
+    have converged keep their iterate; the others go on.
+    """
+    v = _start(qp)
+    Bsz = v["x"].shape[0]
+    infeasible = (qp.u_lo > qp.u_hi).expand_as(v["u"]).reshape(Bsz, -1).any(1)
+    scale_p = 1.0 + torch.cat([t.expand(Bsz, *t.shape[1:]).reshape(Bsz, -1).abs() for t in
+                               (qp.x0, qp.c, qp.e, qp.e_N, v["lo"], v["hi"])], 1).amax(1)  # fmt: skip
+    psis = (qp.psi.expand(Bsz, -1), qp.psi_N.expand(Bsz, -1))
+    scale_d = 1.0 + torch.cat([t.expand(Bsz, *t.shape[1:]).reshape(Bsz, -1).abs() for t in
+                               (qp.q, qp.r, qp.qN, *psis)], 1).amax(1)  # fmt: skip
+    done = infeasible.clone()
+    bad = torch.zeros_like(done)
+    it = 0
+    while True:
+        res = _residuals(qp, v)
+        mu = _mu(v)
+        prim = torch.cat([(res[k] * w).reshape(Bsz, -1) for k, w in (("dyn", 1.0), ("p_hi", v["m_hi"]),
+                          ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
+        prim = _rowmax(prim.abs())
+        dual = _rowmax(res["dual"].abs())
+        conv = (prim <= tol * scale_p) & (dual <= tol * scale_d) & (mu <= tol)
+        bad |= ~(torch.isfinite(prim) & torch.isfinite(dual) & torch.isfinite(mu))
+        done |= conv | bad
+        if bool(done.all()) or it == max_iter:
+            break
+        it += 1
+        W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
+        Weff = v["m1"] * W["lam1"] * W["lam2"] / (W["lam1"] + W["lam2"])
+        WeffN = v["mN"] * W["lamN"] * W["lam2N"] / (W["lamN"] + W["lam2N"])
+        CW = qp.C.mT * Weff[..., None, :]  # (B, N, n, n_c)
+        Qt = qp.Q + CW @ qp.C
+        St = qp.S + (qp.D.mT * Weff[..., None, :]) @ qp.C
+        Rt = qp.R + (qp.D.mT * Weff[..., None, :]) @ qp.D + torch.diag_embed(W["z_hi"] + W["z_lo"])
+        QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
+        Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
+        factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+        # predictor (affine scaling), then Mehrotra's corrector on the same factors
+        rc = {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}
+        d_aff = _newton(qp, v, res, rc, factors, W)
+        a_aff = _step(v, d_aff)
+        mu_aff = _mu(v, d_aff, a_aff)
+        sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
+        rc = {lam: v[t] * v[lam] + d_aff[t] * d_aff[lam] - (sigma * mu).reshape(-1, *([1] * (v[t].dim() - 1)))
+              for t, lam, _ in _pairs(v)}  # fmt: skip
+        d = _newton(qp, v, res, rc, factors, W)
+        alpha = 0.995 * _step(v, d)
+        alpha = torch.where(done, 0.0, alpha)
+        for key, dk in d.items():
+            v[key] = v[key] + alpha.reshape(-1, *([1] * (dk.dim() - 1))) * dk
+    status = [
+        "infeasible" if bool(i) else "non_finite" if bool(b) else "solved" if bool(c) else "max_iter"
+        for i, b, c in zip(infeasible.tolist(), bad.tolist(), conv.tolist(), strict=True)
+    ]
+    z = {k: v[k] * v[m] for k, m in (("z_hi", "m_hi"), ("z_lo", "m_lo"))}
+    return OCPSolution(
+        v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
+        v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
+    )  # fmt: skip
+
+
+def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The largest step in (0, 1] that keeps every slack and multiplier nonnegative, per row."""
+    alpha = v["x"].new_ones(v["x"].shape[0])
+    for t, lam, mask in _pairs(v):
+        m = v[mask] > 0
+        alpha = torch.minimum(alpha, torch.minimum(_max_step(v[t], d[t], m), _max_step(v[lam], d[lam], m)))
+    return alpha
+
+
+def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The optimum's active set: (free inputs, soft rows held as equalities, terminal ones).
+
+    An input is free unless fixed (u_lo == u_hi) or at an active bound (multiplier > slack).
+    A soft constraint is an equality C x + D u = e (sigma = 0) when both its multiplier and
+    that of sigma >= 0 exceed their slacks (0 < lam < psi); with sigma > 0 (lam = psi) or
+    inactive it has no curvature and drops out of the KKT system.
+    """
+    free = (qp.u_lo < qp.u_hi).expand_as(sol.u) & ~(sol.z_hi > sol.t_hi) & ~(sol.z_lo > sol.t_lo)
+    eq = (sol.lam > sol.t) & (sol.lam_s > sol.sigma)
+    eqN = (sol.lam_N > sol.t_N) & (sol.lam_sN > sol.sigma_N)
+    return free.to(sol.u.dtype), eq.to(sol.u.dtype), eqN.to(sol.u.dtype)
+
+
+class OCPSensitivity(torch.autograd.Function):
+    """(x, u) of the optimum with the implicit-function derivative of the active-set KKT system.
+
+    ``apply(qp, sol, Fx, Fu, Fdyn, Feq, FeqN)`` returns ``(x (B, N, n) of x_1..x_N, u (B, N, m))``,
+    equal to ``sol``'s; the residual tensors are the KKT conditions of the optimum as functions
+    of the QP data (built with autograd by the caller, their values ~0): stationarity in
+    x_1..x_N (B, N, n) and in the free inputs (B, N, m), the model (B, N, n) and the soft
+    equalities (B, N, n_c), (B, n_cN). Backward: with K the (symmetric) KKT matrix, the
+    gradient of each residual is -K^{-1} [g_x; g_u; 0], one Riccati factorisation and solve
+    (the soft equalities by augmented-Lagrangian sweeps with penalty rho on the same factors,
+    until they hold to 1e-13).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, qp: OCPQP, sol: OCPSolution, *residuals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ctx.qp, ctx.sol = qp, sol
+        return sol.x[:, 1:].clone(), sol.u.clone()
+
+    @staticmethod
+    def backward(ctx: Any, gx: torch.Tensor, gu: torch.Tensor) -> tuple[Any, ...]:
+        qp, sol = ctx.qp, ctx.sol
+        threads = torch.get_num_threads()  # small kernels: one thread (as the MPC's one_thread)
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                a_x, a_u, pi, nu, nuN = kkt_solve(qp, sol, gx, gu)
+        finally:
+            torch.set_num_threads(threads)
+        return None, None, -a_x, -a_u, -pi, -nu, -nuN
+
+
+@torch.no_grad()
+def kkt_solve(
+    qp: OCPQP, sol: OCPSolution, gx: torch.Tensor, gu: torch.Tensor, max_sweeps: int = 30
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Solve K [a; b] = [g_x; g_u; 0] on the optimum's active set: (a_x, a_u, pi, nu, nu_N)."""
+    Bsz = sol.x.shape[0]
+    free, eq, eqN = active_set(sol, qp)
+    gx = torch.zeros_like(sol.x[:, 1:]) if gx is None else gx
+    gu = torch.zeros_like(sol.u) if gu is None else gu
+    H = [qp.Q, qp.S, qp.R, qp.QN]
+    scale = 1.0 + max(float(t.detach().abs().max()) for t in H)
+    rho = 1e4 * scale
+    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
+    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
+    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
+    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
+    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
+    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
+    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
+    q0 = torch.cat([torch.zeros_like(gx[:, :1]), -gx[:, :-1]], 1)
+    b = torch.zeros_like(gx)
+    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
+        q = q0 + (eq * nu) @ qp.C
+        r = -gu + (eq * nu) @ qp.D
+        qN = -gx[:, -1] + (eqN * nuN) @ qp.C_N
+        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, b, free)
+        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du))
+        ceqN = eqN * _cx(qp.C_N, dx[:, -1])
+        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
+        size = 1.0 + dx.abs().amax() + du.abs().amax()
+        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-13 * float(size):
+            break
+    return dx[:, 1:], du * free, pi, nu, nuN
