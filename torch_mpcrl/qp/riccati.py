@@ -325,6 +325,7 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
                                (qp.q, qp.r, qp.qN, *psis)], 1).amax(1)  # fmt: skip
     done = infeasible.clone()
     bad = torch.zeros_like(done)
+    mu_last = torch.full_like(scale_p, torch.inf)[:, None].repeat(1, 3)  # the last three
     it = 0
     while True:
         res = _residuals(qp, v)
@@ -339,26 +340,23 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         if bool(done.all()) or it == max_iter:
             break
         it += 1
-        W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
-        Weff = v["m1"] * W["lam1"] * W["lam2"] / (W["lam1"] + W["lam2"])
-        WeffN = v["mN"] * W["lamN"] * W["lam2N"] / (W["lamN"] + W["lam2N"])
-        CW = qp.C.mT * Weff[..., None, :]  # (B, N, n, n_c)
-        Qt = qp.Q + CW @ qp.C
-        St = qp.S + (qp.D.mT * Weff[..., None, :]) @ qp.C
-        Rt = qp.R + (qp.D.mT * Weff[..., None, :]) @ qp.D + torch.diag_embed(W["z_hi"] + W["z_lo"])
-        QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
-        Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
-        factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+        W, factors = _factor(qp, v)
         # predictor (affine scaling), then Mehrotra's corrector on the same factors
         rc = {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}
         d_aff = _newton(qp, v, res, rc, factors, W)
         a_aff = _step(v, d_aff)
         mu_aff = _mu(v, d_aff, a_aff)
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
-        rc = {lam: v[t] * v[lam] + d_aff[t] * d_aff[lam] - (sigma * mu).reshape(-1, *([1] * (v[t].dim() - 1)))
+        # safeguard: a row whose mean complementarity did not halve in its last three steps after 15
+        # (Mehrotra's heuristic can cycle) takes a centred step without the second-order term
+        slow = (mu > 0.5 * mu_last[:, 0]) & (it > 15)
+        sigma = torch.where(slow, sigma.clamp(min=0.3), sigma)
+        so = (~slow).to(mu.dtype)
+        rc = {lam: v[t] * v[lam] + _b(so, d_aff[t]) * d_aff[t] * d_aff[lam] - _b(sigma * mu, v[t])
               for t, lam, _ in _pairs(v)}  # fmt: skip
         d = _newton(qp, v, res, rc, factors, W)
         alpha = 0.995 * _step(v, d)
+        mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
         for key, dk in d.items():
             v[key] = v[key] + alpha.reshape(-1, *([1] * (dk.dim() - 1))) * dk
@@ -371,6 +369,40 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
         v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
     )  # fmt: skip
+
+
+def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], Any]:
+    """The barrier weights lam / t of each family and the Riccati factors of the Newton system."""
+    Bsz = v["x"].shape[0]
+    W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
+    Weff = v["m1"] * W["lam1"] * W["lam2"] / (W["lam1"] + W["lam2"])
+    WeffN = v["mN"] * W["lamN"] * W["lam2N"] / (W["lamN"] + W["lam2N"])
+    Qt = qp.Q + (qp.C.mT * Weff[..., None, :]) @ qp.C
+    St = qp.S + (qp.D.mT * Weff[..., None, :]) @ qp.C
+    Rt = qp.R + (qp.D.mT * Weff[..., None, :]) @ qp.D + torch.diag_embed(W["z_hi"] + W["z_lo"])
+    QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
+    Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
+    return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+
+
+def _first_step(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
+    """Mehrotra-like start: the full primal Newton step from the first point (it satisfies the model
+    (5b) exactly), then every slack max(its value, 1) and sigma >= 1: an interior point near the
+    solution of the problem with the barrier at t = lam = 1."""
+    W, factors = _factor(qp, v)
+    res = _residuals(qp, v)
+    d = _newton(qp, v, res, {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}, factors, W)
+    v["x"], v["u"], v["pi"] = v["x"] + d["x"], v["u"] + d["u"], v["pi"] + d["pi"]
+    for key in ("sig", "sigN"):
+        v[key] = (v[key] + d[key]).clamp(min=1.0)
+    for key in ("t_hi", "t_lo", "t1", "tN"):
+        v[key] = torch.where(v[{"t_hi": "m_hi", "t_lo": "m_lo", "t1": "m1", "tN": "mN"}[key]] > 0,
+                             (v[key] + d[key]).clamp(min=1.0), v[key])  # fmt: skip
+
+
+def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A per-row (B,) tensor shaped to broadcast against ``like`` (B, ...)."""
+    return row.reshape(-1, *([1] * (like.dim() - 1)))
 
 
 def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tensor:
