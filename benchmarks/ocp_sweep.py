@@ -108,7 +108,8 @@ def make_case(rng: np.random.Generator, infeasible: bool = False) -> Case:
         C, D = rng.standard_normal((n_c, n)), rng.standard_normal((n_c, m)) * (rng.random() < 0.5)
         e, psi = rng.uniform(0.1, 1.0, n_c), rng.uniform(0.5, 20.0, n_c)
         if rng.random() < 0.5:
-            soft = SoftConstraints(C, D, e, psi, rng.standard_normal((1, n)), rng.uniform(0.1, 1.0, 1), rng.uniform(0.5, 20, 1))
+            C_N, e_N, psi_N = rng.standard_normal((1, n)), rng.uniform(0.1, 1.0, 1), rng.uniform(0.5, 20, 1)
+            soft = SoftConstraints(C, D, e, psi, C_N, e_N, psi_N)
         else:
             soft = SoftConstraints(C, D, e, psi)
     mpc = MPC(A0, B0, horizon=N, cost=cost, theta0=theta0, gamma=gamma, c=c0, u_min=np.full(m, -1.5), u_max=umax,
@@ -165,32 +166,32 @@ def _fd(f, h: float) -> float:
 
 
 def derivatives(case: Case, rng: np.random.Generator) -> dict[str, tuple[float, float, float]]:
-    """(autograd, fd at h, fd at h/10) of the directional derivatives, summed over rows."""
+    """(autograd, fd at h = 1e-6, fd at h = 1e-5 or nan) of the directional derivatives, summed over rows.
+
+    The second step size is only tried where autograd and the first disagree.
+    """
     mpc, s, a = case.mpc, case.states, case.actions
     d_th = torch.as_tensor(rng.standard_normal(case.theta.shape[-1]), dtype=DT)
     d_th[-case.m :] *= 0.1
     d_s = torch.as_tensor(rng.standard_normal(s.shape), dtype=DT)
-    out = {}
     fns = {
         "dV/dtheta": lambda th, st: mpc.value(st, th).sum(),
         "dQ/dtheta": lambda th, st: mpc.q_value(st, a, th).sum(),
         "du0/dtheta": lambda th, st: mpc.policy(st, th).sum(),
+        "dV/ds": lambda th, st: mpc.value(st, th).sum(),
     }
+    out = {}
     for name, f in fns.items():
-        th = case.theta.clone().requires_grad_(True)
-        (g,) = torch.autograd.grad(f(th, s), th)
-        ad = float((g * d_th).sum())
+        wrt_s = name == "dV/ds"
+        x = (s if wrt_s else case.theta).clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(f(case.theta, x) if wrt_s else f(x, s), x)
+        d = d_s if wrt_s else d_th
+        ad = float((g * d).sum())
         with torch.no_grad():
-            fd1 = _fd(lambda h: float(f(case.theta + h * d_th, s)), 1e-5)
-            fd2 = _fd(lambda h: float(f(case.theta + h * d_th, s)), 1e-6)
+            at = (lambda h: float(f(case.theta, s + h * d))) if wrt_s else (lambda h: float(f(case.theta + h * d, s)))
+            fd2 = _fd(at, 1e-6)
+            fd1 = _fd(at, 1e-5) if abs(ad - fd2) > 2e-5 * (1 + abs(fd2)) else float("nan")
         out[name] = (ad, fd1, fd2)
-    st = s.clone().requires_grad_(True)
-    (g,) = torch.autograd.grad(mpc.value(st, case.theta).sum(), st)
-    ad = float((g * d_s).sum())
-    with torch.no_grad():
-        fd1 = _fd(lambda h: float(mpc.value(s + h * d_s, case.theta).sum()), 1e-5)
-        fd2 = _fd(lambda h: float(mpc.value(s + h * d_s, case.theta).sum()), 1e-6)
-    out["dV/ds"] = (ad, fd1, fd2)
     return out
 
 
@@ -227,9 +228,11 @@ def run_case(case: Case, rng: np.random.Generator, ref_rows: int) -> tuple[str, 
     unjudged = []
     for name, (ad, fd1, fd2) in derivatives(case, rng).items():
         scale = 1 + abs(fd2)
+        if abs(ad - fd2) <= 2e-5 * scale:
+            continue
         if abs(fd1 - fd2) > 1e-5 * scale:
             unjudged.append(name)  # an active set changes within the step
-        elif abs(ad - fd2) > 2e-5 * scale:
+        else:
             detail.append(f"{name}: autograd {ad} vs fd {fd2}")
     if detail:
         return "failure", "; ".join(detail)

@@ -114,6 +114,8 @@ def stage_qp(
     """(5) of the batch as an :class:`OCPQP` (differentiable in its data) and the constant of (5a)."""
     n, m, N = mpc.n_state, mpc.n_action, mpc.horizon
     W, z_ref, P, x_ref, V0 = qc
+    # z'Wz = z'((W + W')/2)z: the symmetric part is the Hessian, also for a theta that perturbs W unsymmetrically
+    W, P = 0.5 * (W + W.mT), 0.5 * (P + P.mT)
     disc = mpc._discount
     like: dict[str, Any] = dict(dtype=state.dtype, device=state.device)
     H = 2.0 * disc[:N, None, None] * W[:, None]  # (b, N, n+m, n+m)

@@ -44,6 +44,7 @@ __all__ = [
     "riccati_factor",
     "riccati_solve",
     "active_set",
+    "polish",
 ]
 
 
@@ -313,7 +314,8 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
     mean complementarity all <= ``tol``), ``"max_iter"``, ``"infeasible"`` (a fixed or
     boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
     constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
-    have converged keep their iterate; the others go on.
+    have converged keep their iterate; the others go on. The solved rows are then polished on
+    their active set (:func:`polish`).
     """
     v = _start(qp)
     Bsz = v["x"].shape[0]
@@ -365,10 +367,11 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         for i, b, c in zip(infeasible.tolist(), bad.tolist(), conv.tolist(), strict=True)
     ]
     z = {k: v[k] * v[m] for k, m in (("z_hi", "m_hi"), ("z_lo", "m_lo"))}
-    return OCPSolution(
+    sol = OCPSolution(
         v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
         v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
     )  # fmt: skip
+    return polish(qp, sol)
 
 
 def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], Any]:
@@ -383,21 +386,6 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
     Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
     return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
-
-
-def _first_step(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
-    """Mehrotra-like start: the full primal Newton step from the first point (it satisfies the model
-    (5b) exactly), then every slack max(its value, 1) and sigma >= 1: an interior point near the
-    solution of the problem with the barrier at t = lam = 1."""
-    W, factors = _factor(qp, v)
-    res = _residuals(qp, v)
-    d = _newton(qp, v, res, {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}, factors, W)
-    v["x"], v["u"], v["pi"] = v["x"] + d["x"], v["u"] + d["u"], v["pi"] + d["pi"]
-    for key in ("sig", "sigN"):
-        v[key] = (v[key] + d[key]).clamp(min=1.0)
-    for key in ("t_hi", "t_lo", "t1", "tN"):
-        v[key] = torch.where(v[{"t_hi": "m_hi", "t_lo": "m_lo", "t1": "m1", "tN": "mN"}[key]] > 0,
-                             (v[key] + d[key]).clamp(min=1.0), v[key])  # fmt: skip
 
 
 def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -426,6 +414,89 @@ def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor,
     eq = (sol.lam > sol.t) & (sol.lam_s > sol.sigma)
     eqN = (sol.lam_N > sol.t_N) & (sol.lam_sN > sol.sigma_N)
     return free.to(sol.u.dtype), eq.to(sol.u.dtype), eqN.to(sol.u.dtype)
+
+
+@torch.no_grad()
+def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
+    """The optimum of (5) on the interior point's active set, solved exactly; kept per row where it is
+    consistent (the inactive constraints hold, the multipliers have their signs), else the iterate.
+
+    One Riccati factorisation: inputs at an active bound are set to it and fixed, soft constraints
+    with sigma = 0 and 0 < lam < psi are equalities (augmented-Lagrangian sweeps), those with sigma > 0
+    add psi'(C x + D u - e) and drop out of the curvature. The interior point stops at a mean
+    complementarity of ``tol``; its slacks of active constraints are then ~tol / lam, not zero, and
+    the derivatives of :class:`OCPSensitivity` need the optimum itself.
+    """
+    solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
+    if not bool(solved.any()):
+        return sol
+    free, eq, eqN = active_set(sol, qp)
+    lo, hi = qp.u_lo.expand_as(sol.u), qp.u_hi.expand_as(sol.u)
+    at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
+    u = torch.where(at_hi, hi, torch.where(at_lo, lo, sol.u))
+    u = torch.where(lo == hi, lo, u)
+    x = sol.x
+    over = (sol.lam > sol.t) & (eq == 0)  # sigma > 0: lam = psi
+    overN = (sol.lam_N > sol.t_N) & (eqN == 0)
+    lin = over * qp.psi
+    linN = overN * qp.psi_N
+    xk = x[:, :-1]
+    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + lin @ qp.C
+    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + lin @ qp.D
+    gN = _mv(qp.QN, x[:, -1]) + qp.qN + linN @ qp.C_N
+    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
+    req = -eq * (_cx(qp.C, xk) + _cx(qp.D, u) - qp.e)  # C dx + D du = req on the equalities
+    reqN = -eqN * (_cx(qp.C_N, x[:, -1]) - qp.e_N)
+    Bsz = x.shape[0]
+    scale = 1.0 + max(float(t.abs().max()) for t in (qp.Q, qp.S, qp.R, qp.QN))
+    rho = 1e4 * scale
+    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
+    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
+    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
+    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
+    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
+    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
+    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
+    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
+        q = gx + (nu - rho * req) @ qp.C
+        r = gu + (nu - rho * req) @ qp.D
+        qN = gN + (nuN - rho * reqN) @ qp.C_N
+        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, dyn, free)
+        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)) - req
+        ceqN = eqN * _cx(qp.C_N, dx[:, -1]) - reqN
+        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
+        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-14 * float(scale):
+            break
+    x, u = x + dx, u + du * free
+    xk = x[:, :-1]
+    lam = eq * nu + over * qp.psi
+    lamN = eqN * nuN + overN * qp.psi_N
+    cz = _cx(qp.C, xk) + _cx(qp.D, u) - qp.e
+    czN = _cx(qp.C_N, x[:, -1]) - qp.e_N
+    sigma = over * cz.clamp(min=0.0)
+    sigmaN = overN * czN.clamp(min=0.0)
+    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + lam @ qp.D  # + z_hi - z_lo = 0
+    z_hi, z_lo = torch.where(at_hi, -ru, 0.0), torch.where(at_lo, ru, 0.0)
+    fin_hi, fin_lo = torch.isfinite(hi), torch.isfinite(lo)
+    t_hi = torch.where(fin_hi, hi - u, 1.0) * (lo < hi)
+    t_lo = torch.where(fin_lo, u - lo, 1.0) * (lo < hi)
+    t = sigma - cz
+    tN = sigmaN - czN
+    tiny = 1e-9 * (1.0 + x.abs().amax((1, 2)))
+    rows = lambda c: c.reshape(Bsz, -1).all(1)  # noqa: E731
+    ok = solved & rows(torch.isfinite(x)) & rows(torch.isfinite(u))
+    ok &= rows(t_hi >= -tiny[:, None, None]) & rows(t_lo >= -tiny[:, None, None])
+    ok &= rows(t >= -tiny[:, None, None]) & rows(tN >= -tiny[:, None])
+    ok &= rows(z_hi >= -1e-9) & rows(z_lo >= -1e-9)
+    ok &= rows((lam >= -1e-9) & (lam <= qp.psi + 1e-9)) & rows((lamN >= -1e-9) & (lamN <= qp.psi_N + 1e-9))
+    pick = lambda new, old: torch.where(_b(ok, new), new, old)  # noqa: E731
+    return OCPSolution(
+        pick(x, sol.x), pick(u, sol.u), pick(sigma, sol.sigma), pick(sigmaN, sol.sigma_N), pick(pi, sol.pi),
+        pick(z_hi, sol.z_hi), pick(z_lo, sol.z_lo), pick(lam, sol.lam), pick(qp.psi - lam, sol.lam_s),
+        pick(lamN, sol.lam_N), pick(qp.psi_N - lamN, sol.lam_sN), pick(t_hi.clamp(min=0.0), sol.t_hi),
+        pick(t_lo.clamp(min=0.0), sol.t_lo), pick(t.clamp(min=0.0), sol.t), pick(tN.clamp(min=0.0), sol.t_N),
+        sol.status, sol.iterations,
+    )  # fmt: skip
 
 
 class OCPSensitivity(torch.autograd.Function):
