@@ -257,6 +257,8 @@ def main() -> None:
         unjudged += bool(detail) and outcome == "solved_agreeing"
         if outcome in ("failure", "reference_failed"):
             print(f"problem {i} (n={case.n} m={case.m} N={case.N} B={case.states.shape[0]}): {outcome}: {detail}")
+        if (i + 1) % 25 == 0:
+            print(f"after {i + 1} problems ({time.time() - t0:.0f} s): {counts}, unjudged {unjudged}", flush=True)
     print(f"{args.problems} problems in {time.time() - t0:.0f} s: {counts}")
     print(f"  (of the solved, {unjudged} had a derivative left unjudged: finite differences at two steps disagree)")
 

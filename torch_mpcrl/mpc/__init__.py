@@ -11,8 +11,11 @@ Modules, from the top:
   the kernels of :mod:`~torch_mpcrl.mpc._host` (Numba).
 * :mod:`~torch_mpcrl.mpc.layer`: backends "native-layer" and "diffcp", the cvxpy
   program (5) in a ``CvxpyLayer``.
-* :mod:`~torch_mpcrl.mpc.sparse`: backend "sparse", theta in the model (5b) or the
-  bounds (5c)-(5d), (5) reduced per row.
+* :mod:`~torch_mpcrl.mpc.ocp`: backend "ocp" (the default with theta in the model (5b)
+  or the bounds (5c)-(5d)), (5) stage by stage on the Riccati interior point of
+  :mod:`torch_mpcrl.qp.riccati`.
+* :mod:`~torch_mpcrl.mpc.sparse`: backend "sparse" (on request only), (5) reduced per
+  row by a QR of its equalities.
 * :mod:`~torch_mpcrl.mpc.sensitivity`: the envelope-theorem gradients of the value.
 * :mod:`~torch_mpcrl.mpc.problem`: the data types, :class:`MPCSolveError`, input checks
   and :func:`one_thread`.

@@ -12,8 +12,9 @@
 :class:`MPC` checks the problem and the inputs and hands each solve to the path of its
 backend (``MPC.backend``): the structured reduction (:mod:`~torch_mpcrl.mpc.structured`,
 "native"), the cvxpy program in a CvxpyLayer (:mod:`~torch_mpcrl.mpc.layer`,
-"native-layer" and "diffcp") or the per-row sparse form (:mod:`~torch_mpcrl.mpc.sparse`,
-"sparse", theta in the model or bounds). :meth:`MPC.at` gives the
+"native-layer" and "diffcp"), the stage-wise Riccati core (:mod:`~torch_mpcrl.mpc.ocp`,
+"ocp", theta in the model or bounds) or the per-row sparse form (:mod:`~torch_mpcrl.mpc.sparse`,
+"sparse"). :meth:`MPC.at` gives the
 :class:`~torch_mpcrl.mpc.fixed.FixedThetaMPC` of the structured path.
 """
 
@@ -91,15 +92,18 @@ class MPC(torch.nn.Module):
         constant ones above are; soft-constraint right-hand sides ``e`` (B, n_c)
         and ``e_N`` (B, n_cN)); fields left None keep the constant ones.
         With ``model`` or ``bounds`` the constraint matrix of (5) varies with
-        theta, and only backend ``"sparse"`` solves it (:mod:`torch_mpcrl.mpc.sparse`):
-        (5) reduced per row on an orthonormal null-space basis of its equalities, the
-        QPs solved by the batched interior point, the value's gradients by the envelope
-        theorem (with the model's multipliers) and u_0's by the KKT system on the
-        active set, exact as on the other paths; slower than the structured path
-        (no warm start, a QR per row).
-    backend : {None, "native", "native-layer", "diffcp", "sparse"}
+        theta, and backends ``"ocp"`` (the default there) and ``"sparse"`` solve it.
+        ``"ocp"`` (:mod:`torch_mpcrl.mpc.ocp`): (5) stage by stage, every row solved by
+        a batched interior point whose Newton step is a Riccati recursion (O(N)) and
+        polished on its active set; the value's gradients by the envelope theorem (with
+        the model's multipliers, the recursion's costates), u_0's by the KKT system on the
+        active set (one more Riccati solve in the backward pass, for all parameters).
+        ``model(theta)`` may also return stage-varying tensors A (B, N, n, n),
+        B (B, N, n, m), c (B, N, n). A theta given as one vector (p,) is shared by the
+        batch: model, cost and bounds are formed once.
+    backend : {None, "native", "native-layer", "diffcp", "sparse", "ocp"}
         The solver of (5); a requested backend is used or raises ValueError, never
-        swapped. ``None`` (default) chooses: ``"sparse"`` with ``model`` or ``bounds``,
+        swapped. ``None`` (default) chooses: ``"ocp"`` with ``model`` or ``bounds``,
         else ``"native-layer"`` with soft constraints, else ``"native"``;
         ``MPC.backend`` tells the choice.
         ``"native"``: the QP (5) reduced once to its free directions and
@@ -114,8 +118,10 @@ class MPC(torch.nn.Module):
         ``"diffcp"``: cvxpylayers' default backend (Clarabel inside diffcp), the
         reference; its action gradients use ``mode="dense"`` (the default lsqr
         mode gave action gradients 60-140 % off on the cart pendulum).
-        ``"sparse"``: the per-row sparse form (any MPC; the only one for ``model``
-        and ``bounds``).
+        ``"ocp"``: the stage-wise Riccati interior point (any MPC; above).
+        ``"sparse"``: the per-row sparse form (any MPC): a complete QR of each row's
+        equalities, dense KKT; kept on request, ~10x slower than ``"ocp"`` on the
+        Frey benchmark (``benchmarks/frey_core.py``).
     solver_options : dict, optional
         For the native backends: ``tol`` (KKT tolerance, 1e-10), ``max_iter``
         (interior-point iterations, 60) and, for ``"native"``,
@@ -141,8 +147,8 @@ class MPC(torch.nn.Module):
     ValueError
         For inconsistent shapes, a horizon < 1, gamma outside (0, 1], bounds
         with u_min > u_max, an unknown backend, or a backend that cannot solve this
-        MPC (``"native"`` with soft constraints; any but ``"sparse"`` with ``model``
-        or ``bounds``).
+        MPC (``"native"`` with soft constraints; any but ``"ocp"`` or ``"sparse"``
+        with ``model`` or ``bounds``).
 
     Examples
     --------

@@ -55,7 +55,8 @@ def _check(t: object, name: str, shapes: tuple[tuple[int, ...], ...], dtype: tor
 
 
 def model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bounds]:
-    """model(theta) as (b, N, .) stage tensors and bounds(theta), checked (shapes, finiteness, order)."""
+    """model(theta) (5b) as (b, N, .) stage tensors and bounds(theta) (5c)-(5d), checked (shapes,
+    finiteness, order)."""
     n, m, N, b = mpc.n_state, mpc.n_action, mpc.horizon, theta.shape[0]
     if mpc._model_fn is None:
         A, Bm, c = mpc._A[None], mpc._B[None], mpc._c[None]

@@ -41,6 +41,7 @@ __all__ = [
     "OCPSensitivity",
     "solve_ocp",
     "kkt_solve",
+    "RiccatiFactors",
     "riccati_factor",
     "riccati_solve",
     "active_set",
@@ -99,30 +100,38 @@ def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
+class RiccatiFactors(NamedTuple):
+    """What :func:`riccati_solve` needs of one factorisation of the Newton / KKT system of (5)."""
+
+    P: torch.Tensor  #: (B, N+1, n, n), cost-to-go Hessians, P[:, N] = Q_N
+    K: torch.Tensor  #: (B, N, m, n), feedback gains (du = K dx + k)
+    L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
+    Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
+    AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
+
+
 def riccati_factor(
     A: torch.Tensor, Bm: torch.Tensor, Q: torch.Tensor, S: torch.Tensor, R: torch.Tensor, QN: torch.Tensor,
     free: torch.Tensor,
-) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:  # fmt: skip
-    """Backward Riccati recursion of the Newton / KKT system of (5): (P_k, K_k, L_k) for k = 0..N.
+) -> RiccatiFactors:  # fmt: skip
+    """Backward Riccati recursion of the Newton / KKT system of (5) (:class:`RiccatiFactors`).
 
     ``A`` (b, N, n, n), ``Bm`` (b, N, n, m), ``Q``, ``S``, ``R`` (B, N, .), ``QN`` (B, n, n);
     ``free`` (B, N, m) is 1.0 for the inputs that move and 0.0 for those fixed (their step is
-    zero: the masked rows and columns of R_k + B_k'P B_k become the identity). Returns the
-    cost-to-go Hessians P (list of N+1, P[N] = QN), the feedback gains K_k (du = K_k dx + k_k)
-    and the Cholesky factors L_k of the masked R_k + B_k'P_{k+1}B_k. A row whose factor fails
-    gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with R_k positive
-    definite, which the MPC checks).
+    zero: the masked rows and columns of R_k + B_k'P B_k become the identity). A row whose
+    factor fails gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with
+    R_k positive definite, which the MPC checks).
     """
-    N = Q.shape[1]
+    N, n = Q.shape[1], Q.shape[-1]
+    AB = torch.cat([A, Bm], -1)
     P = QN
-    Ps, Ks, Ls = [P] * (N + 1), [P] * N, [P] * N
+    Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
     for k in range(N - 1, -1, -1):
-        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
-        BtP = Bk.mT @ P
-        Re = R[:, k] + BtP @ Bk
-        Se = S[:, k] + BtP @ Ak
+        ABk, Mk = AB[:, k], free[:, k]
+        M = ABk.mT @ P @ ABk  # [[A'PA, A'PB], [B'PA, B'PB]]
+        Re = R[:, k] + M[..., n:, n:]
+        Se = Mk[..., :, None] * (S[:, k] + M[..., n:, :n])
         Re = Mk[..., :, None] * Re * Mk[..., None, :] + torch.diag_embed(1.0 - Mk)
-        Se = Mk[..., :, None] * Se
         L, info = torch.linalg.cholesky_ex(Re)
         if bool((info != 0).any()):
             eps = 1e-10 * (1.0 + Re.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
@@ -130,44 +139,44 @@ def riccati_factor(
                 Re + eps[:, None, None] * torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
             )
         K = -torch.cholesky_solve(Se, L)
-        P = Q[:, k] + Ak.mT @ P @ Ak + Se.mT @ K
+        P = Q[:, k] + M[..., :n, :n] + Se.mT @ K
         P = 0.5 * (P + P.mT)
-        Ps[k], Ks[k], Ls[k] = P, K, L
-    return Ps, Ks, Ls
+        Ps[k], Ks[k], Ls[k], Acl[k] = P, K, L, A[:, k] + Bm[:, k] @ K
+    return RiccatiFactors(torch.stack(Ps, 1), torch.stack(Ks, 1), Ls, Acl, AB)
 
 
 def riccati_solve(
-    factors: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
-    A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor, b: torch.Tensor,
-    free: torch.Tensor,
+    factors: RiccatiFactors, A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor,
+    b: torch.Tensor, free: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """The Newton / KKT step of (5) on the factors of :func:`riccati_factor`: (dx, du, pi).
 
     Minimises sum_k 1/2 [dx;du]'H_k[dx;du] + q_k'dx_k + r_k'du_k + 1/2 dx_N'Q_N dx_N + q_N'dx_N
     subject to dx_0 = 0, dx_{k+1} = A_k dx_k + B_k du_k + b_k (5b; b_k = the model's residual
-    A_k x_k + B_k u_k + c_k - x_{k+1} in the interior point, so that a full step satisfies it) and du = 0 where ``free``
-    is 0; pi_k (B, N, n) are the multipliers of the model (the costates, P_{k+1} dx_{k+1} + p_{k+1}).
+    A_k x_k + B_k u_k + c_k - x_{k+1} in the interior point, so that a full step satisfies it)
+    and du = 0 where ``free`` is 0; pi_k (B, N, n) are the multipliers of the model (the
+    costates, P_{k+1} dx_{k+1} + p_{k+1}).
     """
-    Ps, Ks, Ls = factors
-    N = q.shape[1]
+    P, K, AB = factors.P, factors.K, factors.AB
+    N, n = q.shape[1], q.shape[-1]
     p = qN
     ps, kff = [p] * (N + 1), [p] * N
     for k in range(N - 1, -1, -1):
-        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
-        w = _mv(Ps[k + 1], b[:, k]) + p
-        ge = Mk * (r[:, k] + _mv(Bk.mT, w))
-        kk = -torch.cholesky_solve(ge.unsqueeze(-1), Ls[k]).squeeze(-1)
-        p = q[:, k] + _mv(Ak.mT, w) + _mv(Ks[k].mT, ge)
-        ps[k], kff[k] = p, kk
+        w = _mv(P[:, k + 1], b[:, k]) + p
+        abw = _mv(AB[:, k].mT, w)  # [A'w; B'w]
+        ge = free[:, k] * (r[:, k] + abw[..., n:])
+        kff[k] = -torch.cholesky_solve(ge.unsqueeze(-1), factors.L[k]).squeeze(-1)
+        p = q[:, k] + abw[..., :n] + _mv(K[:, k].mT, ge)
+        ps[k] = p
+    kk = torch.stack(kff, 1)
+    drift = _mv(Bm, kk) + b  # B_k k_k + b_k
     dx = [torch.zeros_like(qN)]
-    du, pi = [], []
     for k in range(N):
-        duk = _mv(Ks[k], dx[k]) + kff[k]
-        nxt = _mv(A[:, k], dx[k]) + _mv(Bm[:, k], duk) + b[:, k]
-        du.append(duk)
-        dx.append(nxt)
-        pi.append(_mv(Ps[k + 1], nxt) + ps[k + 1])
-    return torch.stack(dx, 1), torch.stack(du, 1), torch.stack(pi, 1)
+        dx.append(_mv(factors.Acl[k], dx[k]) + drift[:, k])
+    X = torch.stack(dx, 1)
+    du = _mv(K, X[:, :-1]) + kk
+    pi = _mv(P[:, 1:], X[:, 1:]) + torch.stack(ps[1:], 1)
+    return X, du, pi
 
 
 def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -318,6 +327,7 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
     their active set (:func:`polish`).
     """
     v = _start(qp)
+    _mehrotra_start(qp, v)
     Bsz = v["x"].shape[0]
     infeasible = (qp.u_lo > qp.u_hi).expand_as(v["u"]).reshape(Bsz, -1).any(1)
     scale_p = 1.0 + torch.cat([t.expand(Bsz, *t.shape[1:]).reshape(Bsz, -1).abs() for t in
@@ -374,7 +384,7 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
     return polish(qp, sol)
 
 
-def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], Any]:
+def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], RiccatiFactors]:
     """The barrier weights lam / t of each family and the Riccati factors of the Newton system."""
     Bsz = v["x"].shape[0]
     W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
@@ -386,6 +396,39 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
     Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
     return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+
+
+def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
+    """Mehrotra's starting point (as in OOQP): the full affine Newton step from ``_start``'s point
+    for the primal variables (it satisfies the model (5b)), slacks and multipliers shifted per row
+    to be positive and then balanced (each by half their complementarity over the other's sum)."""
+    W, factors = _factor(qp, v)
+    res = _residuals(qp, v)
+    d = _newton(qp, v, res, {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}, factors, W)
+    for key in ("x", "u", "pi"):
+        v[key] = v[key] + d[key]
+    pairs = _pairs(v)
+    new = {k: v[k] + d[k] for t, lam, _ in pairs for k in (t, lam)}
+    Bsz = v["x"].shape[0]
+    low_t, low_l = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
+    for t, lam, mask in pairs:
+        m = v[mask] > 0
+        low_t = torch.maximum(low_t, _rowmax(torch.where(m, -new[t], 0.0).reshape(Bsz, -1)))
+        low_l = torch.maximum(low_l, _rowmax(torch.where(m, -new[lam], 0.0).reshape(Bsz, -1)))
+    shift_t, shift_l = 1.5 * low_t + 1e-2, 1.5 * low_l + 1e-2
+    tl, st, sl = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
+    for t, lam, mask in pairs:
+        m = v[mask]
+        tt, ll = new[t] + _b(shift_t, new[t]), new[lam] + _b(shift_l, new[lam])
+        new[t], new[lam] = tt, ll
+        tl = tl + (m * tt * ll).reshape(Bsz, -1).sum(1)
+        st = st + (m * tt).reshape(Bsz, -1).sum(1)
+        sl = sl + (m * ll).reshape(Bsz, -1).sum(1)
+    dt, dl = 0.5 * tl / sl.clamp(min=1e-300), 0.5 * tl / st.clamp(min=1e-300)
+    for t, lam, mask in pairs:
+        m = v[mask] > 0
+        v[t] = torch.where(m, new[t] + _b(dt, new[t]), v[t])
+        v[lam] = torch.where(m, new[lam] + _b(dl, new[lam]), v[lam])
 
 
 def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -403,7 +446,7 @@ def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tenso
 
 
 def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The optimum's active set: (free inputs, soft rows held as equalities, terminal ones).
+    """The optimum's active set of (5c)-(5d): (free inputs, soft rows held as equalities, terminal ones).
 
     An input is free unless fixed (u_lo == u_hi) or at an active bound (multiplier > slack).
     A soft constraint is an equality C x + D u = e (sigma = 0) when both its multiplier and
@@ -534,7 +577,11 @@ class OCPSensitivity(torch.autograd.Function):
 def kkt_solve(
     qp: OCPQP, sol: OCPSolution, gx: torch.Tensor, gu: torch.Tensor, max_sweeps: int = 30
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Solve K [a; b] = [g_x; g_u; 0] on the optimum's active set: (a_x, a_u, pi, nu, nu_N)."""
+    """Solve K [a; b] = [g_x; g_u; 0] on the optimum's active set: (a_x, a_u, pi, nu, nu_N).
+
+    K is the KKT matrix of (5) (or (7)) on the active set; -a is the adjoint of the optimum's
+    inputs (6) and states, used by :class:`OCPSensitivity`.
+    """
     Bsz = sol.x.shape[0]
     free, eq, eqN = active_set(sol, qp)
     gx = torch.zeros_like(sol.x[:, 1:]) if gx is None else gx
