@@ -226,7 +226,11 @@ def run_case(case: Case, rng: np.random.Generator, ref_rows: int) -> tuple[str, 
         if np.abs(sol.action[row].numpy() - u_ref).max() > 1e-5 * (1 + np.abs(u_ref).max()):
             detail.append(f"u0 row {row}: {sol.action[row].numpy()} vs {u_ref}")
     unjudged = []
-    for name, (ad, fd1, fd2) in derivatives(case, rng).items():
+    try:
+        found = derivatives(case, rng)
+    except MPCSolveError as e:  # a solve at a finite-difference point
+        return "failure", f"MPCSolveError in the derivatives: {e}"
+    for name, (ad, fd1, fd2) in found.items():
         scale = 1 + abs(fd2)
         if abs(ad - fd2) <= 2e-5 * scale:
             continue
