@@ -17,7 +17,8 @@ Run: ``PYTHONPATH=. python benchmarks/frey_core.py [--repeats 5]``. It times, in
 on one thread, the nominal solve (``mpc.policy`` under no_grad) and the solve + backward of sum(u_0)
 w.r.t. the 248 parameters for backend "ocp" (the new core) and backend "sparse" (the per-row QR path),
 at umax 1e4 and 1, and prints the median ms, the load (``os.getloadavg``), whether every row solved,
-and the largest difference of u_0 and of the adjoint between the two backends.
+and the largest difference of u_0 and of the adjoint between the two backends (H's (i, j) and (j, i)
+entries averaged: only their sum is defined).
 """
 
 from __future__ import annotations
@@ -100,6 +101,15 @@ def _run(mpc: MPC, states: torch.Tensor, adjoint: bool) -> tuple[float, np.ndarr
     return time.perf_counter() - t0, out[0], out[1], "all rows solved"
 
 
+def _sym(g: np.ndarray) -> np.ndarray:
+    """The adjoint with H's (i, j) and (j, i) entries averaged: only their sum is defined, since
+    z'Hz depends on H + H' (backend "ocp" splits it evenly, "sparse" does not)."""
+    g = g.copy()
+    H = g[NX * NX + NX * NU + NX :].reshape(NZ, NZ)
+    g[NX * NX + NX * NU + NX :] = (0.5 * (H + H.T)).reshape(-1)
+    return g
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -128,8 +138,8 @@ def main() -> None:
         if len(backends) == 2:
             (u1, g1, _), (u2, g2, _) = last[(backends[0], True)], last[(backends[1], True)]
             du = float(np.abs(u1 - u2).max())
-            dg = float(np.abs(g1 - g2).max()) if g1 is not None and g2 is not None else float("nan")
-            print(f"  max |u0 difference| {du:.2e}, max |adjoint difference| {dg:.2e}")
+            dg = float(np.abs(_sym(g1) - _sym(g2)).max()) if g1 is not None and g2 is not None else float("nan")
+            print(f"  max |u0 difference| {du:.2e}, max |adjoint difference| {dg:.2e} (H's entries symmetrised)")
 
 
 if __name__ == "__main__":

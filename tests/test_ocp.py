@@ -17,7 +17,7 @@ import torch
 
 from torch_mpcrl import MPC, Bounds, LinearModel, QuadraticCost, SoftConstraints
 from torch_mpcrl.qp import OCPQP, active_set, solve_ocp
-from torch_mpcrl.qp import riccati as riccati_module
+from torch_mpcrl.qp import ocp_kkt as riccati_module
 
 DT = torch.float64
 ROOT = Path(__file__).resolve().parents[1]

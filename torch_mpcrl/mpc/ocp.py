@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torch_mpcrl.mpc.problem import Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, _check_finite
-from torch_mpcrl.qp import OCPQP, OCPSensitivity, OCPSolution, active_set, solve_ocp
+from torch_mpcrl.qp import OCPQP, OCPSensitivity, OCPSolution, active_set, polish, solve_ocp
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
@@ -229,7 +229,7 @@ def solve_ocp_path(
     qp, const = stage_qp(mpc, qc, model, bounds, state, lo, hi)
     data = OCPQP(*(t.detach() for t in qp))
     opts = mpc.solver_options
-    sol = _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc)
+    sol = polish(data, _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc))
     failed = [i for i, s in enumerate(sol.status) if s != "solved"]
     if failed:
         mpc.solver_stats["failures"] += 1

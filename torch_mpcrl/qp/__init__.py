@@ -16,8 +16,10 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
   :func:`daqp_active_set` (the compiled cold solve) and :func:`active_order`.
 * :mod:`~torch_mpcrl.qp.riccati`: :func:`solve_ocp`, the batched interior point for the
   stage-wise (OCP-structured) QP :class:`OCPQP` whose Newton step is a Riccati recursion
-  (:func:`riccati_factor`, :func:`riccati_solve`), and :class:`OCPSensitivity`, the
-  implicit-function derivative of its optimum on the active set (:func:`kkt_solve`).
+  (:func:`riccati_factor`, :func:`riccati_solve`).
+* :mod:`~torch_mpcrl.qp.ocp_kkt`: :func:`polish` (that QP solved exactly on its active set)
+  and :class:`OCPSensitivity`, the implicit-function derivative of its optimum on the
+  active set (:func:`kkt_solve`).
 * :mod:`~torch_mpcrl.qp._cvxpylayers`: the one module that imports cvxpylayers' private
   names (:data:`SUPPORTED` says which release), with :func:`native_layer_call`.
 * :mod:`~torch_mpcrl.qp.base`: :class:`QPSolveError`, :data:`STATUS`, :func:`bmv` and
@@ -32,16 +34,8 @@ from torch_mpcrl.qp.active_set import active_order, daqp_active_set, solve_activ
 from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
-from torch_mpcrl.qp.riccati import (
-    OCPQP,
-    OCPSensitivity,
-    OCPSolution,
-    active_set,
-    kkt_solve,
-    riccati_factor,
-    riccati_solve,
-    solve_ocp,
-)
+from torch_mpcrl.qp.ocp_kkt import OCPSensitivity, active_set, kkt_solve, polish
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, riccati_factor, riccati_solve, solve_ocp
 
 __all__ = [
     "NativeQP",
@@ -66,4 +60,6 @@ __all__ = [
     "riccati_factor",
     "riccati_solve",
     "active_set",
+    "polish",
+    "RiccatiFactors",
 ]

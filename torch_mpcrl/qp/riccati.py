@@ -17,7 +17,8 @@ backward Riccati recursion and a forward rollout (:func:`riccati_factor`,
 (Cholesky factors of (B, m, m) matrices), on any device. The predictor and the corrector
 share one factorisation. The costates of the recursion are the model's multipliers.
 
-:class:`OCPSensitivity` is the exact derivative of the optimum (x, u) by the implicit
+:mod:`torch_mpcrl.qp.ocp_kkt` holds :func:`polish` and :class:`OCPSensitivity`, the exact
+derivative of the optimum (x, u) by the implicit
 function theorem on the KKT system of the optimum's active set (7)-(6): active input
 bounds and fixed inputs are masked out of the Riccati recursion per row and stage, soft
 constraints that hold with sigma = 0 and a multiplier strictly between 0 and psi are
@@ -35,18 +36,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-__all__ = [
-    "OCPQP",
-    "OCPSolution",
-    "OCPSensitivity",
-    "solve_ocp",
-    "kkt_solve",
-    "RiccatiFactors",
-    "riccati_factor",
-    "riccati_solve",
-    "active_set",
-    "polish",
-]
+__all__ = ["OCPQP", "OCPSolution", "solve_ocp", "RiccatiFactors", "riccati_factor", "riccati_solve"]
 
 
 class OCPQP(NamedTuple):
@@ -97,7 +87,24 @@ class OCPSolution(NamedTuple):
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product."""
+    if M.dim() == 3 and M.shape[0] == 1 and v.dim() == 2:
+        return v @ M[0].mT
     return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _rmul(X: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """X @ M for X (B, r, c) and M (b, c, s), b = 1 (shared: one product) or B."""
+    if M.shape[0] == 1 and X.shape[0] > 1:
+        return (X.reshape(-1, X.shape[-1]) @ M[0]).reshape(*X.shape[:-1], M.shape[-1])
+    return X @ M
+
+
+def _lmul(M: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """M @ X for M (b, r, c) and X (B, c, s), b = 1 (shared: one product) or B."""
+    if M.shape[0] == 1 and X.shape[0] > 1:
+        return _rmul(X.mT, M.mT).mT
+    return M @ X
 
 
 class RiccatiFactors(NamedTuple):
@@ -128,7 +135,7 @@ def riccati_factor(
     Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
     for k in range(N - 1, -1, -1):
         ABk, Mk = AB[:, k], free[:, k]
-        M = ABk.mT @ P @ ABk  # [[A'PA, A'PB], [B'PA, B'PB]]
+        M = _lmul(ABk.mT, _rmul(P, ABk))  # [[A'PA, A'PB], [B'PA, B'PB]]
         Re = R[:, k] + M[..., n:, n:]
         Se = Mk[..., :, None] * (S[:, k] + M[..., n:, :n])
         Re = Mk[..., :, None] * Re * Mk[..., None, :] + torch.diag_embed(1.0 - Mk)
@@ -141,7 +148,7 @@ def riccati_factor(
         K = -torch.cholesky_solve(Se, L)
         P = Q[:, k] + M[..., :n, :n] + Se.mT @ K
         P = 0.5 * (P + P.mT)
-        Ps[k], Ks[k], Ls[k], Acl[k] = P, K, L, A[:, k] + Bm[:, k] @ K
+        Ps[k], Ks[k], Ls[k], Acl[k] = P, K, L, A[:, k] + _lmul(Bm[:, k], K)
     return RiccatiFactors(torch.stack(Ps, 1), torch.stack(Ks, 1), Ls, Acl, AB)
 
 
@@ -323,8 +330,8 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
     mean complementarity all <= ``tol``), ``"max_iter"``, ``"infeasible"`` (a fixed or
     boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
     constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
-    have converged keep their iterate; the others go on. The solved rows are then polished on
-    their active set (:func:`polish`).
+    have converged keep their iterate; the others go on. :func:`torch_mpcrl.qp.polish` then
+    solves the solved rows exactly on their active set.
     """
     v = _start(qp)
     _mehrotra_start(qp, v)
@@ -381,7 +388,7 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
         v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
     )  # fmt: skip
-    return polish(qp, sol)
+    return sol
 
 
 def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], RiccatiFactors]:
@@ -443,170 +450,3 @@ def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tenso
         m = v[mask] > 0
         alpha = torch.minimum(alpha, torch.minimum(_max_step(v[t], d[t], m), _max_step(v[lam], d[lam], m)))
     return alpha
-
-
-def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The optimum's active set of (5c)-(5d): (free inputs, soft rows held as equalities, terminal ones).
-
-    An input is free unless fixed (u_lo == u_hi) or at an active bound (multiplier > slack).
-    A soft constraint is an equality C x + D u = e (sigma = 0) when both its multiplier and
-    that of sigma >= 0 exceed their slacks (0 < lam < psi); with sigma > 0 (lam = psi) or
-    inactive it has no curvature and drops out of the KKT system.
-    """
-    free = (qp.u_lo < qp.u_hi).expand_as(sol.u) & ~(sol.z_hi > sol.t_hi) & ~(sol.z_lo > sol.t_lo)
-    eq = (sol.lam > sol.t) & (sol.lam_s > sol.sigma)
-    eqN = (sol.lam_N > sol.t_N) & (sol.lam_sN > sol.sigma_N)
-    return free.to(sol.u.dtype), eq.to(sol.u.dtype), eqN.to(sol.u.dtype)
-
-
-@torch.no_grad()
-def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
-    """The optimum of (5) on the interior point's active set, solved exactly; kept per row where it is
-    consistent (the inactive constraints hold, the multipliers have their signs), else the iterate.
-
-    One Riccati factorisation: inputs at an active bound are set to it and fixed, soft constraints
-    with sigma = 0 and 0 < lam < psi are equalities (augmented-Lagrangian sweeps), those with sigma > 0
-    add psi'(C x + D u - e) and drop out of the curvature. The interior point stops at a mean
-    complementarity of ``tol``; its slacks of active constraints are then ~tol / lam, not zero, and
-    the derivatives of :class:`OCPSensitivity` need the optimum itself.
-    """
-    solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
-    if not bool(solved.any()):
-        return sol
-    free, eq, eqN = active_set(sol, qp)
-    lo, hi = qp.u_lo.expand_as(sol.u), qp.u_hi.expand_as(sol.u)
-    at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
-    u = torch.where(at_hi, hi, torch.where(at_lo, lo, sol.u))
-    u = torch.where(lo == hi, lo, u)
-    x = sol.x
-    over = (sol.lam > sol.t) & (eq == 0)  # sigma > 0: lam = psi
-    overN = (sol.lam_N > sol.t_N) & (eqN == 0)
-    lin = over * qp.psi
-    linN = overN * qp.psi_N
-    xk = x[:, :-1]
-    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + lin @ qp.C
-    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + lin @ qp.D
-    gN = _mv(qp.QN, x[:, -1]) + qp.qN + linN @ qp.C_N
-    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
-    req = -eq * (_cx(qp.C, xk) + _cx(qp.D, u) - qp.e)  # C dx + D du = req on the equalities
-    reqN = -eqN * (_cx(qp.C_N, x[:, -1]) - qp.e_N)
-    Bsz = x.shape[0]
-    scale = 1.0 + max(float(t.abs().max()) for t in (qp.Q, qp.S, qp.R, qp.QN))
-    rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
-    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
-    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
-    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = gx + (nu - rho * req) @ qp.C
-        r = gu + (nu - rho * req) @ qp.D
-        qN = gN + (nuN - rho * reqN) @ qp.C_N
-        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, dyn, free)
-        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)) - req
-        ceqN = eqN * _cx(qp.C_N, dx[:, -1]) - reqN
-        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
-        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-14 * float(scale):
-            break
-    x, u = x + dx, u + du * free
-    xk = x[:, :-1]
-    lam = eq * nu + over * qp.psi
-    lamN = eqN * nuN + overN * qp.psi_N
-    cz = _cx(qp.C, xk) + _cx(qp.D, u) - qp.e
-    czN = _cx(qp.C_N, x[:, -1]) - qp.e_N
-    sigma = over * cz.clamp(min=0.0)
-    sigmaN = overN * czN.clamp(min=0.0)
-    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + lam @ qp.D  # + z_hi - z_lo = 0
-    z_hi, z_lo = torch.where(at_hi, -ru, 0.0), torch.where(at_lo, ru, 0.0)
-    fin_hi, fin_lo = torch.isfinite(hi), torch.isfinite(lo)
-    t_hi = torch.where(fin_hi, hi - u, 1.0) * (lo < hi)
-    t_lo = torch.where(fin_lo, u - lo, 1.0) * (lo < hi)
-    t = sigma - cz
-    tN = sigmaN - czN
-    tiny = 1e-9 * (1.0 + x.abs().amax((1, 2)))
-    rows = lambda c: c.reshape(Bsz, -1).all(1)  # noqa: E731
-    ok = solved & rows(torch.isfinite(x)) & rows(torch.isfinite(u))
-    ok &= rows(t_hi >= -tiny[:, None, None]) & rows(t_lo >= -tiny[:, None, None])
-    ok &= rows(t >= -tiny[:, None, None]) & rows(tN >= -tiny[:, None])
-    ok &= rows(z_hi >= -1e-9) & rows(z_lo >= -1e-9)
-    ok &= rows((lam >= -1e-9) & (lam <= qp.psi + 1e-9)) & rows((lamN >= -1e-9) & (lamN <= qp.psi_N + 1e-9))
-    pick = lambda new, old: torch.where(_b(ok, new), new, old)  # noqa: E731
-    return OCPSolution(
-        pick(x, sol.x), pick(u, sol.u), pick(sigma, sol.sigma), pick(sigmaN, sol.sigma_N), pick(pi, sol.pi),
-        pick(z_hi, sol.z_hi), pick(z_lo, sol.z_lo), pick(lam, sol.lam), pick(qp.psi - lam, sol.lam_s),
-        pick(lamN, sol.lam_N), pick(qp.psi_N - lamN, sol.lam_sN), pick(t_hi.clamp(min=0.0), sol.t_hi),
-        pick(t_lo.clamp(min=0.0), sol.t_lo), pick(t.clamp(min=0.0), sol.t), pick(tN.clamp(min=0.0), sol.t_N),
-        sol.status, sol.iterations,
-    )  # fmt: skip
-
-
-class OCPSensitivity(torch.autograd.Function):
-    """(x, u) of the optimum with the implicit-function derivative of the active-set KKT system.
-
-    ``apply(qp, sol, Fx, Fu, Fdyn, Feq, FeqN)`` returns ``(x (B, N, n) of x_1..x_N, u (B, N, m))``,
-    equal to ``sol``'s; the residual tensors are the KKT conditions of the optimum as functions
-    of the QP data (built with autograd by the caller, their values ~0): stationarity in
-    x_1..x_N (B, N, n) and in the free inputs (B, N, m), the model (B, N, n) and the soft
-    equalities (B, N, n_c), (B, n_cN). Backward: with K the (symmetric) KKT matrix, the
-    gradient of each residual is -K^{-1} [g_x; g_u; 0], one Riccati factorisation and solve
-    (the soft equalities by augmented-Lagrangian sweeps with penalty rho on the same factors,
-    until they hold to 1e-13).
-    """
-
-    @staticmethod
-    def forward(ctx: Any, qp: OCPQP, sol: OCPSolution, *residuals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        ctx.qp, ctx.sol = qp, sol
-        return sol.x[:, 1:].clone(), sol.u.clone()
-
-    @staticmethod
-    def backward(ctx: Any, gx: torch.Tensor, gu: torch.Tensor) -> tuple[Any, ...]:
-        qp, sol = ctx.qp, ctx.sol
-        threads = torch.get_num_threads()  # small kernels: one thread (as the MPC's one_thread)
-        torch.set_num_threads(1)
-        try:
-            with torch.no_grad():
-                a_x, a_u, pi, nu, nuN = kkt_solve(qp, sol, gx, gu)
-        finally:
-            torch.set_num_threads(threads)
-        return None, None, -a_x, -a_u, -pi, -nu, -nuN
-
-
-@torch.no_grad()
-def kkt_solve(
-    qp: OCPQP, sol: OCPSolution, gx: torch.Tensor, gu: torch.Tensor, max_sweeps: int = 30
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Solve K [a; b] = [g_x; g_u; 0] on the optimum's active set: (a_x, a_u, pi, nu, nu_N).
-
-    K is the KKT matrix of (5) (or (7)) on the active set; -a is the adjoint of the optimum's
-    inputs (6) and states, used by :class:`OCPSensitivity`.
-    """
-    Bsz = sol.x.shape[0]
-    free, eq, eqN = active_set(sol, qp)
-    gx = torch.zeros_like(sol.x[:, 1:]) if gx is None else gx
-    gu = torch.zeros_like(sol.u) if gu is None else gu
-    H = [qp.Q, qp.S, qp.R, qp.QN]
-    scale = 1.0 + max(float(t.detach().abs().max()) for t in H)
-    rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
-    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
-    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
-    q0 = torch.cat([torch.zeros_like(gx[:, :1]), -gx[:, :-1]], 1)
-    b = torch.zeros_like(gx)
-    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = q0 + (eq * nu) @ qp.C
-        r = -gu + (eq * nu) @ qp.D
-        qN = -gx[:, -1] + (eqN * nuN) @ qp.C_N
-        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, b, free)
-        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du))
-        ceqN = eqN * _cx(qp.C_N, dx[:, -1])
-        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
-        size = 1.0 + dx.abs().amax() + du.abs().amax()
-        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-13 * float(size):
-            break
-    return dx[:, 1:], du * free, pi, nu, nuN
