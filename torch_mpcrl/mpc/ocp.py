@@ -178,7 +178,8 @@ def _kkt_residuals(
 
 
 def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC) -> OCPSolution:
-    """solve_ocp, and once more with four times the iterations for rows that ran out of them."""
+    """solve_ocp, and once more, centred (``centring=0.1``, no Mehrotra correction) with four times
+    the iterations, for rows that ran out of them."""
     sol = solve_ocp(qp, tol, max_iter)
     again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
     if not again:
@@ -188,7 +189,7 @@ def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC) -> OCPSolution:
     idx = torch.as_tensor(again, device=qp.x0.device)
     sub = OCPQP(*(t[idx] if t.dim() > 0 and t.shape[0] == Bsz and name not in ("C", "D", "psi", "C_N", "psi_N")
                   else t for name, t in zip(OCPQP._fields, qp, strict=True)))  # fmt: skip
-    sol2 = solve_ocp(sub, tol, 4 * max_iter)
+    sol2 = solve_ocp(sub, tol, 4 * max_iter, centring=0.1)
     fields = []
     for t, t2 in zip(sol[:-2], sol2[:-2], strict=True):
         fields.append(t.index_copy(0, idx, t2))

@@ -323,15 +323,17 @@ def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None
 
 
 @torch.no_grad()
-def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
+def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0) -> OCPSolution:
     """Solve the stage-wise QP (5) of every row by a Mehrotra predictor-corrector interior point.
 
-    Status per row: ``"solved"`` (scaled residuals of (5b)-(5d), of stationarity and the
-    mean complementarity all <= ``tol``), ``"max_iter"``, ``"infeasible"`` (a fixed or
+    Status per row: ``"solved"`` (the residuals of (5b)-(5d), of stationarity and the mean
+    complementarity all <= ``tol`` relative to the size of their terms), ``"max_iter"``, ``"infeasible"`` (a fixed or
     boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
     constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
-    have converged keep their iterate; the others go on. :func:`torch_mpcrl.qp.polish` then
-    solves the solved rows exactly on their active set.
+    have converged keep their iterate; the others go on. ``centring`` > 0 makes every step
+    a centred one (sigma >= ``centring``, no second-order correction): slower, the retry for
+    rows on which Mehrotra's heuristic stalls. :func:`torch_mpcrl.qp.polish` then solves the
+    solved rows exactly on their active set.
     """
     v = _start(qp)
     _mehrotra_start(qp, v)
@@ -353,7 +355,12 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
                           ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
         prim = _rowmax(prim.abs())
         dual = _rowmax(res["dual"].abs())
-        conv = (prim <= tol * scale_p) & (dual <= tol * scale_d) & (mu <= tol)
+        # relative to the size of the terms in each residual (states far from the origin and
+        # unstable models make them large, and the round-off floor with them)
+        flat = lambda *ts: torch.cat([t.reshape(Bsz, -1).abs() for t in ts], 1)  # noqa: E731
+        sp = torch.maximum(scale_p, 1.0 + _rowmax(flat(v["x"], v["u"], v["sig"], v["sigN"])))
+        sd = torch.maximum(scale_d, 1.0 + _rowmax(flat(res["gx"], res["gu"], res["gN"], v["pi"])))
+        conv = (prim <= tol * sp) & (dual <= tol * sd) & (mu <= tol * sp)
         bad |= ~(torch.isfinite(prim) & torch.isfinite(dual) & torch.isfinite(mu))
         done |= conv | bad
         if bool(done.all()) or it == max_iter:
@@ -368,8 +375,8 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
         # safeguard: a row whose mean complementarity did not halve in its last three steps after 15
         # (Mehrotra's heuristic can cycle) takes a centred step without the second-order term
-        slow = (mu > 0.5 * mu_last[:, 0]) & (it > 15)
-        sigma = torch.where(slow, sigma.clamp(min=0.3), sigma)
+        slow = ((mu > 0.5 * mu_last[:, 0]) & (it > 15)) | (centring > 0)
+        sigma = torch.where(slow, sigma.clamp(min=centring if centring > 0 else 0.3), sigma)
         so = (~slow).to(mu.dtype)
         rc = {lam: v[t] * v[lam] + _b(so, d_aff[t]) * d_aff[t] * d_aff[lam] - _b(sigma * mu, v[t])
               for t, lam, _ in _pairs(v)}  # fmt: skip
