@@ -334,6 +334,20 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float
     a centred one (sigma >= ``centring``, no second-order correction): slower, the retry for
     rows on which Mehrotra's heuristic stalls. :func:`torch_mpcrl.qp.polish` then solves the
     solved rows exactly on their active set.
+
+    Examples
+    --------
+    >>> import torch
+    >>> one = lambda *shape: torch.ones(*shape, dtype=torch.float64)
+    >>> N = 3  # x+ = x + u, cost x^2 + u^2, |u| <= 0.5, x_0 = 2: the bound binds at k = 0
+    >>> qp = OCPQP(A=one(1, N, 1, 1), B=one(1, N, 1, 1), c=0 * one(1, N, 1), Q=2 * one(1, N, 1, 1),
+    ...            S=0 * one(1, N, 1, 1), R=2 * one(1, N, 1, 1), q=0 * one(1, N, 1), r=0 * one(1, N, 1),
+    ...            QN=2 * one(1, 1, 1), qN=0 * one(1, 1), x0=2 * one(1, 1), u_lo=-0.5 * one(1, N, 1),
+    ...            u_hi=0.5 * one(1, N, 1), C=one(0, 1), D=one(0, 1), e=one(1, N, 0), psi=one(0),
+    ...            C_N=one(0, 1), e_N=one(1, 0), psi_N=one(0))
+    >>> sol = solve_ocp(qp)
+    >>> sol.status, round(float(sol.u[0, 0, 0]), 6)
+    (['solved'], -0.5)
     """
     v = _start(qp)
     _mehrotra_start(qp, v)
