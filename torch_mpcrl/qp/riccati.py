@@ -17,7 +17,8 @@ backward Riccati recursion and a forward rollout (:func:`riccati_factor`,
 (Cholesky factors of (B, m, m) matrices), on any device. The predictor and the corrector
 share one factorisation. The costates of the recursion are the model's multipliers.
 
-:class:`OCPSensitivity` is the exact derivative of the optimum (x, u) by the implicit
+:mod:`torch_mpcrl.qp.ocp_kkt` holds :func:`polish` and :class:`OCPSensitivity`, the exact
+derivative of the optimum (x, u) by the implicit
 function theorem on the KKT system of the optimum's active set (7)-(6): active input
 bounds and fixed inputs are masked out of the Riccati recursion per row and stage, soft
 constraints that hold with sigma = 0 and a multiplier strictly between 0 and psi are
@@ -35,17 +36,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-__all__ = [
-    "OCPQP",
-    "OCPSolution",
-    "OCPSensitivity",
-    "solve_ocp",
-    "kkt_solve",
-    "riccati_factor",
-    "riccati_solve",
-    "active_set",
-    "polish",
-]
+__all__ = ["OCPQP", "OCPSolution", "solve_ocp", "RiccatiFactors", "riccati_factor", "riccati_solve"]
 
 
 class OCPQP(NamedTuple):
@@ -96,33 +87,58 @@ class OCPSolution(NamedTuple):
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product."""
+    if M.dim() == 3 and M.shape[0] == 1 and v.dim() == 2:
+        return v @ M[0].mT
     return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _rmul(X: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """X @ M for X (B, r, c) and M (b, c, s), b = 1 (shared: one product) or B."""
+    if M.shape[0] == 1 and X.shape[0] > 1:
+        return (X.reshape(-1, X.shape[-1]) @ M[0]).reshape(*X.shape[:-1], M.shape[-1])
+    return X @ M
+
+
+def _lmul(M: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """M @ X for M (b, r, c) and X (B, c, s), b = 1 (shared: one product) or B."""
+    if M.shape[0] == 1 and X.shape[0] > 1:
+        return _rmul(X.mT, M.mT).mT
+    return M @ X
+
+
+class RiccatiFactors(NamedTuple):
+    """What :func:`riccati_solve` needs of one factorisation of the Newton / KKT system of (5)."""
+
+    P: torch.Tensor  #: (B, N+1, n, n), cost-to-go Hessians, P[:, N] = Q_N
+    K: torch.Tensor  #: (B, N, m, n), feedback gains (du = K dx + k)
+    L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
+    Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
+    AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
 
 
 def riccati_factor(
     A: torch.Tensor, Bm: torch.Tensor, Q: torch.Tensor, S: torch.Tensor, R: torch.Tensor, QN: torch.Tensor,
     free: torch.Tensor,
-) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]:  # fmt: skip
-    """Backward Riccati recursion of the Newton / KKT system of (5): (P_k, K_k, L_k) for k = 0..N.
+) -> RiccatiFactors:  # fmt: skip
+    """Backward Riccati recursion of the Newton / KKT system of (5) (:class:`RiccatiFactors`).
 
     ``A`` (b, N, n, n), ``Bm`` (b, N, n, m), ``Q``, ``S``, ``R`` (B, N, .), ``QN`` (B, n, n);
     ``free`` (B, N, m) is 1.0 for the inputs that move and 0.0 for those fixed (their step is
-    zero: the masked rows and columns of R_k + B_k'P B_k become the identity). Returns the
-    cost-to-go Hessians P (list of N+1, P[N] = QN), the feedback gains K_k (du = K_k dx + k_k)
-    and the Cholesky factors L_k of the masked R_k + B_k'P_{k+1}B_k. A row whose factor fails
-    gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with R_k positive
-    definite, which the MPC checks).
+    zero: the masked rows and columns of R_k + B_k'P B_k become the identity). A row whose
+    factor fails gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with
+    R_k positive definite, which the MPC checks).
     """
-    N = Q.shape[1]
+    N, n = Q.shape[1], Q.shape[-1]
+    AB = torch.cat([A, Bm], -1)
     P = QN
-    Ps, Ks, Ls = [P] * (N + 1), [P] * N, [P] * N
+    Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
     for k in range(N - 1, -1, -1):
-        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
-        BtP = Bk.mT @ P
-        Re = R[:, k] + BtP @ Bk
-        Se = S[:, k] + BtP @ Ak
+        ABk, Mk = AB[:, k], free[:, k]
+        M = _lmul(ABk.mT, _rmul(P, ABk))  # [[A'PA, A'PB], [B'PA, B'PB]]
+        Re = R[:, k] + M[..., n:, n:]
+        Se = Mk[..., :, None] * (S[:, k] + M[..., n:, :n])
         Re = Mk[..., :, None] * Re * Mk[..., None, :] + torch.diag_embed(1.0 - Mk)
-        Se = Mk[..., :, None] * Se
         L, info = torch.linalg.cholesky_ex(Re)
         if bool((info != 0).any()):
             eps = 1e-10 * (1.0 + Re.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
@@ -130,44 +146,44 @@ def riccati_factor(
                 Re + eps[:, None, None] * torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
             )
         K = -torch.cholesky_solve(Se, L)
-        P = Q[:, k] + Ak.mT @ P @ Ak + Se.mT @ K
+        P = Q[:, k] + M[..., :n, :n] + Se.mT @ K
         P = 0.5 * (P + P.mT)
-        Ps[k], Ks[k], Ls[k] = P, K, L
-    return Ps, Ks, Ls
+        Ps[k], Ks[k], Ls[k], Acl[k] = P, K, L, A[:, k] + _lmul(Bm[:, k], K)
+    return RiccatiFactors(torch.stack(Ps, 1), torch.stack(Ks, 1), Ls, Acl, AB)
 
 
 def riccati_solve(
-    factors: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
-    A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor, b: torch.Tensor,
-    free: torch.Tensor,
+    factors: RiccatiFactors, A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor,
+    b: torch.Tensor, free: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """The Newton / KKT step of (5) on the factors of :func:`riccati_factor`: (dx, du, pi).
 
     Minimises sum_k 1/2 [dx;du]'H_k[dx;du] + q_k'dx_k + r_k'du_k + 1/2 dx_N'Q_N dx_N + q_N'dx_N
     subject to dx_0 = 0, dx_{k+1} = A_k dx_k + B_k du_k + b_k (5b; b_k = the model's residual
-    A_k x_k + B_k u_k + c_k - x_{k+1} in the interior point, so that a full step satisfies it) and du = 0 where ``free``
-    is 0; pi_k (B, N, n) are the multipliers of the model (the costates, P_{k+1} dx_{k+1} + p_{k+1}).
+    A_k x_k + B_k u_k + c_k - x_{k+1} in the interior point, so that a full step satisfies it)
+    and du = 0 where ``free`` is 0; pi_k (B, N, n) are the multipliers of the model (the
+    costates, P_{k+1} dx_{k+1} + p_{k+1}).
     """
-    Ps, Ks, Ls = factors
-    N = q.shape[1]
+    P, K, AB = factors.P, factors.K, factors.AB
+    N, n = q.shape[1], q.shape[-1]
     p = qN
     ps, kff = [p] * (N + 1), [p] * N
     for k in range(N - 1, -1, -1):
-        Ak, Bk, Mk = A[:, k], Bm[:, k], free[:, k]
-        w = _mv(Ps[k + 1], b[:, k]) + p
-        ge = Mk * (r[:, k] + _mv(Bk.mT, w))
-        kk = -torch.cholesky_solve(ge.unsqueeze(-1), Ls[k]).squeeze(-1)
-        p = q[:, k] + _mv(Ak.mT, w) + _mv(Ks[k].mT, ge)
-        ps[k], kff[k] = p, kk
+        w = _mv(P[:, k + 1], b[:, k]) + p
+        abw = _mv(AB[:, k].mT, w)  # [A'w; B'w]
+        ge = free[:, k] * (r[:, k] + abw[..., n:])
+        kff[k] = -torch.cholesky_solve(ge.unsqueeze(-1), factors.L[k]).squeeze(-1)
+        p = q[:, k] + abw[..., :n] + _mv(K[:, k].mT, ge)
+        ps[k] = p
+    kk = torch.stack(kff, 1)
+    drift = _mv(Bm, kk) + b  # B_k k_k + b_k
     dx = [torch.zeros_like(qN)]
-    du, pi = [], []
     for k in range(N):
-        duk = _mv(Ks[k], dx[k]) + kff[k]
-        nxt = _mv(A[:, k], dx[k]) + _mv(Bm[:, k], duk) + b[:, k]
-        du.append(duk)
-        dx.append(nxt)
-        pi.append(_mv(Ps[k + 1], nxt) + ps[k + 1])
-    return torch.stack(dx, 1), torch.stack(du, 1), torch.stack(pi, 1)
+        dx.append(_mv(factors.Acl[k], dx[k]) + drift[:, k])
+    X = torch.stack(dx, 1)
+    du = _mv(K, X[:, :-1]) + kk
+    pi = _mv(P[:, 1:], X[:, 1:]) + torch.stack(ps[1:], 1)
+    return X, du, pi
 
 
 def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -307,17 +323,34 @@ def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None
 
 
 @torch.no_grad()
-def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
+def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0) -> OCPSolution:
     """Solve the stage-wise QP (5) of every row by a Mehrotra predictor-corrector interior point.
 
-    Status per row: ``"solved"`` (scaled residuals of (5b)-(5d), of stationarity and the
-    mean complementarity all <= ``tol``), ``"max_iter"``, ``"infeasible"`` (a fixed or
+    Status per row: ``"solved"`` (the residuals of (5b)-(5d), of stationarity and the mean
+    complementarity all <= ``tol`` relative to the size of their terms), ``"max_iter"``, ``"infeasible"`` (a fixed or
     boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
     constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
-    have converged keep their iterate; the others go on. The solved rows are then polished on
-    their active set (:func:`polish`).
+    have converged keep their iterate; the others go on. ``centring`` > 0 makes every step
+    a centred one (sigma >= ``centring``, no second-order correction): slower, the retry for
+    rows on which Mehrotra's heuristic stalls. :func:`torch_mpcrl.qp.polish` then solves the
+    solved rows exactly on their active set.
+
+    Examples
+    --------
+    >>> import torch
+    >>> one = lambda *shape: torch.ones(*shape, dtype=torch.float64)
+    >>> N = 3  # x+ = x + u, cost x^2 + u^2, |u| <= 0.5, x_0 = 2: the bound binds at k = 0
+    >>> qp = OCPQP(A=one(1, N, 1, 1), B=one(1, N, 1, 1), c=0 * one(1, N, 1), Q=2 * one(1, N, 1, 1),
+    ...            S=0 * one(1, N, 1, 1), R=2 * one(1, N, 1, 1), q=0 * one(1, N, 1), r=0 * one(1, N, 1),
+    ...            QN=2 * one(1, 1, 1), qN=0 * one(1, 1), x0=2 * one(1, 1), u_lo=-0.5 * one(1, N, 1),
+    ...            u_hi=0.5 * one(1, N, 1), C=one(0, 1), D=one(0, 1), e=one(1, N, 0), psi=one(0),
+    ...            C_N=one(0, 1), e_N=one(1, 0), psi_N=one(0))
+    >>> sol = solve_ocp(qp)
+    >>> sol.status, round(float(sol.u[0, 0, 0]), 6)
+    (['solved'], -0.5)
     """
     v = _start(qp)
+    _mehrotra_start(qp, v)
     Bsz = v["x"].shape[0]
     infeasible = (qp.u_lo > qp.u_hi).expand_as(v["u"]).reshape(Bsz, -1).any(1)
     scale_p = 1.0 + torch.cat([t.expand(Bsz, *t.shape[1:]).reshape(Bsz, -1).abs() for t in
@@ -336,7 +369,12 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
                           ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
         prim = _rowmax(prim.abs())
         dual = _rowmax(res["dual"].abs())
-        conv = (prim <= tol * scale_p) & (dual <= tol * scale_d) & (mu <= tol)
+        # relative to the size of the terms in each residual (states far from the origin and
+        # unstable models make them large, and the round-off floor with them)
+        flat = lambda *ts: torch.cat([t.reshape(Bsz, -1).abs() for t in ts], 1)  # noqa: E731
+        sp = torch.maximum(scale_p, 1.0 + _rowmax(flat(v["x"], v["u"], v["sig"], v["sigN"])))
+        sd = torch.maximum(scale_d, 1.0 + _rowmax(flat(res["gx"], res["gu"], res["gN"], v["pi"])))
+        conv = (prim <= tol * sp) & (dual <= tol * sd) & (mu <= tol * sp)
         bad |= ~(torch.isfinite(prim) & torch.isfinite(dual) & torch.isfinite(mu))
         done |= conv | bad
         if bool(done.all()) or it == max_iter:
@@ -351,8 +389,8 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
         # safeguard: a row whose mean complementarity did not halve in its last three steps after 15
         # (Mehrotra's heuristic can cycle) takes a centred step without the second-order term
-        slow = (mu > 0.5 * mu_last[:, 0]) & (it > 15)
-        sigma = torch.where(slow, sigma.clamp(min=0.3), sigma)
+        slow = ((mu > 0.5 * mu_last[:, 0]) & (it > 15)) | (centring > 0)
+        sigma = torch.where(slow, sigma.clamp(min=centring if centring > 0 else 0.3), sigma)
         so = (~slow).to(mu.dtype)
         rc = {lam: v[t] * v[lam] + _b(so, d_aff[t]) * d_aff[t] * d_aff[lam] - _b(sigma * mu, v[t])
               for t, lam, _ in _pairs(v)}  # fmt: skip
@@ -371,10 +409,10 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60) -> OCPSolution:
         v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
         v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
     )  # fmt: skip
-    return polish(qp, sol)
+    return sol
 
 
-def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], Any]:
+def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], RiccatiFactors]:
     """The barrier weights lam / t of each family and the Riccati factors of the Newton system."""
     Bsz = v["x"].shape[0]
     W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
@@ -386,6 +424,39 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
     Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
     return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+
+
+def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
+    """Mehrotra's starting point (as in OOQP): the full affine Newton step from ``_start``'s point
+    for the primal variables (it satisfies the model (5b)), slacks and multipliers shifted per row
+    to be positive and then balanced (each by half their complementarity over the other's sum)."""
+    W, factors = _factor(qp, v)
+    res = _residuals(qp, v)
+    d = _newton(qp, v, res, {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}, factors, W)
+    for key in ("x", "u", "pi"):
+        v[key] = v[key] + d[key]
+    pairs = _pairs(v)
+    new = {k: v[k] + d[k] for t, lam, _ in pairs for k in (t, lam)}
+    Bsz = v["x"].shape[0]
+    low_t, low_l = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
+    for t, lam, mask in pairs:
+        m = v[mask] > 0
+        low_t = torch.maximum(low_t, _rowmax(torch.where(m, -new[t], 0.0).reshape(Bsz, -1)))
+        low_l = torch.maximum(low_l, _rowmax(torch.where(m, -new[lam], 0.0).reshape(Bsz, -1)))
+    shift_t, shift_l = 1.5 * low_t + 1e-2, 1.5 * low_l + 1e-2
+    tl, st, sl = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
+    for t, lam, mask in pairs:
+        m = v[mask]
+        tt, ll = new[t] + _b(shift_t, new[t]), new[lam] + _b(shift_l, new[lam])
+        new[t], new[lam] = tt, ll
+        tl = tl + (m * tt * ll).reshape(Bsz, -1).sum(1)
+        st = st + (m * tt).reshape(Bsz, -1).sum(1)
+        sl = sl + (m * ll).reshape(Bsz, -1).sum(1)
+    dt, dl = 0.5 * tl / sl.clamp(min=1e-300), 0.5 * tl / st.clamp(min=1e-300)
+    for t, lam, mask in pairs:
+        m = v[mask] > 0
+        v[t] = torch.where(m, new[t] + _b(dt, new[t]), v[t])
+        v[lam] = torch.where(m, new[lam] + _b(dl, new[lam]), v[lam])
 
 
 def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -400,166 +471,3 @@ def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tenso
         m = v[mask] > 0
         alpha = torch.minimum(alpha, torch.minimum(_max_step(v[t], d[t], m), _max_step(v[lam], d[lam], m)))
     return alpha
-
-
-def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The optimum's active set: (free inputs, soft rows held as equalities, terminal ones).
-
-    An input is free unless fixed (u_lo == u_hi) or at an active bound (multiplier > slack).
-    A soft constraint is an equality C x + D u = e (sigma = 0) when both its multiplier and
-    that of sigma >= 0 exceed their slacks (0 < lam < psi); with sigma > 0 (lam = psi) or
-    inactive it has no curvature and drops out of the KKT system.
-    """
-    free = (qp.u_lo < qp.u_hi).expand_as(sol.u) & ~(sol.z_hi > sol.t_hi) & ~(sol.z_lo > sol.t_lo)
-    eq = (sol.lam > sol.t) & (sol.lam_s > sol.sigma)
-    eqN = (sol.lam_N > sol.t_N) & (sol.lam_sN > sol.sigma_N)
-    return free.to(sol.u.dtype), eq.to(sol.u.dtype), eqN.to(sol.u.dtype)
-
-
-@torch.no_grad()
-def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
-    """The optimum of (5) on the interior point's active set, solved exactly; kept per row where it is
-    consistent (the inactive constraints hold, the multipliers have their signs), else the iterate.
-
-    One Riccati factorisation: inputs at an active bound are set to it and fixed, soft constraints
-    with sigma = 0 and 0 < lam < psi are equalities (augmented-Lagrangian sweeps), those with sigma > 0
-    add psi'(C x + D u - e) and drop out of the curvature. The interior point stops at a mean
-    complementarity of ``tol``; its slacks of active constraints are then ~tol / lam, not zero, and
-    the derivatives of :class:`OCPSensitivity` need the optimum itself.
-    """
-    solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
-    if not bool(solved.any()):
-        return sol
-    free, eq, eqN = active_set(sol, qp)
-    lo, hi = qp.u_lo.expand_as(sol.u), qp.u_hi.expand_as(sol.u)
-    at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
-    u = torch.where(at_hi, hi, torch.where(at_lo, lo, sol.u))
-    u = torch.where(lo == hi, lo, u)
-    x = sol.x
-    over = (sol.lam > sol.t) & (eq == 0)  # sigma > 0: lam = psi
-    overN = (sol.lam_N > sol.t_N) & (eqN == 0)
-    lin = over * qp.psi
-    linN = overN * qp.psi_N
-    xk = x[:, :-1]
-    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + lin @ qp.C
-    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + lin @ qp.D
-    gN = _mv(qp.QN, x[:, -1]) + qp.qN + linN @ qp.C_N
-    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
-    req = -eq * (_cx(qp.C, xk) + _cx(qp.D, u) - qp.e)  # C dx + D du = req on the equalities
-    reqN = -eqN * (_cx(qp.C_N, x[:, -1]) - qp.e_N)
-    Bsz = x.shape[0]
-    scale = 1.0 + max(float(t.abs().max()) for t in (qp.Q, qp.S, qp.R, qp.QN))
-    rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
-    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
-    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
-    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = gx + (nu - rho * req) @ qp.C
-        r = gu + (nu - rho * req) @ qp.D
-        qN = gN + (nuN - rho * reqN) @ qp.C_N
-        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, dyn, free)
-        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)) - req
-        ceqN = eqN * _cx(qp.C_N, dx[:, -1]) - reqN
-        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
-        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-14 * float(scale):
-            break
-    x, u = x + dx, u + du * free
-    xk = x[:, :-1]
-    lam = eq * nu + over * qp.psi
-    lamN = eqN * nuN + overN * qp.psi_N
-    cz = _cx(qp.C, xk) + _cx(qp.D, u) - qp.e
-    czN = _cx(qp.C_N, x[:, -1]) - qp.e_N
-    sigma = over * cz.clamp(min=0.0)
-    sigmaN = overN * czN.clamp(min=0.0)
-    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + lam @ qp.D  # + z_hi - z_lo = 0
-    z_hi, z_lo = torch.where(at_hi, -ru, 0.0), torch.where(at_lo, ru, 0.0)
-    fin_hi, fin_lo = torch.isfinite(hi), torch.isfinite(lo)
-    t_hi = torch.where(fin_hi, hi - u, 1.0) * (lo < hi)
-    t_lo = torch.where(fin_lo, u - lo, 1.0) * (lo < hi)
-    t = sigma - cz
-    tN = sigmaN - czN
-    tiny = 1e-9 * (1.0 + x.abs().amax((1, 2)))
-    rows = lambda c: c.reshape(Bsz, -1).all(1)  # noqa: E731
-    ok = solved & rows(torch.isfinite(x)) & rows(torch.isfinite(u))
-    ok &= rows(t_hi >= -tiny[:, None, None]) & rows(t_lo >= -tiny[:, None, None])
-    ok &= rows(t >= -tiny[:, None, None]) & rows(tN >= -tiny[:, None])
-    ok &= rows(z_hi >= -1e-9) & rows(z_lo >= -1e-9)
-    ok &= rows((lam >= -1e-9) & (lam <= qp.psi + 1e-9)) & rows((lamN >= -1e-9) & (lamN <= qp.psi_N + 1e-9))
-    pick = lambda new, old: torch.where(_b(ok, new), new, old)  # noqa: E731
-    return OCPSolution(
-        pick(x, sol.x), pick(u, sol.u), pick(sigma, sol.sigma), pick(sigmaN, sol.sigma_N), pick(pi, sol.pi),
-        pick(z_hi, sol.z_hi), pick(z_lo, sol.z_lo), pick(lam, sol.lam), pick(qp.psi - lam, sol.lam_s),
-        pick(lamN, sol.lam_N), pick(qp.psi_N - lamN, sol.lam_sN), pick(t_hi.clamp(min=0.0), sol.t_hi),
-        pick(t_lo.clamp(min=0.0), sol.t_lo), pick(t.clamp(min=0.0), sol.t), pick(tN.clamp(min=0.0), sol.t_N),
-        sol.status, sol.iterations,
-    )  # fmt: skip
-
-
-class OCPSensitivity(torch.autograd.Function):
-    """(x, u) of the optimum with the implicit-function derivative of the active-set KKT system.
-
-    ``apply(qp, sol, Fx, Fu, Fdyn, Feq, FeqN)`` returns ``(x (B, N, n) of x_1..x_N, u (B, N, m))``,
-    equal to ``sol``'s; the residual tensors are the KKT conditions of the optimum as functions
-    of the QP data (built with autograd by the caller, their values ~0): stationarity in
-    x_1..x_N (B, N, n) and in the free inputs (B, N, m), the model (B, N, n) and the soft
-    equalities (B, N, n_c), (B, n_cN). Backward: with K the (symmetric) KKT matrix, the
-    gradient of each residual is -K^{-1} [g_x; g_u; 0], one Riccati factorisation and solve
-    (the soft equalities by augmented-Lagrangian sweeps with penalty rho on the same factors,
-    until they hold to 1e-13).
-    """
-
-    @staticmethod
-    def forward(ctx: Any, qp: OCPQP, sol: OCPSolution, *residuals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        ctx.qp, ctx.sol = qp, sol
-        return sol.x[:, 1:].clone(), sol.u.clone()
-
-    @staticmethod
-    def backward(ctx: Any, gx: torch.Tensor, gu: torch.Tensor) -> tuple[Any, ...]:
-        qp, sol = ctx.qp, ctx.sol
-        threads = torch.get_num_threads()  # small kernels: one thread (as the MPC's one_thread)
-        torch.set_num_threads(1)
-        try:
-            with torch.no_grad():
-                a_x, a_u, pi, nu, nuN = kkt_solve(qp, sol, gx, gu)
-        finally:
-            torch.set_num_threads(threads)
-        return None, None, -a_x, -a_u, -pi, -nu, -nuN
-
-
-@torch.no_grad()
-def kkt_solve(
-    qp: OCPQP, sol: OCPSolution, gx: torch.Tensor, gu: torch.Tensor, max_sweeps: int = 30
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Solve K [a; b] = [g_x; g_u; 0] on the optimum's active set: (a_x, a_u, pi, nu, nu_N)."""
-    Bsz = sol.x.shape[0]
-    free, eq, eqN = active_set(sol, qp)
-    gx = torch.zeros_like(sol.x[:, 1:]) if gx is None else gx
-    gu = torch.zeros_like(sol.u) if gu is None else gu
-    H = [qp.Q, qp.S, qp.R, qp.QN]
-    scale = 1.0 + max(float(t.detach().abs().max()) for t in H)
-    rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
-    factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
-    nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
-    q0 = torch.cat([torch.zeros_like(gx[:, :1]), -gx[:, :-1]], 1)
-    b = torch.zeros_like(gx)
-    for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = q0 + (eq * nu) @ qp.C
-        r = -gu + (eq * nu) @ qp.D
-        qN = -gx[:, -1] + (eqN * nuN) @ qp.C_N
-        dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, b, free)
-        ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du))
-        ceqN = eqN * _cx(qp.C_N, dx[:, -1])
-        nu, nuN = nu + rho * ceq, nuN + rho * ceqN
-        size = 1.0 + dx.abs().amax() + du.abs().amax()
-        if float(_rowmax(torch.cat([ceq.reshape(1, -1), ceqN.reshape(1, -1)], 1).abs())) <= 1e-13 * float(size):
-            break
-    return dx[:, 1:], du * free, pi, nu, nuN
