@@ -449,3 +449,47 @@ def test_lean_native_call_equals_the_cvxpylayer_forward(cartpole):
     g_lean = torch.autograd.grad(lean[1].sum(), theta, retain_graph=True)[0]
     g_ref = torch.autograd.grad(ref[1].sum(), theta)[0]
     torch.testing.assert_close(g_lean, g_ref, rtol=1e-9, atol=1e-11)
+
+
+def test_the_action_gradient_runs_on_one_thread_outside_the_solver_too(monkeypatch):
+    """Issue 23 item 7: a user's backward through u0, outside any one_thread(), still runs the
+    structured path's KKT derivative on one thread, and gives the same gradient as inside."""
+    from torch_mpcrl.mpc import structured
+
+    seen: list[int] = []
+
+    class _Record(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, w):
+            return w.clone()
+
+        @staticmethod
+        def backward(ctx, g):
+            seen.append(torch.get_num_threads())
+            return g
+
+    original = structured.solve_on_active_set
+
+    def recording(*args):
+        w, *rest = original(*args)
+        return (_Record.apply(w), *rest)
+
+    task = make("cartpole")
+    mpc = task.mpc
+    states = cartpole_states(4, np.random.default_rng(3))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for patched in (False, True):
+            if patched:
+                monkeypatch.setattr(structured, "solve_on_active_set", recording)
+            mpc.theta.grad = None
+            mpc.policy(states).sum().backward()
+            grads.append(mpc.theta.grad.clone())
+            assert torch.get_num_threads() == 2  # the caller's count, restored
+    finally:
+        torch.set_num_threads(threads)
+    assert seen == [1]
+    assert torch.equal(grads[0], grads[1])
+    assert bool(grads[0].abs().max() > 0)

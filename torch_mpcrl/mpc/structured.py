@@ -18,13 +18,14 @@ interior-point fallback drop u_0 = a by the constant basis ``F_null`` formed her
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from types import SimpleNamespace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from torch_mpcrl.mpc.problem import MPCSolution, MPCSolveError, QuadraticCost, _check_finite
+from torch_mpcrl.mpc.problem import MPCSolution, MPCSolveError, QuadraticCost, _check_finite, one_thread
 from torch_mpcrl.mpc.sensitivity import _cost_vector, _envelope_statistics, _EnvelopeValue
 from torch_mpcrl.qp import (
     QPSolveError,
@@ -39,6 +40,33 @@ if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
 
 __all__: list[str] = []
+
+
+class _OneThreadBackward(torch.autograd.Function):
+    """``fn(*inputs)`` with its autograd graph, whose backward pass runs on torch's one thread.
+
+    The forward builds ``fn``'s graph on detached copies of the inputs (the same arithmetic, so the
+    same values); the backward differentiates that graph inside :func:`one_thread`, as every solve
+    runs: a user's ``.backward()`` outside the solver would otherwise run these small kernels on
+    torch's thread pool (one structured adjoint: 0.96 s on one thread, 5.4 s on two, on a loaded
+    2-core machine). First derivatives only; the graph is kept for repeated backward passes.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, fn: Callable[..., torch.Tensor], *inputs: torch.Tensor | None) -> torch.Tensor:
+        leaves = [x.detach().requires_grad_(x.requires_grad) if x is not None else None for x in inputs]
+        with torch.enable_grad():
+            out = fn(*leaves)
+        ctx.graph = (leaves, out)
+        return out.detach()
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        leaves, out = ctx.graph
+        need = [x for x in leaves if x is not None and x.requires_grad]
+        with one_thread():
+            grads = iter(torch.autograd.grad(out, need, grad, retain_graph=True, allow_unused=True))
+        return (None, *(next(grads) if x is not None and x.requires_grad else None for x in leaves))
 
 
 def program(mpc: MPC, dtype: torch.dtype, device: torch.device) -> _Program:
@@ -124,15 +152,26 @@ def solve_structured(
             or (action is not None and action.requires_grad)
         )
     ):
-        # the same solution, recomputed on its active set with autograd: the exact KKT derivative
-        xi_p_ = state @ prog.Y_s.T + prog.xi_c
-        H_ = prog.hessian(W, P)
-        g_ = prog.gradient(W, z_ref, P, x_ref, xi_p_)
-        h_ = prog.h0 - state @ prog.Gs.T
-        f_ = None if action is None else action - (state @ prog.F_s.T + prog.F_c)
-        L_ = torch.linalg.cholesky(H_)
-        w_, _, _, _ = solve_on_active_set(L_, g_, prog.G, h_, active, prog.F, f_, fixed)
-        xi_out = xi_p_ + w_ @ prog.Z.T
+        # the same solution, recomputed on its active set with autograd: the exact KKT derivative,
+        # its backward pass on one thread as the solve (_OneThreadBackward)
+        def on_active_set(
+            state: torch.Tensor,
+            W: torch.Tensor,
+            z_ref: torch.Tensor,
+            P: torch.Tensor,
+            x_ref: torch.Tensor,
+            action: torch.Tensor | None,
+        ) -> torch.Tensor:
+            xi_p_ = state @ prog.Y_s.T + prog.xi_c
+            H_ = prog.hessian(W, P)
+            g_ = prog.gradient(W, z_ref, P, x_ref, xi_p_)
+            h_ = prog.h0 - state @ prog.Gs.T
+            f_ = None if action is None else action - (state @ prog.F_s.T + prog.F_c)
+            L_ = torch.linalg.cholesky(H_)
+            w_, _, _, _ = solve_on_active_set(L_, g_, prog.G, h_, active, prog.F, f_, fixed)
+            return xi_p_ + w_ @ prog.Z.T
+
+        xi_out = _OneThreadBackward.apply(on_active_set, state, W, z_ref, P, x_ref, action)
     else:
         xi_out = xi
     x = xi_out[:, : prog.nx].reshape(B, N + 1, n)
