@@ -234,7 +234,6 @@ class LockstepQLearning(LockstepAgents):
             a = self._act(greedy, j)  # line 9 (with action noise (15) where chosen)
             s_next, cost = task_step(task, s, a)
             check_task_outputs(self.task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
-            s_next, cost = s_next.to(s), cost.to(s)  # back from the task's device (a no-op when it is the MPC's)
             for record, x in zip((states_k, actions_k, costs_k, values_k), (s, a, cost, v_bar)):
                 record.append(x)
             last = j == b - 1

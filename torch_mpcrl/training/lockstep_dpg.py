@@ -204,7 +204,6 @@ class LockstepDPG(LockstepAgents):
             a = self._act(greedy, j)
             s_next, cost = task_step(task, s, a)
             check_task_outputs(task, self.agents, s, s_next, cost, self.global_step + j, self.batch)
-            s_next, cost = s_next.to(s), cost.to(s)  # back from the task's device (a no-op when it is the MPC's)
             actions.append(a)
             costs.append(cost)
             values.append(v)

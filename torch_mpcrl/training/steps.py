@@ -119,24 +119,32 @@ def greedy_rollout(
     """
     A = theta.shape[0]
     s = task.initial_state(A).to(theta)
-    env = task.action_low.device
     states, actions = [s], []
     cost = torch.zeros(A, dtype=s.dtype, device=s.device)
     with torch.no_grad(), one_thread():
         for _ in range(steps):
             a = mpc(s, theta=theta).action
-            s_env, a_env = s.to(env), a.to(env)  # the task's device (no-ops when it is the MPC's)
-            cost += task.stage_cost(s_env, a_env).to(cost)
-            s = task.step(s_env, a_env).to(s)
+            s_next, c = task_step(task, s, a, cost_first=True)  # the order of the original rollout
+            cost += c
+            s = s_next
             states.append(s)
             actions.append(a)
     return cost, torch.stack(states, 1), torch.stack(actions, 1)
 
 
-def task_step(task: Any, s: torch.Tensor, a: torch.Tensor) -> tuple[Any, Any]:
-    """The true system's ``task.step(s, a)`` and ``task.stage_cost(s, a)``, called with ``s`` and ``a`` on the
-    task's own device (that of ``task.action_low``), which may differ from the MPC's (``train(device=...)``).
-    The results are the task's, unchecked and on its device."""
+def task_step(task: Any, s: torch.Tensor, a: torch.Tensor, cost_first: bool = False) -> tuple[Any, Any]:
+    """The true system's ``task.step(s, a)`` and ``task.stage_cost(s, a)`` (that order, or the cost first),
+    called with ``s`` and ``a`` on the task's own device (that of ``task.action_low``), which may differ from
+    the MPC's (``train(device=...)``); tensor results come back on ``s``'s device, unchecked
+    (:func:`~torch_mpcrl.training.qlearning.check_task_outputs` checks them)."""
     env = task.action_low.device
-    s, a = s.to(env), a.to(env)  # no-ops (the same tensors) when the task and the MPC share a device
-    return task.step(s, a), task.stage_cost(s, a)
+    s_env, a_env = (s, a) if env == s.device else (s.to(env), a.to(env))  # the usual case: no copies
+    if cost_first:
+        cost = task.stage_cost(s_env, a_env)
+        s_next = task.step(s_env, a_env)
+    else:
+        s_next = task.step(s_env, a_env)
+        cost = task.stage_cost(s_env, a_env)
+    if env != s.device:
+        s_next, cost = (x.to(s.device) if isinstance(x, torch.Tensor) else x for x in (s_next, cost))
+    return s_next, cost
