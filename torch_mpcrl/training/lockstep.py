@@ -40,7 +40,6 @@ from torch_mpcrl.training.qlearning import (
     all_finite,
     check_task_outputs,
     check_trainer_options,
-    collect_targets,
     gauss_newton_step,
     td_error,
 )
@@ -274,33 +273,9 @@ class LockstepQLearning(LockstepAgents):
             self._check_finite(s, b - 1)
         self.optim.end_batch()
         self.last_td, self.last_grad_q = tds, grads
-        self.state = s
-        self.global_step += b
-        self.exploration_cost += costs.sum(1)
-        # lines 10-14: the batch's variance statistics, then its p-step targets (26) into D
-        var_mean, var_std, n_points = collect_targets(
-            self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
-        )
-        self.history.append({"states": states.float().cpu(), "actions": actions.float().cpu()})  # for the figures
-        self.previous_states = states
-        self.batch += 1
         self.solves.end_batch()  # only a batch that ran to its end hands its solver on
-        return BatchLog(
-            batch=self.batch - 1,
-            global_step=self.global_step,
-            cost=costs.sum(1),
-            update_norm=(self.theta_tilde - self.theta).norm(dim=1),
-            perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
-            td_mean=tds.mean(1),
-            td_abs=tds.abs().mean(1),
-            variance_mean=var_mean,
-            variance_std=var_std,
-            n_points=n_points,
-            theta=self.theta_tilde.clone(),
-            state_mean=states.mean(1),
-            action_mean=actions.mean(1),
-            seconds=time.perf_counter() - t0,
-        )
+        # lines 10-14: the batch's variance statistics, then its p-step targets (26) into D
+        return self._end_batch(s, states, actions, costs, values, tds, t0)
 
     def _check_finite(self, s: torch.Tensor, j: int) -> None:
         if not all_finite(self._theta_tilde):

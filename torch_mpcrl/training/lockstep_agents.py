@@ -13,6 +13,7 @@ derives from it.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -22,7 +23,7 @@ from torch_mpcrl.idw import IDWVariance
 from torch_mpcrl.mpc import MPCSolveError, one_thread
 from torch_mpcrl.training.agents import agent_seed, explorer_groups
 from torch_mpcrl.training.optim import ThetaOptimizer
-from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError, failure
+from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, TrainingError, collect_targets, failure
 from torch_mpcrl.training.steps import greedy_rollout
 
 __all__ = ["LockstepAgents"]
@@ -61,6 +62,8 @@ class LockstepAgents:
     agents: list[AgentSpec]
     alpha: float
     b: int
+    p: int
+    gamma: float
     project_bounds: bool
     theta: torch.Tensor
     theta_bar: torch.Tensor
@@ -157,6 +160,46 @@ class LockstepAgents:
             for g, st in zip(self.generators, rng):
                 g.set_state(st)
             raise
+
+    def _end_batch(
+        self,
+        state: torch.Tensor,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        costs: torch.Tensor,
+        values: torch.Tensor,
+        tds: torch.Tensor,
+        t0: float,
+    ) -> BatchLog:
+        """The end of a batch, the same for both learners: the next batch's start ``state``, the step and
+        cost counters, the variance statistics and p-step targets (26) into the IDW data sets (Algorithm 1,
+        lines 10-14), the history for the figures, and the batch's :class:`BatchLog` (``states`` (A, b, n),
+        ``actions`` (A, b, m), ``costs``, ``values`` V_theta_bar and ``tds`` (A, b); ``t0`` its start time)."""
+        self.state = state
+        self.global_step += states.shape[1]
+        self.exploration_cost += costs.sum(1)
+        var_mean, var_std, n_points = collect_targets(
+            self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
+        )
+        self.history.append({"states": states.float().cpu(), "actions": actions.float().cpu()})
+        self.previous_states = states
+        self.batch += 1
+        return BatchLog(
+            batch=self.batch - 1,
+            global_step=self.global_step,
+            cost=costs.sum(1),
+            update_norm=(self.theta_tilde - self.theta).norm(dim=1),
+            perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
+            td_mean=tds.mean(1),
+            td_abs=tds.abs().mean(1),
+            variance_mean=var_mean,
+            variance_std=var_std,
+            n_points=n_points,
+            theta=self.theta_tilde.detach().clone(),
+            state_mean=states.mean(1),
+            action_mean=actions.mean(1),
+            seconds=time.perf_counter() - t0,
+        )
 
     def _fail(self, err: MPCSolveError | None, rows: list[int], s: torch.Tensor, j: int) -> None:
         raise failure(self.agents, err, rows, s, self.global_step + j, self.batch) from err

@@ -42,14 +42,7 @@ from torch_mpcrl.training.dpg import (
     policy_jacobian,
 )
 from torch_mpcrl.training.lockstep_agents import LockstepAgents
-from torch_mpcrl.training.qlearning import (
-    AgentSpec,
-    BatchLog,
-    all_finite,
-    check_task_outputs,
-    check_trainer_options,
-    collect_targets,
-)
+from torch_mpcrl.training.qlearning import AgentSpec, BatchLog, all_finite, check_task_outputs, check_trainer_options
 from torch_mpcrl.training.steps import task_step
 
 __all__ = ["LockstepDPG"]
@@ -244,31 +237,7 @@ class LockstepDPG(LockstepAgents):
         self.optim.end_batch()
         tds = dpg_td_errors(phi, costs, v, self.gamma)
         self.last_td, self.last_psi, self.last_w, self.last_v, self.last_gradient = tds, psi, w, v, grad
-        self.state = states_all[:, -1]
-        self.global_step += b
-        self.exploration_cost += costs.sum(1)
-        var_mean, var_std, n_points = collect_targets(
-            self.datasets, self.theta_bar, states, costs, values, self.gamma, self.p
-        )
-        self.history.append({"states": states.float().cpu(), "actions": actions.float().cpu()})  # for the figures
-        self.previous_states = states
-        self.batch += 1
-        return BatchLog(
-            batch=self.batch - 1,
-            global_step=self.global_step,
-            cost=costs.sum(1),
-            update_norm=(self.theta_tilde - self.theta).norm(dim=1),
-            perturbation_norm=(self.theta_bar - self.theta).norm(dim=1),
-            td_mean=tds.mean(1),
-            td_abs=tds.abs().mean(1),
-            variance_mean=var_mean,
-            variance_std=var_std,
-            n_points=n_points,
-            theta=self.theta_tilde.detach().clone(),
-            state_mean=states.mean(1),
-            action_mean=actions.mean(1),
-            seconds=time.perf_counter() - t0,
-        )
+        return self._end_batch(states_all[:, -1], states, actions, costs, values, tds, t0)
 
     def _act(self, greedy: torch.Tensor, j: int) -> torch.Tensor:
         """The greedy action of theta_bar, with action noise (15) where chosen: a = pi + sigma zeta, clipped
