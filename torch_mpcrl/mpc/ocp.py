@@ -70,6 +70,26 @@ def model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bounds
         Bm if Bm.dim() == 4 else Bm[:, None].expand(-1, N, n, m),
         c if c.dim() == 3 else c[:, None].expand(-1, N, n),
     )
+    given = checked_bounds(mpc, theta)
+    soft = mpc._soft
+    n_cN = 0 if soft is None or soft.C_N is None else soft.C_N.shape[0]
+    out = {k: v for k, v in given._asdict().items() if v is not None}
+    u_min = out.get("u_min", mpc._u_min[None])
+    u_max = out.get("u_max", mpc._u_max[None])
+    crossed = (u_min.detach() > u_max.detach()).any(1)
+    if bool(crossed.any()):
+        rows = torch.nonzero(crossed).flatten().tolist()
+        raise ValueError(f"bounds(theta) give u_min > u_max in batch rows {rows} (no input satisfies (5d))")
+    e = out.get("e", theta.new_tensor(soft.e)[None] if soft is not None else theta.new_zeros(1, 0))
+    e_N = out.get("e_N", theta.new_tensor(soft.e_N)[None] if soft is not None and n_cN else theta.new_zeros(1, 0))
+    return stages, Bounds(u_min, u_max, e, e_N)
+
+
+def checked_bounds(mpc: MPC, theta: torch.Tensor) -> Bounds:
+    """bounds(theta) of (5c)-(5d) as given (fields None where not given), checked: (b, .) shapes and dtype,
+    finite (the input bounds exactly where the MPC's constant ones are), e and e_N only with soft
+    constraints that have them. The sparse path checks with it too."""
+    b, m = theta.shape[0], mpc.n_action
     given = Bounds(*mpc._bounds_fn(theta)) if mpc._bounds_fn is not None else Bounds()
     soft = mpc._soft
     n_c = 0 if soft is None else soft.C.shape[0]
@@ -97,15 +117,7 @@ def model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bounds
                 f"({torch.isfinite(const).tolist()})"
             )
         out[name] = t
-    u_min = out.get("u_min", mpc._u_min[None])
-    u_max = out.get("u_max", mpc._u_max[None])
-    crossed = (u_min.detach() > u_max.detach()).any(1)
-    if bool(crossed.any()):
-        rows = torch.nonzero(crossed).flatten().tolist()
-        raise ValueError(f"bounds(theta) give u_min > u_max in batch rows {rows} (no input satisfies (5d))")
-    e = out.get("e", theta.new_tensor(soft.e)[None] if soft is not None else theta.new_zeros(1, 0))
-    e_N = out.get("e_N", theta.new_tensor(soft.e_N)[None] if soft is not None and n_cN else theta.new_zeros(1, 0))
-    return stages, Bounds(u_min, u_max, e, e_N)
+    return Bounds(**{k: out.get(k) for k in Bounds._fields})
 
 
 def stage_qp(

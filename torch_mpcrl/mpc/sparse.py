@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import torch
 
+from torch_mpcrl.mpc.ocp import checked_bounds
 from torch_mpcrl.mpc.problem import Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, _check_finite
 from torch_mpcrl.qp import bmv, interior_point
 
@@ -62,32 +63,7 @@ def _model_and_bounds(mpc: MPC, theta: torch.Tensor) -> tuple[LinearModel, Bound
                 raise ValueError(f"model(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
             if not bool(torch.isfinite(t.detach()).all()):
                 raise ValueError(f"model(theta).{name} is not finite")
-    given = Bounds(*mpc._bounds_fn(theta)) if mpc._bounds_fn is not None else Bounds()
-    soft = mpc._soft
-    shapes = {
-        "u_min": (B, m),
-        "u_max": (B, m),
-        "e": (B, 0 if soft is None else soft.C.shape[0]),
-        "e_N": (B, 0 if soft is None or soft.C_N is None else soft.C_N.shape[0]),
-    }
-    for name, shape in shapes.items():
-        t = getattr(given, name)
-        if t is None:
-            continue
-        if not isinstance(t, torch.Tensor) or tuple(t.shape) != shape or t.dtype != theta.dtype:
-            got = tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
-            raise ValueError(f"bounds(theta).{name} must be a {theta.dtype} tensor of shape {shape}; got {got}")
-        if name in ("e", "e_N") and (soft is None or shape[1] == 0):
-            raise ValueError(f"bounds(theta).{name} needs soft constraints with that right-hand side")
-        const = {"u_min": mpc._u_min, "u_max": mpc._u_max}.get(name)
-        finite = torch.isfinite(t.detach())
-        if const is None and not bool(finite.all()):
-            raise ValueError(f"bounds(theta).{name} is not finite")
-        if const is not None and not bool((finite == torch.isfinite(const)).all()):
-            raise ValueError(
-                f"bounds(theta).{name} must be finite exactly where the MPC's {name} is "
-                f"({torch.isfinite(const).tolist()})"
-            )
+    given = checked_bounds(mpc, theta)
     u_min = mpc._u_min.expand(B, m) if given.u_min is None else given.u_min
     u_max = mpc._u_max.expand(B, m) if given.u_max is None else given.u_max
     if bool((u_min.detach() > u_max.detach()).any()):
