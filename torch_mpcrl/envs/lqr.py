@@ -330,7 +330,7 @@ class LQR:
             If a shape is not (B, 2) or the batch sizes differ.
         """
         _check_pair(state, action, 2, 2)
-        _, At, Bt, s_ref, a_ref = self._tensors(state)
+        _, At, Bt, *_ = self._tensors(state)
         return torch.addmm(state @ At, action.to(state.dtype), Bt)
 
     def stage_cost(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -353,15 +353,16 @@ class LQR:
             If a shape is not (B, 2) or the batch sizes differ.
         """
         _check_pair(state, action, 2, 2)
-        _, _, _, s_ref, a_ref = self._tensors(state)
+        _, _, _, s_ref, a_ref, refs = self._tensors(state)
         if state.device.type == "cpu" and not (state.requires_grad or action.requires_grad):
             # numpy: the same arithmetic (equal to the bit), without torch's per-operation overhead
-            x, u, xr, ur = state.numpy(), action.numpy(), s_ref.numpy(), a_ref.numpy()
+            x, u, (xr, ur) = state.numpy(), action.numpy(), refs
             return torch.from_numpy(0.5 * ((x - xr) ** 2).sum(-1) + 0.5 * ((u - ur) ** 2).sum(-1))
         return 0.5 * ((state - s_ref) ** 2).sum(-1) + 0.5 * ((action - a_ref) ** 2).sum(-1)
 
     def _tensors(self, like: torch.Tensor) -> tuple:
-        """A', B', s_ref, a_ref as tensors on ``like``'s dtype and device (made once)."""
+        """A', B', s_ref, a_ref as tensors on ``like``'s dtype and device (made once), and (s_ref, a_ref)
+        as NumPy arrays on the CPU (else None)."""
         key = (like.dtype, like.device)
         cached = getattr(self, "_tensor_cache", None)
         if cached is None or cached[0] != key:
@@ -373,6 +374,8 @@ class LQR:
                 t(self._s_ref),
                 t(self._a_ref),
             )
+            cpu = like.device.type == "cpu"  # and their NumPy views there, for stage_cost
+            self._tensor_cache += ((self._tensor_cache[3].numpy(), self._tensor_cache[4].numpy()) if cpu else None,)
         return self._tensor_cache
 
     # ------------------------------------------------------------------ MPC ingredients

@@ -61,7 +61,7 @@ _HOST_OPS = SimpleNamespace(
     tensor=lambda a: None if a is None else torch.from_numpy(a),
     baddbmm=lambda c, a, b: c + a @ b,
     take=lambda x, i: x[np.arange(len(x))[:, None], i],
-    equal=np.array_equal,
+    equal=lambda x, y: x.shape == y.shape and bool((x == y).all()),  # np.array_equal's checks cost 3x more
     quiet=lambda: np.errstate(over="ignore", invalid="ignore"),
 )
 
@@ -433,18 +433,21 @@ def _solve_rows(
     key = (R, s.device)
     xp, s, a = ops.xp, ops.array(s), ops.array(a)
     xi = ops.baddbmm(d.x0, s[:, None], d.X)[:, 0]  # free trajectory
-    res = ops.baddbmm(d.t0, xp.concatenate([s, a], 1)[:, None], d.T)[:, 0]  # C w_free - rhs
     warm = mpc._warm.get(key)
     if warm is None or warm.shape != (R, k):
         warm = torch.zeros(R, k, dtype=torch.bool, device=key[1])
     if at._masks is None or at._masks[0] is not fixed:
         at._masks = (fixed, ops.array(~(fixed[:, None] & prog.u0_rows)), ops.array(fixed[:, None].expand(R, m)))
     _, free, eq = at._masks
-    act = xp.concatenate([ops.array(warm) & free, eq], 1)
+    act = xp.concatenate([ops.array(warm) & free, eq], 1) if k else eq  # no bounds (the LQR): only u_0 = a
     tol = at._tol
     f = at._factor
     if f is None or not ops.equal(f[0], act):
         f = at._factor = _factorise(at, ops.tensor(act)) if bool(act.any()) else (act, None)
+    if f[1] is None and not k:  # an unconstrained QP: the free minimiser is the solution
+        mpc._warm[key] = warm  # (R, 0)
+        return _solution(at, J, xi)
+    res = ops.baddbmm(d.t0, xp.concatenate([s, a], 1)[:, None], d.T)[:, 0]  # C w_free - rhs
     if f[1] is not None:
         _, order, dual, Minv, M_S, ZHiC_S, singular = f
         mu = Minv @ ops.take(res, order)[:, :, None]  # (R, K, 1)
@@ -456,7 +459,7 @@ def _solve_rows(
             res = res - (M_S @ mu)[:, :, 0]
         neg = ((mu[:, :, 0] < -tol) & dual).any(1) | singular
     else:
-        neg = ops.array(torch.zeros(R, dtype=torch.bool, device=key[1]))
+        neg = np.zeros(R, dtype=bool) if at._host else torch.zeros(R, dtype=torch.bool, device=key[1])
     if k:
         tol_p = (tol * (1.0 + at._h0max)) + (tol * at._gsmax) * xp.amax(xp.abs(s), axis=1, keepdims=True)
         viol = ((res[:, :k] > tol_p) & free & ~act[:, :k]).any(1) | neg
@@ -468,6 +471,13 @@ def _solve_rows(
         t = ops.tensor
         xi, act_G = map(ops.array, _repair(at, t(s), t(a), fixed, t(ok), t(xi), t(act_G), t(free), tol))
     mpc._warm[key] = ops.tensor(act_G)
+    return _solution(at, J, xi)
+
+
+def _solution(at: FixedThetaMPC, J: torch.Tensor | None, xi: _Array) -> tuple[_Array, _Array, _Array, _Array | None]:
+    """(value, u_0, envelope statistics, d value / d theta or None) of the solved rows' trajectories xi."""
+    prog, R, ops, d, xp = at.prog, at.rows, at._ops, at._data, at._ops.xp
+    m = prog.m
     # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
     stats: _Array
     value: _Array

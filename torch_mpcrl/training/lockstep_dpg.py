@@ -150,6 +150,7 @@ class LockstepDPG(LockstepAgents):
             saturation=saturation,
         )
         self._noise: torch.Tensor | None = None  # the batch's action noise sigma zeta (A, b, m), zero off action rows
+        self._noise_steps: tuple[torch.Tensor, ...] | None = None  # its b steps (A, m)
         self._clip = self._action_clip()
         self._reusable: Any = None  # the fixed-theta solver of the last whole batch (structured MPCs)
 
@@ -251,9 +252,10 @@ class LockstepDPG(LockstepAgents):
                     if self._noise is None:
                         self._noise = greedy.new_zeros(len(self.agents), self.b, greedy.shape[1])
                     self._noise[rows] = explorer.sigma * gaussian_steps(self.b, greedy.shape[1:], gens, greedy)
-        if self._noise is None:
+            self._noise_steps = None if self._noise is None else self._noise.unbind(1)  # views, one a step
+        if self._noise_steps is None:
             return greedy
-        action = greedy + self._noise[:, j]
+        action = greedy + self._noise_steps[j]
         if self._clip is not None:  # (A, m) bounds: the action rows' own, +-inf on the others
             action = torch.minimum(torch.maximum(action, self._clip[0]), self._clip[1])
         return action

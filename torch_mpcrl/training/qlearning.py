@@ -291,18 +291,13 @@ def failure(
     return TrainingError(f"step {step} (batch {batch}): {what} for {names}; states: {states}", step, names)
 
 
-def _finite(t: torch.Tensor) -> bool:
-    """Whether every entry of a tensor is finite (in NumPy for a CPU tensor, a third of torch's time)."""
-    return bool(np.isfinite(t.detach().numpy()).all()) if t.device.type == "cpu" else bool(torch.isfinite(t).all())
-
-
 def check_task_outputs(
     task: Any, agents: Sequence[AgentSpec], s: torch.Tensor, s_next: Any, cost: Any, step: int, batch: int
 ) -> None:
     """The task's ``step()`` and ``stage_cost()`` gave an (A, n) state and (A,) costs, all finite (one cheap
     check per step); otherwise a :class:`TrainingError` naming the task, the step and the bad value."""
     try:  # the cheap check of every step (~3 us a tensor in NumPy); the slow one below says what is wrong
-        if s_next.shape == s.shape and cost.shape == s.shape[:1] and _finite(s_next) and _finite(cost):
+        if s_next.shape == s.shape and cost.shape == s.shape[:1] and all_finite(s_next) and all_finite(cost):
             return
     except (AttributeError, TypeError, RuntimeError):  # not a tensor, or no NumPy view of it
         pass
