@@ -367,15 +367,16 @@ class LQR:
         cached = getattr(self, "_tensor_cache", None)
         if cached is None or cached[0] != key:
             t = lambda a: torch.as_tensor(a, dtype=like.dtype, device=like.device)  # noqa: E731
+            s_ref, a_ref = t(self._s_ref), t(self._a_ref)
+            cpu = like.device.type == "cpu"  # and their NumPy views there, for stage_cost
             self._tensor_cache = (
                 key,
                 t(self._A).T.contiguous(),
                 t(self._B).T.contiguous(),
-                t(self._s_ref),
-                t(self._a_ref),
+                s_ref,
+                a_ref,
+                (s_ref.numpy(), a_ref.numpy()) if cpu else None,
             )
-            cpu = like.device.type == "cpu"  # and their NumPy views there, for stage_cost
-            self._tensor_cache += ((self._tensor_cache[3].numpy(), self._tensor_cache[4].numpy()) if cpu else None,)
         return self._tensor_cache
 
     # ------------------------------------------------------------------ MPC ingredients
