@@ -385,3 +385,44 @@ def test_a_float32_mpc_solves_in_float32_on_both_paths(lqr, solve_path):
     )
     torch.testing.assert_close(value.double(), v64, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(grad.double(), g64, rtol=1e-4, atol=1e-4)
+
+
+def _policy_fd(mpc, states, thetas, eps=1e-6):
+    """d u_0 / d theta (R, m, p) by central differences of FixedThetaMPC's policy."""
+    cols = []
+    for j in range(thetas.shape[1]):
+        e = torch.zeros_like(thetas)
+        e[:, j] = eps
+        up = mpc.at(thetas + e).solve(states)[1]
+        um = mpc.at(thetas - e).solve(states)[1]
+        cols.append((up - um) / (2 * eps))
+    return torch.stack(cols, -1)
+
+
+def test_policy_jacobian_matches_finite_differences_with_bounds_active(cartpole):
+    states, _, thetas = _rows(cartpole, 5, 11)
+    at = cartpole.mpc.at(thetas)
+    u0, jac = at.policy_jacobian(states)
+    active = fixed_module.warm_start(cartpole.mpc, 5, states.device)
+    assert bool(active.any(1).any()) and not bool(active.any(1).all())  # rows with and without a bound active
+    torch.testing.assert_close(u0, at.solve(states)[1])
+    torch.testing.assert_close(jac, _policy_fd(cartpole.mpc, states, thetas), rtol=1e-5, atol=1e-6)
+
+
+def test_policy_jacobian_with_theta_in_the_weights_equals_the_layers_backward():
+    """W depends on theta (the d H / d theta part of the implicit function theorem), tight bounds: many
+    active; the reference is the differentiable policy of MPC.forward (its backward on the active set)."""
+    n, m, N = 2, 2, 4
+    rng = np.random.default_rng(3)
+    A, B = np.eye(n) + 0.1 * rng.normal(size=(n, n)), rng.normal(size=(n, m))
+    cost, lim = _generic_cost(n, m), [0.05, 0.05]
+    mpc = MPC(A, B, horizon=N, cost=cost, theta0=np.zeros(1 + n), gamma=0.9, u_min=[-x for x in lim], u_max=lim)
+    states = torch.tensor(rng.normal(size=(6, n)), dtype=DT)
+    thetas = torch.tensor(0.3 * rng.normal(size=(6, 1 + n)), dtype=DT).requires_grad_(True)
+    u = mpc.policy(states, theta=thetas)
+    ref = torch.stack([torch.autograd.grad(u[:, j].sum(), thetas, retain_graph=True)[0] for j in range(m)], 1)
+    u0, jac = mpc.at(thetas.detach()).policy_jacobian(states)
+    torch.testing.assert_close(u0, u.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(jac, ref, rtol=1e-10, atol=1e-10)
+    fd = _policy_fd(mpc, states, thetas.detach())
+    torch.testing.assert_close(jac, fd, rtol=1e-5, atol=1e-6)

@@ -11,12 +11,8 @@ with its matrices formed in advance. Rows whose KKT check fails go to
 
 One implementation over two array namespaces: ``_TORCH_OPS`` (torch) and, for at most
 ``HOST_ROWS`` rows on the CPU, ``_HOST_OPS`` (NumPy views of the same tensors, with the
-kernels of :mod:`torch_mpcrl.mpc._host`): a small torch op costs ~5 us, a NumPy one ~1 us.
-The host path pays end to end (benchmarks/README.md, interleaved on the same machine): an LQR
-agent-step (``python benchmarks/vs_mpcrl.py``) takes 0.39 ms with it and 0.66-0.73 ms without
-(1.7-1.9x, at one agent and at Table I's 15 agents in lockstep); the main job
-(``python train.py --env cartpole --explore variance``, 30 batches) 1.36x CPU time. The two
-paths agree to rounding (tests/test_structured.py, 1e-12).
+kernels of :mod:`torch_mpcrl.mpc._host`): a small torch op costs ~5 us, a NumPy one ~1 us; an LQR
+agent-step is 1.7-1.9x faster on it (benchmarks/README.md). The paths agree to 1e-12 (tests/test_structured.py).
 """
 
 from __future__ import annotations
@@ -30,7 +26,7 @@ import torch
 
 from torch_mpcrl.mpc import _host
 from torch_mpcrl.mpc.problem import MPCSolveError, QuadraticCost, _as_batch, _check_weights, one_thread
-from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics
+from torch_mpcrl.mpc.sensitivity import _cost_jacobian, _cost_vector, _envelope_statistics, _statistics_tangent
 from torch_mpcrl.mpc.structured import _fallback, program, warm_start
 from torch_mpcrl.qp import active_order, solve_active_set
 
@@ -102,6 +98,7 @@ class FixedThetaMPC:
     _J_arr: np.ndarray | None  #: its NumPy form on the host path
     _ref_maps: tuple[torch.Tensor, ...] | None
     _maps: tuple[_Array, ...]
+    _xi: _Array  #: the last solve's trajectories (R, n_xi), for policy_jacobian
 
     def __init__(self, mpc: MPC, theta: torch.Tensor) -> None:
         with one_thread():
@@ -292,6 +289,37 @@ class FixedThetaMPC:
         start of the next one, shared with the MPC's own solves of R rows)."""
         return warm_start(self.mpc, self.rows, self._arange.device)
 
+    def policy_jacobian(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy u_0 = pi_theta(s) and its exact Jacobian d u_0 / d theta at the fixed rows.
+
+        Parameters
+        ----------
+        state : torch.Tensor
+            (R, n), row r at theta[r].
+
+        Returns
+        -------
+        action : torch.Tensor
+            (R, m) u_0 of (5), detached.
+        jacobian : torch.Tensor
+            (R, m, p) d u_0 / d theta: the implicit function theorem on the KKT system of the
+            reduced QP on the solution's active set (exact where no bound is weakly active;
+            there it is the derivative from the side of that active set).
+
+        Raises
+        ------
+        ValueError
+            For a bad state.
+        MPCSolveError
+            If a row is not solved.
+        """
+        _, u0, _ = self.solve(state)
+        act_G = warm_start(self.mpc, self.rows, self._arange.device)  # the solve's active set
+        assert act_G is not None  # every solve of these rows leaves it
+        J = self._jacobian()  # outside no_grad: a backward through cost(theta)
+        with torch.no_grad(), one_thread():
+            return u0, _policy_jacobian(self, self._ops.tensor(self._xi), act_G, J)
+
     def _jacobian(self) -> torch.Tensor:
         """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p): one batched backward."""
         if self._J is None:
@@ -382,6 +410,26 @@ class FixedThetaMPC:
                 (g_st,) = torch.autograd.grad(st.sum(), theta, allow_unused=True)
                 grad = grad if g_st is None else grad - g_st
         return value, u0, grad
+
+
+def _policy_jacobian(at: FixedThetaMPC, xi: torch.Tensor, act_G: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
+    """d u_0 / d theta (R, m, p) at the V rows' solutions xi (R, n_xi) on their active bounds act_G (R, k),
+    J = d (cost data) / d theta (R, O, p).
+
+    The implicit function theorem on the reduced QP's KKT system on the active set S:
+    dw/dtheta = -Pi d(H w + g)/dtheta with Pi = H^-1 - H^-1 C_S' (C_S H^-1 C_S')^-1 C_S H^-1, and
+    u_0 = F w + u_0,p(s), so row j of du_0/dtheta is -d/dtheta (grad (5a) . Z Pi F' e_j) at the
+    fixed solution: the statistics' tangent along Z Pi F' (:func:`_statistics_tangent`) times
+    d (cost data) / d theta.
+    """
+    prog, R, k = at.prog, at.rows, at.prog.k
+    direction = at.ZHiC[:, :, k:]  # Z H^-1 F' (R, n_xi, m)
+    act = torch.cat([act_G, act_G.new_zeros(R, prog.m)], 1)
+    if bool(act.any()):
+        _, order, _, Minv, M_S, ZHiC_S, singular = (torch.as_tensor(t) for t in _factorise(at, act))
+        direction = direction - ZHiC_S @ (Minv @ M_S[:, k:, :].mT)  # minus Z H^-1 C_S' M_SS^-1 C_S H^-1 F'
+    tangent = _statistics_tangent(prog, xi, direction.mT, at.W, at.z_ref, at.P, at.x_ref)  # (R, m, O)
+    return -(tangent @ J)
 
 
 def _reference_map(at: FixedThetaMPC) -> tuple[_Array, _Array] | None:
@@ -478,6 +526,7 @@ def _solution(at: FixedThetaMPC, J: torch.Tensor | None, xi: _Array) -> tuple[_A
     """(value, u_0, envelope statistics, d value / d theta or None) of the solved rows' trajectories xi."""
     prog, R, ops, d, xp = at.prog, at.rows, at._ops, at._data, at._ops.xp
     m = prog.m
+    at._xi = xi
     # statistics d value / d (W, z_ref, P, x_ref, V0) at the optimum (envelope theorem)
     stats: _Array
     value: _Array

@@ -56,6 +56,43 @@ def _envelope_statistics(
     )
 
 
+def _statistics_tangent(
+    prog: _Program,
+    xi: torch.Tensor,
+    dxi: torch.Tensor,
+    W: torch.Tensor,
+    z_ref: torch.Tensor,
+    P: torch.Tensor,
+    x_ref: torch.Tensor,
+) -> torch.Tensor:
+    """The derivative of :func:`_envelope_statistics` at xi (R, n_xi) along trajectory directions
+    dxi (R, q, n_xi), the cost data fixed: (R, q, O).
+
+    Row j is d/d (cost data) of grad_xi (5a) . dxi_j, since the statistics are d (5a) / d (cost
+    data): the mixed second derivative that the implicit function theorem needs for du_0/dtheta.
+    """
+    R, N, n, m, q = xi.shape[0], prog.N, prog.n, prog.m, dxi.shape[1]
+    x = xi[:, : prog.nx].reshape(R, 1, N + 1, n)
+    u = xi[:, prog.nx :].reshape(R, 1, N, m)
+    zd = (torch.cat([x[:, :, :N], u], 3) - z_ref[:, None, None]) * prog.sqrt_disc  # (R, 1, N, n+m)
+    dx = dxi[..., : prog.nx].reshape(R, q, N + 1, n)
+    dz = torch.cat([dx[:, :, :N], dxi[..., prog.nx :].reshape(R, q, N, m)], 3)  # (R, q, N, n+m)
+    ds1 = torch.einsum("k,bqki->bqi", prog.disc_N, dz)  # sum_k gamma^k dz_k
+    eN, dgN = x[:, :, N] - x_ref[:, None], prog.disc_last * dx[:, :, N]  # (R, 1, n), (R, q, n)
+    outer = (dz * prog.sqrt_disc).mT @ zd  # (R, q, n+m, n+m): sum_k gamma^k dz_k (z_k - z_ref)'
+    outer_N = dgN[..., :, None] * eN[..., None, :]
+    return torch.cat(
+        [
+            (outer + outer.mT).reshape(R, q, -1),
+            -2.0 * ds1 @ W.mT,
+            (outer_N + outer_N.mT).reshape(R, q, -1),
+            -2.0 * dgN @ P.mT,
+            xi.new_zeros(R, q, 1),
+        ],
+        2,
+    )
+
+
 def _cost_jacobian(qc: QuadraticCost, theta: torch.Tensor) -> torch.Tensor:
     """d (W, z_ref, P, x_ref, V0) / d theta per row, (R, O, p), of ``qc = cost(theta)`` (with its
     graph; zeros where qc does not depend on theta): one batched backward."""
