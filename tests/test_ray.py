@@ -188,6 +188,17 @@ def test_ray_run_equals_the_local_run(address, reference, tmp_path, capsys):
     assert (run_dir / "results.json").read_text() == before
 
 
+def test_a_dpg_ray_run_equals_the_local_dpg_run(address, tmp_path):
+    """The second learner through the same cluster path: groups of LockstepDPG, one run folder."""
+    dpg = [*ARGS, "--learner", "dpg"]
+    assert train.main([*dpg, "--logdir", str(tmp_path / "local")]) == 0
+    assert train.main([*dpg, *GROUPS, "--logdir", str(tmp_path / "ray"), "--ray", address]) == 0
+    (local,), (run_dir,) = (tmp_path / "local").iterdir(), (tmp_path / "ray").iterdir()
+    assert_same_results(local, run_dir)
+    assert json.loads((run_dir / "config.json").read_text())["learner"] == "dpg"
+    assert tensorboard_steps(run_dir, "action_seed0") == [20, 40, 60, 80, 100, 120]
+
+
 def test_a_worker_killed_mid_run_restarts_from_its_checkpoint(address, reference, tmp_path):
     proc = cli(*ARGS, *GROUPS, "--logdir", str(tmp_path), "--ray", address)
     try:
