@@ -241,6 +241,32 @@ def test_active_set_of_the_optimum_is_the_clarabel_one():
         np.testing.assert_array_equal(free[b].numpy() == 0, np.abs(u) > 0.6 - 1e-7)
 
 
+def test_polish_corrects_a_wrong_active_set_of_the_interior_point():
+    """An iterate whose multipliers and slacks point at the wrong active set in two entries (as when the
+    interior point stops near a weakly active constraint): polish changes the set and reaches Clarabel's
+    optimum."""
+    qp = random_qp(seed=2, umax=2.0)
+    sol = riccati_module.polish(qp, solve_ocp(qp))
+    at_bound = (sol.z_hi > sol.t_hi) | (sol.z_lo > sol.t_lo)
+    inside = (sol.t_hi > 0.05) & (sol.t_lo > 0.05)
+    assert bool(at_bound.any()) and bool(inside.any())
+    wrong = sol._replace(**{f: getattr(sol, f).clone() for f in ("z_hi", "t_hi", "z_lo", "t_lo")})
+    b, k, j = (int(i) for i in torch.nonzero(inside)[0])  # an inactive input that looks at u_hi
+    wrong.z_hi[b, k, j], wrong.t_hi[b, k, j] = 1.0, 1e-6
+    b2, k2, j2 = (int(i) for i in torch.nonzero(at_bound & (sol.z_hi > sol.t_hi))[-1])  # an active one that does not
+    wrong.z_hi[b2, k2, j2], wrong.t_hi[b2, k2, j2] = 1e-6, 0.3
+    fixed = riccati_module.polish(qp, wrong)
+    for row in range(4):
+        u, s, _ = clarabel(qp, row)
+        np.testing.assert_allclose(fixed.u[row].numpy(), u, atol=1e-8)
+        np.testing.assert_allclose(fixed.sigma[row].numpy(), s, atol=1e-8)
+    np.testing.assert_allclose(fixed.u.numpy(), sol.u.numpy(), atol=1e-12)
+    for got, want in zip(active_set(fixed, qp), active_set(sol, qp)):  # the set the derivatives use
+        assert torch.equal(got, want)
+    kept = riccati_module.polish(qp, wrong, max_changes=0)  # without the changes: the wrong iterate stays
+    assert float(kept.z_hi[b, k, j]) == 1.0 and not torch.equal(active_set(kept, qp)[0], active_set(sol, qp)[0])
+
+
 def _sweep():
     spec = importlib.util.spec_from_file_location("ocp_sweep", ROOT / "benchmarks" / "ocp_sweep.py")
     assert spec is not None and spec.loader is not None

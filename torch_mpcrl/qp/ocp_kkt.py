@@ -33,7 +33,7 @@ def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor,
 
 
 @torch.no_grad()
-def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
+def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30, max_changes: int = 5) -> OCPSolution:
     """The optimum of (5) on the interior point's active set, solved exactly; kept per row where it is
     consistent (the inactive constraints hold, the multipliers have their signs), else the iterate.
 
@@ -42,18 +42,51 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
     add psi'(C x + D u - e) and drop out of the curvature. The interior point stops at a mean
     complementarity of ``tol``; its slacks of active constraints are then ~tol / lam, not zero, and
     the derivatives of :class:`OCPSensitivity` need the optimum itself.
+
+    Where the interior point's active set is not the optimum's (a constraint nearly weakly active
+    when it stops: multiplier and slack both ~1e-4), the polished point is inconsistent; such rows
+    change their active set as a primal-dual active-set method does (a bound with a negative
+    multiplier is released, a violated one activated; a soft equality with lam < 0 drops out, with
+    lam > psi takes a slack; a violated inactive one, or one whose slack would be negative, becomes an
+    equality) and are polished again, up to ``max_changes`` times.
     """
     solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
     if not bool(solved.any()):
         return sol
     free, eq, eqN = active_set(sol, qp)
-    lo, hi = qp.u_lo.expand_as(sol.u), qp.u_hi.expand_as(sol.u)
     at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
+    sets: tuple[torch.Tensor, ...] = (
+        at_hi, at_lo, eq > 0, eqN > 0, (sol.lam > sol.t) & (eq == 0), (sol.lam_N > sol.t_N) & (eqN == 0),
+    )  # fmt: skip
+    out = list(sol[:-2])
+    done = ~solved
+    for change in range(1 + max_changes):
+        cand, ok, raw = _polish_on(qp, sol, sets, max_sweeps)
+        new = ok & ~done
+        out = [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
+        done |= ok
+        if bool(done.all()) or change == max_changes:
+            break
+        sets, changed = _next_active_set(qp, sets, raw, ~done)
+        if not changed:
+            break
+    return OCPSolution(*out, sol.status, sol.iterations)  # type: ignore[arg-type, call-arg]
+
+
+def _polish_on(
+    qp: OCPQP, sol: OCPSolution, sets: tuple[torch.Tensor, ...], max_sweeps: int
+) -> tuple[list[torch.Tensor], torch.Tensor, tuple[torch.Tensor, ...]]:
+    """The exact optimum of (5) on one active set ``sets`` = (at u_hi, at u_lo, soft equalities, terminal
+    ones, soft rows with sigma > 0, terminal ones) (:func:`polish`): its OCPSolution fields, whether each
+    row is consistent, and what :func:`_next_active_set` reads (multipliers and unclamped residuals)."""
+    at_hi, at_lo, eq_b, eqN_b, over, overN = sets
+    solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
+    lo, hi = qp.u_lo.expand_as(sol.u), qp.u_hi.expand_as(sol.u)
+    free = ((lo < hi) & ~at_hi & ~at_lo).to(sol.u.dtype)
+    eq, eqN = eq_b.to(sol.u.dtype), eqN_b.to(sol.u.dtype)
     u = torch.where(at_hi, hi, torch.where(at_lo, lo, sol.u))
     u = torch.where(lo == hi, lo, u)
     x = sol.x
-    over = (sol.lam > sol.t) & (eq == 0)  # sigma > 0: lam = psi
-    overN = (sol.lam_N > sol.t_N) & (eqN == 0)
     lin = over * qp.psi
     linN = overN * qp.psi_N
     xk = x[:, :-1]
@@ -105,14 +138,37 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
     ok &= rows(t >= -tiny[:, None, None]) & rows(tN >= -tiny[:, None])
     ok &= rows(z_hi >= -1e-9) & rows(z_lo >= -1e-9)
     ok &= rows((lam >= -1e-9) & (lam <= qp.psi + 1e-9)) & rows((lamN >= -1e-9) & (lamN <= qp.psi_N + 1e-9))
-    pick = lambda new, old: torch.where(_b(ok, new), new, old)  # noqa: E731
-    return OCPSolution(
-        pick(x, sol.x), pick(u, sol.u), pick(sigma, sol.sigma), pick(sigmaN, sol.sigma_N), pick(pi, sol.pi),
-        pick(z_hi, sol.z_hi), pick(z_lo, sol.z_lo), pick(lam, sol.lam), pick(qp.psi - lam, sol.lam_s),
-        pick(lamN, sol.lam_N), pick(qp.psi_N - lamN, sol.lam_sN), pick(t_hi.clamp(min=0.0), sol.t_hi),
-        pick(t_lo.clamp(min=0.0), sol.t_lo), pick(t.clamp(min=0.0), sol.t), pick(tN.clamp(min=0.0), sol.t_N),
-        sol.status, sol.iterations,
-    )  # fmt: skip
+    ok &= rows(~(over & (cz < -tiny[:, None, None]))) & rows(~(overN & (czN < -tiny[:, None])))  # sigma >= 0
+    cand = [
+        x, u, sigma, sigmaN, pi, z_hi, z_lo, lam, qp.psi - lam, lamN, qp.psi_N - lamN, t_hi.clamp(min=0.0),
+        t_lo.clamp(min=0.0), t.clamp(min=0.0), tN.clamp(min=0.0),
+    ]  # fmt: skip
+    return cand, ok, (z_hi, z_lo, t_hi, t_lo, lam, lamN, cz, czN, tiny)
+
+
+def _next_active_set(
+    qp: OCPQP, sets: tuple[torch.Tensor, ...], raw: tuple[torch.Tensor, ...], rows: torch.Tensor
+) -> tuple[tuple[torch.Tensor, ...], bool]:
+    """One primal-dual active-set change of the inconsistent ``rows`` (:func:`polish`), and whether any
+    entry changed."""
+    at_hi, at_lo, eq, eqN, over, overN = sets
+    z_hi, z_lo, t_hi, t_lo, lam, lamN, cz, czN, tiny = raw
+    t3, t2 = tiny[:, None, None], tiny[:, None]
+    inside = (qp.u_lo < qp.u_hi).expand_as(at_hi) & ~at_hi & ~at_lo
+    new_hi = (at_hi & ~(z_hi < -1e-9)) | (inside & (t_hi < -t3))
+    new_lo = (at_lo & ~(z_lo < -1e-9)) | (inside & (t_lo < -t3))
+
+    def soft(eq: torch.Tensor, over: torch.Tensor, lam: torch.Tensor, cz: torch.Tensor, psi: torch.Tensor, tol):
+        up = eq & (lam > psi + 1e-9)  # lam above its penalty: the slack takes the violation
+        under = over & (cz < -tol)  # a slack that would be negative: sigma = 0
+        new_eq = (eq & ~(lam < -1e-9) & ~up) | (~eq & ~over & (cz > tol)) | under
+        return new_eq, (over & ~under) | up
+
+    new_eq, new_over = soft(eq, over, lam, cz, qp.psi, t3)
+    new_eqN, new_overN = soft(eqN, overN, lamN, czN, qp.psi_N, t2)
+    new = (new_hi, new_lo, new_eq, new_eqN, new_over, new_overN)
+    out = tuple(torch.where(_b(rows, n), n, o) for n, o in zip(new, sets, strict=True))
+    return out, any(bool((n != o).any()) for n, o in zip(out, sets, strict=True))
 
 
 class OCPSensitivity(torch.autograd.Function):
