@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _b, _cx, _mv, _rowmax, riccati_factor, riccati_solve
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _b, _ct, _cx, _mv, _rowmax, riccati_factor, riccati_solve
 
 __all__ = ["active_set", "polish", "OCPSensitivity", "kkt_solve"]
 
@@ -57,9 +57,9 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
     lin = over * qp.psi
     linN = overN * qp.psi_N
     xk = x[:, :-1]
-    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + lin @ qp.C
-    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + lin @ qp.D
-    gN = _mv(qp.QN, x[:, -1]) + qp.qN + linN @ qp.C_N
+    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + _ct(qp.C, lin)
+    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _ct(qp.D, lin)
+    gN = _mv(qp.QN, x[:, -1]) + qp.qN + _ct(qp.C_N, linN)
     dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
     req = -eq * (_cx(qp.C, xk) + _cx(qp.D, u) - qp.e)  # C dx + D du = req on the equalities
     reqN = -eqN * (_cx(qp.C_N, x[:, -1]) - qp.e_N)
@@ -74,9 +74,9 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
     factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
     nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
     for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = gx + (nu - rho * req) @ qp.C
-        r = gu + (nu - rho * req) @ qp.D
-        qN = gN + (nuN - rho * reqN) @ qp.C_N
+        q = gx + _ct(qp.C, nu - rho * req)
+        r = gu + _ct(qp.D, nu - rho * req)
+        qN = gN + _ct(qp.C_N, nuN - rho * reqN)
         dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, dyn, free)
         ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)) - req
         ceqN = eqN * _cx(qp.C_N, dx[:, -1]) - reqN
@@ -91,7 +91,7 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30) -> OCPSolution:
     czN = _cx(qp.C_N, x[:, -1]) - qp.e_N
     sigma = over * cz.clamp(min=0.0)
     sigmaN = overN * czN.clamp(min=0.0)
-    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + lam @ qp.D  # + z_hi - z_lo = 0
+    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + _ct(qp.D, lam)  # + z_hi - z_lo = 0
     z_hi, z_lo = torch.where(at_hi, -ru, 0.0), torch.where(at_lo, ru, 0.0)
     fin_hi, fin_lo = torch.isfinite(hi), torch.isfinite(lo)
     t_hi = torch.where(fin_hi, hi - u, 1.0) * (lo < hi)
@@ -172,9 +172,9 @@ def kkt_solve(
     q0 = torch.cat([torch.zeros_like(gx[:, :1]), -gx[:, :-1]], 1)
     b = torch.zeros_like(gx)
     for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
-        q = q0 + (eq * nu) @ qp.C
-        r = -gu + (eq * nu) @ qp.D
-        qN = -gx[:, -1] + (eqN * nuN) @ qp.C_N
+        q = q0 + _ct(qp.C, eq * nu)
+        r = -gu + _ct(qp.D, eq * nu)
+        qN = -gx[:, -1] + _ct(qp.C_N, eqN * nuN)
         dx, du, pi = riccati_solve(factors, qp.A, qp.B, q, free * r, qN, b, free)
         ceq = eq * (_cx(qp.C, dx[:, :-1]) + _cx(qp.D, du))
         ceqN = eqN * _cx(qp.C_N, dx[:, -1])

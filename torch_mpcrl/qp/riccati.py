@@ -5,7 +5,7 @@ Per batch row and stage k < N the QP (the MPC (5) of the paper in its sparse for
     min  sum_k 1/2 [x_k; u_k]' [[Q_k, S_k'], [S_k, R_k]] [x_k; u_k] + q_k'x_k + r_k'u_k + psi'sigma_k
          + 1/2 x_N' Q_N x_N + q_N'x_N + psi_N'sigma_N                                       (5a)
     s.t. x_0 = s,  x_{k+1} = A_k x_k + B_k u_k + c_k                                        (5b)
-         C x_k + D u_k <= e_k + sigma_k,  C_N x_N <= e_N + sigma_N                          (5c)
+         C_k x_k + D_k u_k <= e_k + sigma_k,  C_N x_N <= e_N + sigma_N                      (5c)
          sigma >= 0,  u_lo_k <= u_k <= u_hi_k                                               (5d)
 
 (:class:`OCPQP`; a component with ``u_lo == u_hi`` is fixed, which gives u_0 = a of (7)).
@@ -26,8 +26,13 @@ equalities (solved by a few augmented-Lagrangian sweeps on one factorisation), t
 drop out. Its backward pass is one more Riccati factorisation and solve, for any number of
 parameters behind the QP data.
 
-Every input except the constant C, D, psi may have a leading dimension 1 (shared by the
-batch: a theta shared by all rows forms its model once) or B.
+The soft-constraint matrices are either constant, C (n_c, n), D (n_c, m), C_N (n_cN, n) (the
+linear MPC), or per row and stage, C (b, N, n_c, n), D (b, N, n_c, m), C_N (b, n_cN, n): the
+linearisation C_k = dh/dx, D_k = dh/du of a nonlinear constraint h_theta(x_k, u_k) <= sigma_k
+at an SQP iterate, or a linear one with theta in C, D (the two forms may be mixed: C, D
+constant and C_N per row). Every input except psi, psi_N and the constant C, D, C_N may have
+a leading dimension 1 (shared by the batch: a theta shared by all rows forms its model once)
+or B.
 """
 
 from __future__ import annotations
@@ -55,11 +60,11 @@ class OCPQP(NamedTuple):
     x0: torch.Tensor  #: (B, n)
     u_lo: torch.Tensor  #: (b, N, m), -inf for none; u_lo == u_hi fixes the input
     u_hi: torch.Tensor  #: (b, N, m), +inf for none
-    C: torch.Tensor  #: (n_c, n)
-    D: torch.Tensor  #: (n_c, m)
+    C: torch.Tensor  #: (n_c, n) constant, or (b, N, n_c, n) per row and stage
+    D: torch.Tensor  #: (n_c, m) constant, or (b, N, n_c, m)
     e: torch.Tensor  #: (b, N, n_c)
     psi: torch.Tensor  #: (n_c,), >= 0
-    C_N: torch.Tensor  #: (n_cN, n)
+    C_N: torch.Tensor  #: (n_cN, n) constant, or (b, n_cN, n)
     e_N: torch.Tensor  #: (b, n_cN)
     psi_N: torch.Tensor  #: (n_cN,), >= 0
 
@@ -74,13 +79,13 @@ class OCPSolution(NamedTuple):
     pi: torch.Tensor  #: (B, N, n), multipliers of x_{k+1} = A_k x_k + B_k u_k + c_k
     z_hi: torch.Tensor  #: (B, N, m), multipliers of u <= u_hi (0 where none)
     z_lo: torch.Tensor  #: (B, N, m), multipliers of u >= u_lo
-    lam: torch.Tensor  #: (B, N, n_c), multipliers of C x + D u <= e + sigma
+    lam: torch.Tensor  #: (B, N, n_c), multipliers of C_k x + D_k u <= e + sigma
     lam_s: torch.Tensor  #: (B, N, n_c), multipliers of sigma >= 0
     lam_N: torch.Tensor  #: (B, n_cN)
     lam_sN: torch.Tensor  #: (B, n_cN)
     t_hi: torch.Tensor  #: (B, N, m), slacks u_hi - u
     t_lo: torch.Tensor  #: (B, N, m)
-    t: torch.Tensor  #: (B, N, n_c), slacks e + sigma - C x - D u
+    t: torch.Tensor  #: (B, N, n_c), slacks e + sigma - C_k x - D_k u
     t_N: torch.Tensor  #: (B, n_cN)
     status: list[str]  #: per row: "solved", "max_iter", "infeasible" or "non_finite"
     iterations: int
@@ -198,7 +203,14 @@ def _rowmax(t: torch.Tensor, floor: float = 0.0) -> torch.Tensor:
 
 
 def _cx(C: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    return x @ C.mT
+    """C x of (5c) per row (and stage): C constant (r, c), or per row and stage (b, N, r, c) with x (B, N, c),
+    or per row (b, r, c) with x (B, c); b = 1 (shared) or B."""
+    return x @ C.mT if C.dim() == 2 else (C @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def _ct(C: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """C' lam of (5c) per row (and stage), C as in :func:`_cx`, lam (B, N, r) or (B, r)."""
+    return lam @ C if C.dim() == 2 else (C.mT @ lam.unsqueeze(-1)).squeeze(-1)
 
 
 def _residuals(qp: OCPQP, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -215,9 +227,9 @@ def _residuals(qp: OCPQP, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
     out["p1"] = _cx(qp.C, xk) + _cx(qp.D, u) - v["sig"] + v["t1"] - qp.e
     out["pN"] = _cx(qp.C_N, x[:, -1]) - v["sigN"] + v["tN"] - qp.e_N
     # dual residuals (x_0 is fixed, so its row is left out; fixed inputs too)
-    rx = gx + _mv(qp.A.mT, pi) + v["lam1"] @ qp.C
-    rx = torch.cat([rx[:, 1:] - pi[:, :-1], (gN - pi[:, -1] + v["lamN"] @ qp.C_N)[:, None]], 1)
-    ru = v["free"] * (gu + _mv(qp.B.mT, pi) + v["lam1"] @ qp.D + v["z_hi"] - v["z_lo"])
+    rx = gx + _mv(qp.A.mT, pi) + _ct(qp.C, v["lam1"])
+    rx = torch.cat([rx[:, 1:] - pi[:, :-1], (gN - pi[:, -1] + _ct(qp.C_N, v["lamN"]))[:, None]], 1)
+    ru = v["free"] * (gu + _mv(qp.B.mT, pi) + _ct(qp.D, v["lam1"]) + v["z_hi"] - v["z_lo"])
     rs = qp.psi - v["lam1"] - v["lam2"]
     rsN = qp.psi_N - v["lamN"] - v["lam2N"]
     out["dual"] = torch.cat([t.reshape(t.shape[0], -1) for t in (rx, ru, rs, rsN)], 1)
@@ -246,9 +258,9 @@ def _newton(
     gsN = qp.psi_N - (v["lamN"] + vv["lamN"]) - (v["lam2N"] + vv["lam2N"])
     coef = v["m1"] * ((v["lam1"] + vv["lam1"]) + W["lam1"] * gs / d1)
     coefN = v["mN"] * ((v["lamN"] + vv["lamN"]) + W["lamN"] * gsN / dN)
-    qt = res["gx"] + coef @ qp.C
-    rt = res["gu"] + coef @ qp.D + (v["z_hi"] + vv["z_hi"]) - (v["z_lo"] + vv["z_lo"])
-    qNt = res["gN"] + coefN @ qp.C_N
+    qt = res["gx"] + _ct(qp.C, coef)
+    rt = res["gu"] + _ct(qp.D, coef) + (v["z_hi"] + vv["z_hi"]) - (v["z_lo"] + vv["z_lo"])
+    qNt = res["gN"] + _ct(qp.C_N, coefN)
     dx, du, pi_new = riccati_solve(factors, qp.A, qp.B, qt, rt * v["free"], qNt, res["dyn"], v["free"])
     a1 = _cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)
     aN = _cx(qp.C_N, dx[:, -1])
@@ -271,7 +283,7 @@ def _newton(
 def _start(qp: OCPQP) -> dict[str, torch.Tensor]:
     """A strictly interior start: inputs inside their box, x_0 = s and the other states 0 (an
     unstable model rolled out over the horizon would start from huge states), slacks >= 1."""
-    Bsz, (N, m), n_c, n_cN = qp.x0.shape[0], qp.R.shape[-3:-1], qp.C.shape[0], qp.C_N.shape[0]
+    Bsz, (N, m), n_c, n_cN = qp.x0.shape[0], qp.R.shape[-3:-1], qp.e.shape[-1], qp.e_N.shape[-1]
     like = qp.x0
     shape_u = (Bsz, N, m)
     lo, hi = qp.u_lo.expand(shape_u), qp.u_hi.expand(shape_u)
