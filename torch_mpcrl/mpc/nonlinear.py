@@ -3,7 +3,8 @@
     V_theta(s) = min_{x,u,sigma}  sum_{k<N} gamma^k l_theta(x_k, u_k) + psi' sigma_k
                                   + gamma^N T_theta(x_N) + psi_N' sigma_N - lambda_theta(s)      (5a)
                  s.t. x_{k+1} = f_theta(x_k, u_k),  x_0 = s                                       (5b)
-                      C x_k + D u_k <= e + sigma_k,  C_N x_N <= e_N + sigma_N                      (5c)
+                      g_theta(x_k, u_k) = [C x_k + D u_k - e; h_theta(x_k, u_k)] <= sigma_k          (5c)
+                      g_N,theta(x_N) = [C_N x_N - e_N; h_N,theta(x_N)] <= sigma_N
                       sigma >= 0,  u_min <= u_k <= u_max                                           (5d)
 
     Q_theta(s, a) = the same with u_0 = a (7),  pi_theta(s) = u_0 (6).
@@ -18,8 +19,14 @@ Sensitivities of the converged NLP:
   equalities) built by autograd as functions of theta, s, a, through
   :class:`~torch_mpcrl.qp.OCPSensitivity` (one more Riccati factorisation and solve).
 
-Constraints h_theta(x, u) <= sigma that are nonlinear, or linear with theta in C, D, e, are not in
-this module: the QP core's soft constraints have one constant C, D for all stages.
+The soft constraints (5c) are the rows of the linear ``soft`` ones (constant C, D, e), then those of
+the nonlinear ``constraint`` h_theta(x, u) (and ``terminal_constraint`` h_N,theta(x)), any
+twice-differentiable function of x, u and theta (a linear constraint with theta in C, D, e
+included); psi' sigma_k is not discounted. The SQP linearises h at the iterate (C_k = dh/dx,
+D_k = dh/du per row and stage in the QP core); the exact Hessian has the constraints' curvature
+lam_k' d^2 h; the value's Lagrangian has lam' (g_theta - sigma), so theta inside h is
+differentiated (envelope theorem); u_0's KKT residuals have the soft equalities g_theta = 0 and the
+stationarity with dg/dx' lam (implicit function theorem, as for the dynamics).
 """
 
 from __future__ import annotations
@@ -43,7 +50,18 @@ from torch_mpcrl.mpc.problem import (
     _discounts,
     one_thread,
 )
-from torch_mpcrl.mpc.sqp import Derivatives, Iterate, Stages, cold_start, derivatives, qp_at, shifted, slacks, sqp
+from torch_mpcrl.mpc.sqp import (
+    Derivatives,
+    Iterate,
+    Stages,
+    cold_start,
+    derivatives,
+    qp_at,
+    shifted,
+    sqp,
+    stage_constraints,
+    terminal_constraints,
+)
 from torch_mpcrl.qp import OCPSensitivity, OCPSolution, active_set
 
 __all__ = ["NonlinearMPC"]
@@ -51,6 +69,8 @@ __all__ = ["NonlinearMPC"]
 DynamicsFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 StageCostFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 TerminalCostFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+ConstraintFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+TerminalConstraintFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 _OPTIONS = {"tol": 1e-8, "max_iter": 50, "qp_tol": 1e-10, "qp_max_iter": 100}
 
 
@@ -77,7 +97,9 @@ class NonlinearMPC(torch.nn.Module):
     u_min, u_max : array_like, optional
         Input bounds (m,), entries may be infinite.
     soft : SoftConstraints, optional
-        Linear soft constraints (5c)-(5d), constant.
+        Linear soft constraints (5c)-(5d), constant: C x_k + D u_k - e <= sigma_k (the special case of
+        ``constraint`` with a constant linear h, kept for its shorter form; both may be given: the QP
+        then has the rows of ``soft`` first, then those of h).
     storage : callable, optional
         ``lambda_theta(s)`` as ``storage(theta, state) -> (B,)``, subtracted from the value.
     hessian : {"exact", "gauss-newton"}
@@ -97,12 +119,27 @@ class NonlinearMPC(torch.nn.Module):
         (1e-10) and ``qp_max_iter`` (100) of the QP core's interior point.
     dtype : torch.dtype
         float64 by default.
+    constraint : callable, optional
+        Nonlinear soft constraints (5c) of every stage k < N, h_theta(x_k, u_k) <= sigma_k,
+        sigma_k >= 0: ``h(x (R, n), u (R, m), theta (R, p)) -> (R, n_h)``, row by row as ``dynamics``,
+        twice differentiable by autograd (a state-dependent input limit, an obstacle, a linear
+        constraint with theta in it ...). The SQP linearises it at each iterate.
+    constraint_penalty : array_like, optional
+        psi (n_h,) >= 0 of h's slacks in (5a), psi' sigma_k per stage, not discounted; required with
+        ``constraint``. Large enough (above the constraint's multiplier) it makes the constraint hold
+        exactly wherever it can (an exact penalty); where it cannot, sigma_k takes the violation.
+    terminal_constraint : callable, optional
+        h_N,theta(x_N) <= sigma_N: ``h_N(x (B, n), theta (B, p)) -> (B, n_hN)``.
+    terminal_constraint_penalty : array_like, optional
+        psi_N (n_hN,) >= 0, required with ``terminal_constraint``.
 
     Raises
     ------
     ValueError
         For a horizon < 1, gamma outside (0, 1], u_min > u_max, bad soft constraints, an unknown
-        ``hessian`` or solver option, or functions that return the wrong shapes (checked once at build).
+        ``hessian`` or solver option, a constraint without its penalty (or the reverse), a penalty that is
+        not a finite vector >= 0, or functions (dynamics, costs, constraints) that return the wrong shapes
+        (checked once at build).
 
     Examples
     --------
@@ -145,6 +182,10 @@ class NonlinearMPC(torch.nn.Module):
         warm_start: bool = True,
         solver_options: dict | None = None,
         dtype: torch.dtype = torch.float64,
+        constraint: ConstraintFn | None = None,
+        constraint_penalty: np.typing.ArrayLike | None = None,
+        terminal_constraint: TerminalConstraintFn | None = None,
+        terminal_constraint_penalty: np.typing.ArrayLike | None = None,
     ) -> None:
         super().__init__()
         n, m = int(n_state), int(n_action)
@@ -169,6 +210,9 @@ class NonlinearMPC(torch.nn.Module):
         u_lo, u_hi = _check_input_bounds(u_min, u_max, m)
         self.soft = None if soft is None else _check_soft(soft, n, m)
         theta0_t, names = _check_theta0(theta0, theta_names, dtype)
+        self.constraint, self.terminal_constraint = constraint, terminal_constraint
+        self._psi_h = _check_penalty("constraint", constraint, constraint_penalty, dtype)
+        self._psi_hN = _check_penalty("terminal_constraint", terminal_constraint, terminal_constraint_penalty, dtype)
         self.n_state, self.n_action, self.horizon, self.gamma = n, m, int(horizon), float(gamma)
         self.dynamics, self.stage_cost, self.terminal_cost, self.storage = dynamics, stage_cost, terminal_cost, storage
         self.hessian, self.rti, self.warm_start = hessian, bool(rti), bool(warm_start)
@@ -241,11 +285,16 @@ class NonlinearMPC(torch.nn.Module):
         n, m, p = self.n_state, self.n_action, self.theta.numel()
         like = self.theta.detach()
         x, u, th = like.new_zeros(2, n), like.new_zeros(2, m), like.expand(2, p)
-        for name, out, shape in (
+        checks = [
             ("dynamics", self.dynamics(x, u, th), (2, n)),
             ("stage_cost", self.stage_cost(x, u, th), (2,)),
             ("terminal_cost", self.terminal_cost(x, th), (2,)),
-        ):
+        ]
+        if self.constraint is not None:
+            checks.append(("constraint", self.constraint(x, u, th), (2, self._psi_h.numel())))
+        if self.terminal_constraint is not None:
+            checks.append(("terminal_constraint", self.terminal_constraint(x, th), (2, self._psi_hN.numel())))
+        for name, out, shape in checks:
             if not isinstance(out, torch.Tensor) or tuple(out.shape) != shape or out.dtype != like.dtype:
                 got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
                 raise ValueError(f"{name} must return a {like.dtype} tensor of shape {shape} for 2 rows; got {got}")
@@ -267,13 +316,14 @@ class NonlinearMPC(torch.nn.Module):
             C_N, e_N, psi_N = z(0, n), z(0), z(0)
         else:
             C_N, e_N, psi_N = t(soft.C_N), t(soft.e_N), t(soft.psi_N)
+        psi, psi_N = torch.cat([psi, t(self._psi_h)]), torch.cat([psi_N, t(self._psi_hN)])  # linear rows, then h's
         return Stages(
             self.dynamics, self.stage_cost, self.terminal_cost, theta.detach(), self._discount, lo, hi, C, D, e, psi,
-            C_N, e_N, psi_N,
+            C_N, e_N, psi_N, self.constraint, self.terminal_constraint,
         )  # fmt: skip
 
     def _start(self, st: Stages, state: torch.Tensor, key: tuple, guess: tuple | None) -> Iterate:
-        n_c, n_cN = st.C.shape[0], st.C_N.shape[0]
+        n_c, n_cN = st.psi.shape[0], st.psi_N.shape[0]
         cold = cold_start(st, state, n_c, n_cN)
         if guess is not None:
             x, u = (torch.as_tensor(g, dtype=state.dtype, device=state.device).detach() for g in guess)
@@ -297,13 +347,14 @@ class NonlinearMPC(torch.nn.Module):
             self.solver_stats["retries"] += 1
             rows = torch.as_tensor(failed, device=state.device)
             sub = st._replace(theta=st.theta[rows], u_lo=st.u_lo[rows], u_hi=st.u_hi[rows])
-            it2, _, status2, k2 = sqp(sub, cold_start(sub, state[rows], st.C.shape[0], st.C_N.shape[0]), exact, *args)
+            cold_it = cold_start(sub, state[rows], st.psi.shape[0], st.psi_N.shape[0])
+            it2, _, status2, k2 = sqp(sub, cold_it, exact, *args)
             self.solver_stats["iterations"] += k2
             it = Iterate(*(a.index_copy(0, rows, b) for a, b in zip(it, it2, strict=True)))
             for j, i in enumerate(failed):
                 status[i] = status2[j]
             failed = [i for i, s in enumerate(status) if s != "solved"]
-            d = derivatives(st, it.x, it.u, it.pi, exact)
+            d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
         if failed:
             self.solver_stats["failures"] += 1
             why = [status[i] for i in failed]
@@ -343,7 +394,7 @@ class NonlinearMPC(torch.nn.Module):
         x = torch.cat([state[:, None], it.x[:, 1:]], 1)  # x_0 = s with its gradient
         u = torch.where(fixed_u, a0, it.u)  # u_0 = a with its gradient
         th = theta[:, None].expand(Bsz, N, -1).reshape(R, -1)
-        sig, sigN = slacks(st, it.x, it.u)
+        sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
         needs = torch.is_grad_enabled() and any(t.requires_grad for t in (state, theta, u))
         if not needs:
             obj = d.cost.sum(1) + d.cost_N + (sig * st.psi).sum((1, 2)) + (sigN * st.psi_N).sum(1)
@@ -354,9 +405,9 @@ class NonlinearMPC(torch.nn.Module):
             obj = obj + st.discount[N] * self.terminal_cost(x[:, N], theta)
             obj = obj + (sig * st.psi).sum((1, 2)) + (sigN * st.psi_N).sum(1)
             dyn = self.dynamics(xk, uk, th).reshape(Bsz, N, n) - x[:, 1:]
-            soft = x[:, :-1] @ st.C.mT + u @ st.D.mT - sig - st.e
-            lagr = obj + (it.pi * dyn).sum((1, 2)) + (it.lam * soft).sum((1, 2))
-            lagr = lagr + (it.lam_N * (x[:, -1] @ st.C_N.mT - sigN - st.e_N)).sum(1)
+            soft = stage_constraints(st, x[:, :-1], u, theta) - sig  # h_theta differentiated in theta, s, a
+            soft_N = terminal_constraints(st, x[:, -1], theta) - sigN
+            lagr = obj + (it.pi * dyn).sum((1, 2)) + (it.lam * soft).sum((1, 2)) + (it.lam_N * soft_N).sum(1)
             value = obj.detach() + (lagr - lagr.detach())
         if differentiable_action and needs:
             x, u = self._action_sensitivity(st, it, d, x, u, th, theta)
@@ -373,9 +424,9 @@ class NonlinearMPC(torch.nn.Module):
         Bsz, N, m = it.u.shape
         n, R = self.n_state, Bsz * N
         if self.hessian != "exact":  # the sensitivities need the exact Hessian
-            d = derivatives(st, it.x, it.u, it.pi, True)
+            d = derivatives(st, it.x, it.u, it.pi, True, it.lam, it.lam_N)
         data = qp_at(st, it, d, convexify=False)  # the local QP with the exact Hessian at the optimum
-        sol = self._solution(st, it)
+        sol = self._solution(st, it, d)
         free, eq, eqN = active_set(sol, data)
         at_hi = (sol.z_hi > sol.t_hi) & ~(st.u_lo == st.u_hi)
         u_data = torch.where(at_hi, st.u_hi, torch.where(st.u_lo == st.u_hi, u, st.u_lo))
@@ -386,32 +437,50 @@ class NonlinearMPC(torch.nn.Module):
         xk, uk = Xs.reshape(R, n), Us.reshape(R, m)
         y = self.dynamics(xk, uk, th).reshape(Bsz, N, n)
         c = (st.discount[:N] * self.stage_cost(xk, uk, th).reshape(Bsz, N)).sum()
-        gX, gU = torch.autograd.grad(c + (it.pi * y).sum(), (X, U), create_graph=True, allow_unused=True)
+        g = stage_constraints(st, Xs, Us, theta)  # (5c): the linear rows, then h's
+        lagr = c + (it.pi * y).sum() + (it.lam * g).sum()  # the stage Lagrangian, h's curvature with it
+        gX, gU = torch.autograd.grad(lagr, (X, U), create_graph=True, allow_unused=True)
         gX = torch.zeros_like(X) if gX is None else gX
         gU = torch.zeros_like(U) if gU is None else gU
         XN = it.x[:, N].clone().requires_grad_(True)
+        gNv = terminal_constraints(st, XN, theta)
         (gN,) = torch.autograd.grad(
-            (st.discount[N] * self.terminal_cost(XN, theta)).sum(), XN, create_graph=True, allow_unused=True
-        )
+            (st.discount[N] * self.terminal_cost(XN, theta)).sum() + (it.lam_N * gNv).sum(), XN, create_graph=True,
+            allow_unused=True,
+        )  # fmt: skip
         gN = torch.zeros_like(XN) if gN is None else gN
-        gx = gX + it.lam @ st.C
-        Fx = torch.cat([gx[:, 1:] - it.pi[:, :-1], (gN + it.lam_N @ st.C_N - it.pi[:, -1])[:, None]], 1)
-        Fu = free * (gU + it.lam @ st.D)
+        Fx = torch.cat([gX[:, 1:] - it.pi[:, :-1], (gN - it.pi[:, -1])[:, None]], 1)
+        Fu = free * gU
         Fdyn = y - it.x[:, 1:]
-        Feq = eq * (Xs @ st.C.mT + Us @ st.D.mT - st.e)
-        FeqN = eqN * (it.x[:, -1] @ st.C_N.mT - st.e_N)
+        Feq = eq * g
+        FeqN = eqN * gNv
         xs, us = OCPSensitivity.apply(data, sol, Fx, Fu, Fdyn, Feq, FeqN)
         return torch.cat([x[:, :1], xs], 1), torch.where(free > 0, us, u_data)
 
     @staticmethod
-    def _solution(st: Stages, it: Iterate) -> OCPSolution:
+    def _solution(st: Stages, it: Iterate, d: Derivatives) -> OCPSolution:
         """The optimum as the QP core's :class:`~torch_mpcrl.qp.OCPSolution` (slacks at the iterate)."""
-        sig, sigN = slacks(st, it.x, it.u)
-        t = sig - (it.x[:, :-1] @ st.C.mT + it.u @ st.D.mT - st.e)
-        tN = sigN - (it.x[:, -1] @ st.C_N.mT - st.e_N)
+        sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
+        t, tN = sig - d.con, sigN - d.con_N
         t_hi = torch.where(torch.isfinite(st.u_hi), st.u_hi - it.u, 1.0)
         t_lo = torch.where(torch.isfinite(st.u_lo), it.u - st.u_lo, 1.0)
         return OCPSolution(
             it.x, it.u, sig, sigN, it.pi, it.z_hi, it.z_lo, it.lam, it.lam_s, it.lam_N, it.lam_sN, t_hi, t_lo,
             t, tN, ["solved"] * it.x.shape[0], 0,
         )  # fmt: skip
+
+
+def _check_penalty(name: str, fn: Any, penalty: Any, dtype: torch.dtype) -> torch.Tensor:
+    """The penalty psi (n_h,) of ``name``'s slacks in (5a): a finite vector >= 0, given with the function."""
+    if fn is None:
+        if penalty is not None:
+            raise ValueError(f"{name}_penalty is given without {name}")
+        return torch.zeros(0, dtype=dtype)
+    if not callable(fn):
+        raise TypeError(f"{name} must be a callable; got {type(fn).__name__}")
+    if penalty is None:
+        raise ValueError(f"{name} needs {name}_penalty (psi, one entry >= 0 per row of {name}'s output)")
+    psi = torch.as_tensor(np.asarray(penalty, dtype=float), dtype=dtype)
+    if psi.dim() != 1 or psi.numel() == 0 or not bool(torch.isfinite(psi).all()) or bool((psi < 0).any()):
+        raise ValueError(f"{name}_penalty must be a non-empty finite vector >= 0; got {penalty!r}")
+    return psi

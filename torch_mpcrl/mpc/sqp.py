@@ -2,15 +2,18 @@
 
 One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of the last step:
 
-* derivatives, batched over rows and stages by autograd (one forward pass of f and l over the
-  B N stage rows, one batched backward pass for A_k = df/dx, B_k = df/du and the cost gradient,
-  one batched second backward pass for the Hessian of the stage Lagrangian
-  gamma^k l + pi_k' f, or of gamma^k l alone for Gauss-Newton);
+* derivatives, batched over rows and stages by autograd (one forward pass of f, l and the
+  nonlinear soft constraints h over the B N stage rows, one batched backward pass for
+  A_k = df/dx, B_k = df/du, the cost gradient and dh/dx, dh/du, one batched second backward pass
+  for the Hessian of the stage Lagrangian gamma^k l + pi_k' f + lam_k' h, lam_k the multipliers of
+  h's rows, or of gamma^k l alone for Gauss-Newton; the terminal gamma^N T + lam_N' h_N alike);
 * the QP in (dx, du) as an :class:`~torch_mpcrl.qp.OCPQP`: A_k, B_k, the defects
   c_k = f(x_k, u_k) - x_{k+1}, the cost gradient, the stage Hessian blocks projected on the
   positive-definite cone where they are not positive definite (eigenvalues below
   ``delta = 1e-8 (1 + |H_k|)`` raised to delta, acados' "PROJECT"; the terminal block to >= 0),
-  the input bounds shifted by u and the soft constraints by C x + D u; the projection is applied
+  the input bounds shifted by u and the soft constraints (5c) linearised at the iterate, per row
+  and stage: g(x_k, u_k) + C_k dx_k + D_k du_k <= sigma_k with g = [C x + D u - e; h(x, u)],
+  C_k = dg/dx, D_k = dg/du (constant where there is no h); the projection is applied
   only to the rows whose QP with the exact Hessian is not strictly convex on its model (a Riccati
   recursion with a Cholesky check, :func:`convex_rows`), so that near a solution with positive
   definite reduced Hessians the SQP keeps the exact Hessian and converges quadratically; solved on
@@ -18,12 +21,15 @@ One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of 
   conditions (its optimum, then), else by :func:`~torch_mpcrl.qp.solve_ocp` (always with soft
   constraints); the QP's multipliers are the new multipliers;
 * an Armijo backtracking line search on the l1 merit
-  ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, C x + D u - e)),
-  mu = max(mu, 2 |pi|_inf) per row.
+  ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, g(x, u)), so that
+  J has the soft constraints' exact l1 penalty psi' max(0, g): the slack formulation is always
+  feasible, and the dynamics are the only constraints the merit weighs by mu),
+  mu = max(mu, 2 |pi|_inf) per row; its directional derivative is the QP model's,
+  grad J' d + psi'(sigma_QP - sigma) - mu |f - x+|_1.
 
 Convergence: the KKT residual of the NLP (stationarity of its Lagrangian, defects, the
-complementarity of bounds and soft constraints, psi - lambda - lambda_sigma) below ``tol``
-(scaled). The bounds and soft constraints are linear, so the QP's complementarity is the NLP's.
+complementarity of bounds and soft constraints at the iterate's g(x, u), psi - lambda - lambda_sigma)
+below ``tol`` (scaled).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import Any, NamedTuple
 import torch
 
 from torch_mpcrl.qp import OCPQP, OCPSolution, riccati_factor, riccati_solve, solve_ocp
+from torch_mpcrl.qp.riccati import _ct
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
 
@@ -48,6 +55,8 @@ __all__ = [
     "shifted",
     "cold_start",
     "slacks",
+    "stage_constraints",
+    "terminal_constraints",
 ]
 
 
@@ -61,13 +70,15 @@ class Stages(NamedTuple):
     discount: torch.Tensor  #: (N + 1,) gamma^k
     u_lo: torch.Tensor  #: (B, N, m); u_lo == u_hi fixes an input (u_0 = a of (7))
     u_hi: torch.Tensor  #: (B, N, m)
-    C: torch.Tensor  #: (n_c, n)
-    D: torch.Tensor  #: (n_c, m)
-    e: torch.Tensor  #: (n_c,)
-    psi: torch.Tensor  #: (n_c,)
-    C_N: torch.Tensor  #: (n_cN, n)
-    e_N: torch.Tensor  #: (n_cN,)
-    psi_N: torch.Tensor  #: (n_cN,)
+    C: torch.Tensor  #: (n_l, n), the linear soft constraints C x + D u - e <= sigma (the first n_l rows)
+    D: torch.Tensor  #: (n_l, m)
+    e: torch.Tensor  #: (n_l,)
+    psi: torch.Tensor  #: (n_c,), n_c = n_l + n_h: the penalties of the linear rows, then of h's
+    C_N: torch.Tensor  #: (n_lN, n)
+    e_N: torch.Tensor  #: (n_lN,)
+    psi_N: torch.Tensor  #: (n_cN,), n_cN = n_lN + n_hN
+    h: Any = None  #: h(x (R, n), u (R, m), theta (R, p)) -> (R, n_h) <= sigma, or None
+    hN: Any = None  #: h_N(x (B, n), theta (B, p)) -> (B, n_hN) <= sigma_N, or None
 
 
 class Iterate(NamedTuple):
@@ -97,6 +108,11 @@ class Derivatives(NamedTuple):
     cost_N: torch.Tensor  #: (B,) gamma^N T
     gN: torch.Tensor  #: (B, n)
     HN: torch.Tensor | None  #: (B, n, n)
+    con: torch.Tensor  #: (B, N, n_c), g_k = [C x_k + D u_k - e; h(x_k, u_k)] of (5c)
+    C: torch.Tensor  #: (n_c, n) constant (no h) or (B, N, n_c, n), dg_k/dx
+    D: torch.Tensor  #: (n_c, m) or (B, N, n_c, m), dg_k/du
+    con_N: torch.Tensor  #: (B, n_cN), g_N = [C_N x_N - e_N; h_N(x_N)]
+    C_N: torch.Tensor  #: (n_cN, n) or (B, n_cN, n)
     later: Any = None  #: computes (H, HN) from the kept graph where they are not formed yet
 
 
@@ -129,53 +145,94 @@ def _batched_grad(out: torch.Tensor, wrt: torch.Tensor, basis: torch.Tensor, cre
     return wrt.new_zeros(basis.shape[0], *wrt.shape) if g is None else g
 
 
-def derivatives(st: Stages, x: torch.Tensor, u: torch.Tensor, pi: torch.Tensor, exact: bool) -> Derivatives:
-    """f, A_k, B_k, gamma^k l and its gradient, T's gradient, all rows and stages in one batched pass; the
-    stage Hessian (of gamma^k l + pi_k' f if ``exact``, else of gamma^k l) and T's when asked for
-    (:func:`hessians`)."""
+def stage_constraints(st: Stages, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """g_k = [C x_k + D u_k - e; h_theta(x_k, u_k)] <= sigma_k of (5c), (B, N, n_c), for x (B, N, n) the
+    stages' states, u (B, N, m), theta (B, p) (differentiable in all three)."""
+    g = x @ st.C.mT + u @ st.D.mT - st.e
+    if st.h is None:
+        return g
+    Bsz, N, m = u.shape
+    th = theta[:, None].expand(Bsz, N, -1).reshape(Bsz * N, -1)
+    return torch.cat([g, st.h(x.reshape(Bsz * N, -1), u.reshape(Bsz * N, m), th).reshape(Bsz, N, -1)], -1)
+
+
+def terminal_constraints(st: Stages, xN: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """g_N = [C_N x_N - e_N; h_N,theta(x_N)] <= sigma_N of (5c), (B, n_cN)."""
+    g = xN @ st.C_N.mT - st.e_N
+    return g if st.hN is None else torch.cat([g, st.hN(xN, theta)], -1)
+
+
+def derivatives(
+    st: Stages, x: torch.Tensor, u: torch.Tensor, pi: torch.Tensor, exact: bool, lam: torch.Tensor | None = None,
+    lam_N: torch.Tensor | None = None,
+) -> Derivatives:  # fmt: skip
+    """f, A_k, B_k, gamma^k l and its gradient, T's gradient, the soft constraints g of (5c) and their
+    Jacobians, all rows and stages in one batched pass; the stage Hessian (of the Lagrangian
+    gamma^k l + pi_k' f + lam_k' h if ``exact``, lam the multipliers of (5c), else of gamma^k l) and the
+    terminal one (of gamma^N T + lam_N' h_N, or T) when asked for (:func:`hessians`)."""
     Bsz, N, m = u.shape
     n = x.shape[2]
     R = Bsz * N
     th = st.theta[:, None].expand(Bsz, N, -1).reshape(R, -1)
     w = st.discount[:N].repeat(Bsz)
     like = x
+    n_l, n_lN = st.C.shape[0], st.C_N.shape[0]
     with torch.enable_grad():
         z = torch.cat([x[:, :N].reshape(R, n), u.reshape(R, m)], 1).requires_grad_(True)
         y = st.f(z[:, :n], z[:, n:], th)
         c = w * st.cost(z[:, :n], z[:, n:], th)
-        eye = torch.eye(n + 1, dtype=like.dtype, device=like.device)
-        basis_y = eye[:, None, :n].expand(n + 1, R, n)
-        basis_c = eye[:, None, n].expand(n + 1, R)
+        hv = None if st.h is None else st.h(z[:, :n], z[:, n:], th)
+        n_h = 0 if hv is None else hv.shape[1]
+        k = n + 1 + n_h
+        eye = torch.eye(k, dtype=like.dtype, device=like.device)
+        outs = [y, c] + ([] if hv is None else [hv])
+        bases = [eye[:, None, :n].expand(k, R, n), eye[:, None, n].expand(k, R)]
+        bases.append(eye[:, None, n + 1 :].expand(k, R, n_h))
         try:
             (g,) = torch.autograd.grad(
-                (y, c), z, (basis_y, basis_c), retain_graph=True, create_graph=True, is_grads_batched=True
+                outs, z, bases[: len(outs)], retain_graph=True, create_graph=True, is_grads_batched=True
             )
         except RuntimeError:  # not vmap-compatible, or c independent of z: one pass per row of the basis
-            g = torch.stack(
-                [
-                    _batched_grad(y, z, basis_y[i : i + 1], True)[0] + _batched_grad(c, z, basis_c[i : i + 1], True)[0]
-                    for i in range(n + 1)
-                ]
-            )
-        J, gc = g[:n].permute(1, 0, 2), g[n]
+            pairs = list(zip(outs, bases, strict=False))
+            g = torch.stack([torch.stack([_batched_grad(o, z, b[i : i + 1], True)[0] for o, b in pairs]).sum(0)
+                             for i in range(k)])  # fmt: skip
+        J, gc, Jh = g[:n].permute(1, 0, 2), g[n], g[n + 1 :].permute(1, 0, 2)
         gL = gc + (pi.reshape(R, n, 1) * J).sum(1) if exact else gc
+        if exact and hv is not None and lam is not None:
+            gL = gL + (lam[..., n_l:].reshape(R, n_h, 1) * Jh).sum(1)
         xN = x[:, N].detach().clone().requires_grad_(True)
         cN = st.discount[N] * st.T(xN, st.theta)
         (gN,) = torch.autograd.grad(cN.sum(), xN, create_graph=True, allow_unused=True)
         gN = torch.zeros_like(xN) if gN is None else gN
+        gNL, con_N, C_N = gN, (x[:, N] @ st.C_N.mT - st.e_N).detach(), st.C_N
+        if st.hN is not None:
+            hNv = st.hN(xN, st.theta)
+            n_hN = hNv.shape[1]
+            basis = torch.eye(n_hN, dtype=like.dtype, device=like.device)[:, None].expand(n_hN, Bsz, n_hN)
+            JhN = _batched_grad(hNv, xN, basis, True).permute(1, 0, 2)
+            if exact and lam_N is not None:
+                gNL = gN + (lam_N[:, n_lN:, None] * JhN).sum(1)
+            con_N = torch.cat([con_N, hNv.detach()], -1)
+            C_N = torch.cat([st.C_N.expand(Bsz, n_lN, n), JhN.detach()], -2)
 
     def later() -> tuple[torch.Tensor, torch.Tensor]:  # the second backward pass, on the graph kept above
         basis_z = torch.eye(n + m, dtype=like.dtype, device=like.device)[:, None].expand(n + m, R, n + m)
         H = _batched_grad(gL, z, basis_z, False).permute(1, 0, 2).detach().reshape(Bsz, N, n + m, n + m)
         basis_n = torch.eye(n, dtype=like.dtype, device=like.device)[:, None].expand(n, Bsz, n)
-        HN = _batched_grad(gN, xN, basis_n, False).permute(1, 0, 2).detach()
+        HN = _batched_grad(gNL, xN, basis_n, False).permute(1, 0, 2).detach()
         return 0.5 * (H + H.mT), 0.5 * (HN + HN.mT)
 
     J = J.detach().reshape(Bsz, N, n, n + m)
     gc = gc.detach().reshape(Bsz, N, n + m)
+    con, C, D = x[:, :N] @ st.C.mT + u @ st.D.mT - st.e, st.C, st.D
+    if hv is not None:  # the linear rows' constant matrices, then h's Jacobians, per row and stage
+        Jh = Jh.detach().reshape(Bsz, N, n_h, n + m)
+        con = torch.cat([con, hv.detach().reshape(Bsz, N, n_h)], -1)
+        C = torch.cat([st.C.expand(Bsz, N, n_l, n), Jh[..., :n]], -2)
+        D = torch.cat([st.D.expand(Bsz, N, n_l, m), Jh[..., n:]], -2)
     return Derivatives(
         y.detach().reshape(Bsz, N, n), J[..., :n], J[..., n:], c.detach().reshape(Bsz, N), gc[..., :n], gc[..., n:],
-        None, cN.detach(), gN.detach(), None, later,
+        None, cN.detach(), gN.detach(), None, con, C, D, con_N, C_N, later,
     )  # fmt: skip
 
 
@@ -192,9 +249,9 @@ def project(H: torch.Tensor, floor: float) -> torch.Tensor:
 
 
 def slacks(st: Stages, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The optimal slacks sigma = max(0, C x + D u - e) of (5c)-(5d) at (x, u): (B, N, n_c), (B, n_cN)."""
-    g = x[:, :-1] @ st.C.mT + u @ st.D.mT - st.e
-    gN = x[:, -1] @ st.C_N.mT - st.e_N
+    """The optimal slacks sigma = max(0, g(x, u)) of (5c)-(5d) at (x, u): (B, N, n_c), (B, n_cN)."""
+    g = stage_constraints(st, x[:, :-1], u, st.theta)
+    gN = terminal_constraints(st, x[:, -1], st.theta)
     return g.clamp(min=0.0), gN.clamp(min=0.0)
 
 
@@ -234,12 +291,10 @@ def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
         if not bool(keep.all()):
             H = torch.where(keep[:, None, None, None], H, project(H, 1e-8))
             HN = torch.where(keep[:, None, None], HN, project(HN, 0.0))
-    Bsz, N = it.u.shape[:2]
-    e = (st.e - it.x[:, :-1] @ st.C.mT - it.u @ st.D.mT).expand(Bsz, N, -1)
-    e_N = (st.e_N - it.x[:, -1] @ st.C_N.mT).expand(Bsz, -1)
     return OCPQP(
         d.A, d.B, d.fx - it.x[:, 1:], H[..., :n, :n], H[..., n:, :n], H[..., n:, n:], d.gx, d.gu, HN, d.gN,
-        torch.zeros_like(it.x[:, 0]), st.u_lo - it.u, st.u_hi - it.u, st.C, st.D, e, st.psi, st.C_N, e_N, st.psi_N,
+        torch.zeros_like(it.x[:, 0]), st.u_lo - it.u, st.u_hi - it.u, d.C, d.D, -d.con, st.psi, d.C_N, -d.con_N,
+        st.psi_N,
     )  # fmt: skip
 
 
@@ -248,16 +303,15 @@ def kkt_residual(st: Stages, it: Iterate, d: Derivatives, comp_scale: float = 1.
     (those two times ``comp_scale``: the QP core's interior point leaves them at its own tolerance)."""
     Bsz, N, m = it.u.shape
     mv = lambda M, v: (M @ v[..., None])[..., 0]  # noqa: E731
-    rx = d.gx + mv(d.A.mT, it.pi) + it.lam @ st.C
-    rx = torch.cat([rx[:, 1:] - it.pi[:, :-1], (d.gN - it.pi[:, -1] + it.lam_N @ st.C_N)[:, None]], 1)
+    rx = d.gx + mv(d.A.mT, it.pi) + _ct(d.C, it.lam)
+    rx = torch.cat([rx[:, 1:] - it.pi[:, :-1], (d.gN - it.pi[:, -1] + _ct(d.C_N, it.lam_N))[:, None]], 1)
     free = (st.u_lo < st.u_hi).to(it.u.dtype)
-    ru = free * (d.gu + mv(d.B.mT, it.pi) + it.lam @ st.D + it.z_hi - it.z_lo)
+    ru = free * (d.gu + mv(d.B.mT, it.pi) + _ct(d.D, it.lam) + it.z_hi - it.z_lo)
     scale_d = 1.0 + torch.cat([d.gx.reshape(Bsz, -1), d.gu.reshape(Bsz, -1), d.gN], 1).abs().amax(1)
     stat = torch.cat([rx.reshape(Bsz, -1), ru.reshape(Bsz, -1)], 1).abs().amax(1) / scale_d
     defect = (d.fx - it.x[:, 1:]).reshape(Bsz, -1).abs().amax(1) / (1.0 + it.x.reshape(Bsz, -1).abs().amax(1))
-    sig, sigN = slacks(st, it.x, it.u)
-    t = sig - (it.x[:, :-1] @ st.C.mT + it.u @ st.D.mT - st.e)
-    tN = sigN - (it.x[:, -1] @ st.C_N.mT - st.e_N)
+    sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
+    t, tN = sig - d.con, sigN - d.con_N
     hi = torch.where(torch.isfinite(st.u_hi), st.u_hi - it.u, 0.0)
     lo = torch.where(torch.isfinite(st.u_lo), it.u - st.u_lo, 0.0)
     comp = [it.z_hi * hi, it.z_lo * lo, it.lam * t, it.lam_s * sig, it.lam_N * tN, it.lam_sN * sigN]
@@ -302,14 +356,18 @@ def line_search(
     st: Stages, it: Iterate, d: Derivatives, sol: OCPSolution, mu: torch.Tensor, active: torch.Tensor
 ) -> torch.Tensor:
     """Armijo backtracking (factor 1/2, eta = 1e-4, at most 30 halvings) on the l1 merit: alpha (B,), 0 for the
-    rows not ``active``. A row whose directional derivative is not below roundoff takes the full step."""
+    rows not ``active``. A row whose directional derivative is not below roundoff takes the full step, and a
+    trial point whose merit is within roundoff (1e-13 (1 + |phi|)) of the sufficient decrease is accepted (near
+    the optimum the estimated derivative, psi'(sigma_QP - sigma) with the QP's slacks at its tolerance, can be
+    of that size with the merit flat)."""
     dx, du = sol.x, sol.u
-    sig, sigN = slacks(st, it.x, it.u)
+    sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
     D = (d.gx * dx[:, :-1]).sum((1, 2)) + (d.gu * du).sum((1, 2)) + (d.gN * dx[:, -1]).sum(1)
     D = D + ((sol.sigma - sig) * st.psi).sum((1, 2)) + ((sol.sigma_N - sigN) * st.psi_N).sum(1)
     phi0, cost0, viol0 = merit(st, it.x, it.u, mu)
     D = D - mu * viol0
-    flat = D.abs() <= 1e-13 * (1.0 + phi0.abs())
+    noise = 1e-13 * (1.0 + phi0.abs())  # the merit's roundoff (its sum of many terms, psi' max(0, h) among them)
+    flat = D.abs() <= noise
     alpha = torch.where(active, 1.0, 0.0).to(phi0.dtype)
     todo = active & ~flat
     for _ in range(30):
@@ -317,7 +375,7 @@ def line_search(
             break
         a = alpha.reshape(-1, 1, 1)
         phi, _, _ = merit(st, it.x + a * dx, it.u + a * du, mu)
-        ok = phi <= phi0 + 1e-4 * alpha * D
+        ok = phi <= phi0 + 1e-4 * alpha * D + noise  # decrease, or no change beyond roundoff
         todo = todo & ~ok
         alpha = torch.where(todo, 0.5 * alpha, alpha)
     return alpha
@@ -357,8 +415,9 @@ def solve_on_guess(
 
 
 def _qp_rows(qp: OCPQP, rows: torch.Tensor) -> OCPQP:
-    constant = ("C", "D", "psi", "C_N", "psi_N")
-    return OCPQP(*(t if name in constant else t[rows] for name, t in zip(OCPQP._fields, qp, strict=True)))
+    """The QP of the given rows (psi, psi_N and constant C, D, C_N shared)."""
+    shared = lambda name, t: name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)  # noqa: E731
+    return OCPQP(*(t if shared(name, t) else t[rows] for name, t in zip(OCPQP._fields, qp, strict=True)))
 
 
 def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tuple[OCPSolution, int]:
@@ -367,7 +426,7 @@ def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tu
     optimum, else by the interior point (:func:`~torch_mpcrl.qp.solve_ocp`) for the rows where they do not
     (and always with soft constraints). Returns the solution and the number of rows the interior point
     solved."""
-    if qp.C.shape[0] or qp.C_N.shape[0]:
+    if qp.e.shape[-1] or qp.e_N.shape[-1]:
         return solve_ocp(qp, qp_tol, qp_max_iter), qp.x0.shape[0]
     at_hi, at_lo = (qp.u_hi == 0) & (it.z_hi > 0), (qp.u_lo == 0) & (it.z_lo > 0)
     sol, ok, at_hi, at_lo = solve_on_guess(qp, at_hi, at_lo)
@@ -406,7 +465,7 @@ def sqp(
     status = ["max_iter"] * Bsz
     done = torch.zeros(Bsz, dtype=torch.bool, device=it.x.device)
     mu = it.x.new_zeros(Bsz)
-    d = derivatives(st, it.x, it.u, it.pi, exact)
+    d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
     k = 0
     while True:
         res = kkt_residual(st, it, d, min(1.0, 0.01 * tol / qp_tol))
@@ -426,7 +485,7 @@ def sqp(
         mu = torch.maximum(mu, 2.0 * sol.pi.reshape(Bsz, -1).abs().amax(1) + 1e-8)
         alpha = line_search(st, it, d, sol, mu, ~done)
         it = _snap(st, _step(it, sol, alpha))
-        d = derivatives(st, it.x, it.u, it.pi, exact)
+        d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
     if rti:
         status = [s if s.startswith("qp_") or s == "non_finite" else "solved" for s in status]
     return it, d, status, k
