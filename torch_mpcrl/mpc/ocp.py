@@ -199,8 +199,9 @@ def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC) -> OCPSolution:
     mpc.solver_stats["retries"] += 1
     Bsz = qp.x0.shape[0]
     idx = torch.as_tensor(again, device=qp.x0.device)
-    sub = OCPQP(*(t[idx] if t.dim() > 0 and t.shape[0] == Bsz and name not in ("C", "D", "psi", "C_N", "psi_N")
-                  else t for name, t in zip(OCPQP._fields, qp, strict=True)))  # fmt: skip
+    shared = lambda name, t: name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)  # noqa: E731
+    sub = OCPQP(*(t[idx] if t.dim() > 0 and t.shape[0] == Bsz and not shared(name, t) else t
+                  for name, t in zip(OCPQP._fields, qp, strict=True)))  # fmt: skip
     sol2 = solve_ocp(sub, tol, 4 * max_iter, centring=0.1)
     fields = []
     for t, t2 in zip(sol[:-2], sol2[:-2], strict=True):

@@ -39,7 +39,6 @@ from typing import Any, NamedTuple
 import torch
 
 from torch_mpcrl.qp import OCPQP, OCPSolution, riccati_factor, riccati_solve, solve_ocp
-from torch_mpcrl.qp.riccati import _ct
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
 
@@ -296,6 +295,11 @@ def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:
         torch.zeros_like(it.x[:, 0]), st.u_lo - it.u, st.u_hi - it.u, d.C, d.D, -d.con, st.psi, d.C_N, -d.con_N,
         st.psi_N,
     )  # fmt: skip
+
+
+def _ct(C: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """C' lam per row (and stage): C constant (r, c) or per row (and stage) (B, [N,] r, c), lam (B, [N,] r)."""
+    return lam @ C if C.dim() == 2 else (C.mT @ lam.unsqueeze(-1)).squeeze(-1)
 
 
 def kkt_residual(st: Stages, it: Iterate, d: Derivatives, comp_scale: float = 1.0) -> torch.Tensor:
