@@ -195,16 +195,17 @@ def test_gradients_equal_finite_differences_theta_inside_h():
     steps = torch.cat([torch.eye(p, dtype=DT), -torch.eye(p, dtype=DT)]) * h_fd  # (2p, p)
     s_fd, a_fd = s.repeat_interleave(2 * p, 0), a.repeat_interleave(2 * p, 0)
     th_fd = (th0 + steps).repeat(3, 1)
-    fns = {"V": lambda x, t, b: mpc.value(x, theta=t), "Q": lambda x, t, b: mpc.q_value(x, b, theta=t),
-           "u0": lambda x, t, b: mpc(x, theta=t).action[:, 0]}  # fmt: skip
-    for name, fn in fns.items():
-        rows = th0.expand(3, -1).clone().requires_grad_(True)
-        (grad,) = torch.autograd.grad(fn(s, rows, a).sum(), rows)
-        with torch.no_grad():
-            out = fn(s_fd, th_fd, a_fd).reshape(3, 2, p)
+    rows = th0.expand(3, -1).clone().requires_grad_(True)
+    sol, q = mpc(s, theta=rows), mpc.q_value(s, a, theta=rows)
+    grads = {name: torch.autograd.grad(out.sum(), rows, retain_graph=True)[0]
+             for name, out in (("V", sol.value), ("Q", q), ("u0", sol.action[:, 0]))}  # fmt: skip
+    with torch.no_grad():
+        sol_fd, q_fd = mpc(s_fd, theta=th_fd), mpc.q_value(s_fd, a_fd, theta=th_fd)
+    for name, out in (("V", sol_fd.value), ("Q", q_fd), ("u0", sol_fd.action[:, 0])):
+        out = out.reshape(3, 2, p)
         fd = (out[:, 0] - out[:, 1]) / (2 * h_fd)
-        assert float(grad[1:, 4].abs().min()) > 1e-2, name  # theta_4, inside h, matters where h binds
-        np.testing.assert_allclose(grad.numpy(), fd.numpy(), atol=2e-6, rtol=1e-5, err_msg=name)
+        assert float(grads[name][1:, 4].abs().min()) > 1e-2, name  # theta_4, inside h, matters where h binds
+        np.testing.assert_allclose(grads[name].numpy(), fd.numpy(), atol=2e-6, rtol=1e-5, err_msg=name)
     # Gauss-Newton (no curvature of f or h in the SQP's QPs): the same optimum where h holds; where its slack
     # takes a violation, psi h's curvature is missing from the QPs and Gauss-Newton converges too slowly
     sol = mpc(s[:2])
@@ -215,12 +216,14 @@ def test_gradients_equal_finite_differences_theta_inside_h():
 def test_state_gradients_equal_finite_differences():
     mpc = make_mpc()
     s = torch.tensor(STATES, dtype=DT).requires_grad_(True)
-    (gv,) = torch.autograd.grad(mpc.value(s).sum(), s)
-    (gu,) = torch.autograd.grad(mpc.policy(s).sum(), s)
+    sol = mpc(s)
+    (gv,) = torch.autograd.grad(sol.value.sum(), s, retain_graph=True)
+    (gu,) = torch.autograd.grad(sol.action.sum(), s)
     steps = torch.cat([torch.eye(2, dtype=DT), -torch.eye(2, dtype=DT)]) * 1e-6  # (4, 2)
     s_fd = (s.detach()[:, None] + steps).reshape(-1, 2)
     with torch.no_grad():
-        v, u = mpc.value(s_fd).reshape(3, 2, 2), mpc.policy(s_fd)[:, 0].reshape(3, 2, 2)
+        sol_fd = mpc(s_fd)
+    v, u = sol_fd.value.reshape(3, 2, 2), sol_fd.action[:, 0].reshape(3, 2, 2)
     np.testing.assert_allclose(gv.numpy(), ((v[:, 0] - v[:, 1]) / 2e-6).numpy(), atol=2e-6, rtol=1e-5)
     np.testing.assert_allclose(gu.numpy(), ((u[:, 0] - u[:, 1]) / 2e-6).numpy(), atol=2e-6, rtol=1e-5)
 
