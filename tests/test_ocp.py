@@ -267,6 +267,18 @@ def test_polish_corrects_a_wrong_active_set_of_the_interior_point():
     assert float(kept.z_hi[b, k, j]) == 1.0 and not torch.equal(active_set(kept, qp)[0], active_set(sol, qp)[0])
 
 
+def test_a_warm_start_from_a_nearby_solution_reaches_the_same_optimum_in_fewer_iterations():
+    qp = random_qp(seed=3, Bsz=8, umax=0.6)
+    near = riccati_module.polish(qp, solve_ocp(qp))
+    moved = qp._replace(x0=qp.x0 + 1e-3 * torch.randn(qp.x0.shape, generator=torch.Generator().manual_seed(1)))
+    cold = riccati_module.polish(moved, solve_ocp(moved))
+    warm = riccati_module.polish(moved, solve_ocp(moved, start=near))
+    assert warm.status == cold.status == ["solved"] * 8
+    torch.testing.assert_close(warm.u, cold.u, rtol=0, atol=1e-12)
+    torch.testing.assert_close(warm.lam, cold.lam, rtol=0, atol=1e-10)
+    assert warm.iterations < cold.iterations / 2  # 4 against 16 (measured)
+
+
 def _sweep():
     spec = importlib.util.spec_from_file_location("ocp_sweep", ROOT / "benchmarks" / "ocp_sweep.py")
     assert spec is not None and spec.loader is not None

@@ -38,9 +38,10 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import OCPQP, OCPSolution, riccati_factor, riccati_solve, solve_ocp
+from torch_mpcrl.qp import OCPQP, OCPSolution, polish, riccati_factor, riccati_solve, solve_ocp
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
+WARM_IPM_ITERATIONS = 20  # interior-point iterations from the last QP's multipliers before a cold retry
 
 __all__ = [
     "Stages",
@@ -431,7 +432,7 @@ def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tu
     (and always with soft constraints). Returns the solution and the number of rows the interior point
     solved."""
     if qp.e.shape[-1] or qp.e_N.shape[-1]:
-        return solve_ocp(qp, qp_tol, qp_max_iter), qp.x0.shape[0]
+        return _interior_point_from(qp, it, qp_tol, qp_max_iter), qp.x0.shape[0]
     at_hi, at_lo = (qp.u_hi == 0) & (it.z_hi > 0), (qp.u_lo == 0) & (it.z_lo > 0)
     sol, ok, at_hi, at_lo = solve_on_guess(qp, at_hi, at_lo)
     for _ in range(PDAS_STEPS - 1):  # primal-dual active-set steps, all rows (the solved ones stay solved)
@@ -446,13 +447,35 @@ def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tu
     sol = sol._replace(status=["solved" if o else "guess_failed" for o in ok.tolist()])
     if bool(ok.all()):
         return sol, 0
-    rows = torch.nonzero(~ok).flatten()
-    sub = solve_ocp(_qp_rows(qp, rows), qp_tol, qp_max_iter)
-    fields = [a.index_copy(0, rows, b) for a, b in zip(sol[:-2], sub[:-2], strict=True)]
+    return _splice(qp, sol, ~ok, qp_tol, qp_max_iter), int((~ok).sum())
+
+
+def _interior_point_from(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> OCPSolution:
+    """The step's QP by the interior point started at the zero step with the iterate's multipliers (the
+    last QP's: the active set changes little between SQP steps), rows that do not converge in
+    ``WARM_IPM_ITERATIONS`` again from Mehrotra's cold start; an iterate without multipliers (a cold
+    start's) starts cold (from there the warm start took 66 iterations against Mehrotra's 8)."""
+    if not any(bool(t.any()) for t in (it.lam, it.lam_s, it.lam_N, it.lam_sN, it.z_hi, it.z_lo)):
+        return solve_ocp(qp, qp_tol, qp_max_iter)
+    zx, zu, zs, zN = (torch.zeros_like(t) for t in (it.x, it.u, it.lam, it.lam_N))
+    start = OCPSolution(zx, zu, zs, zN, it.pi, it.z_hi, it.z_lo, it.lam, it.lam_s, it.lam_N, it.lam_sN, zu, zu, zs,
+                        zN, [], 0)  # fmt: skip
+    # polished (exact on its active set): unpolished, the warm-started steps stalled the SQP at a KKT residual
+    # of 1e-8 in tests/test_nonlinear.py's Gauss-Newton case (cold: 7e-11; warm and polished: 6e-16)
+    sol = polish(qp, solve_ocp(qp, qp_tol, min(qp_max_iter, WARM_IPM_ITERATIONS), start=start))
+    again = torch.tensor([s == "max_iter" for s in sol.status], device=qp.x0.device)
+    return _splice(qp, sol, again, qp_tol, qp_max_iter) if bool(again.any()) else sol
+
+
+def _splice(qp: OCPQP, sol: OCPSolution, rows: torch.Tensor, qp_tol: float, qp_max_iter: int) -> OCPSolution:
+    """``sol`` with its ``rows`` (B,) bool solved again by the interior point from its cold start."""
+    idx = torch.nonzero(rows).flatten()
+    sub = solve_ocp(_qp_rows(qp, idx), qp_tol, qp_max_iter)
+    fields = [a.index_copy(0, idx, b) for a, b in zip(sol[:-2], sub[:-2], strict=True)]
     status = list(sol.status)
-    for j, i in enumerate(rows.tolist()):
+    for j, i in enumerate(idx.tolist()):
         status[i] = sub.status[j]
-    return OCPSolution(*fields, status, sub.iterations), rows.numel()  # type: ignore[arg-type, call-arg]
+    return OCPSolution(*fields, status, sub.iterations)  # type: ignore[arg-type, call-arg]
 
 
 def sqp(

@@ -335,7 +335,9 @@ def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None
 
 
 @torch.no_grad()
-def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0) -> OCPSolution:
+def solve_ocp(
+    qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0, start: OCPSolution | None = None
+) -> OCPSolution:
     """Solve the stage-wise QP (5) of every row by a Mehrotra predictor-corrector interior point.
 
     Status per row: ``"solved"`` (the residuals of (5b)-(5d), of stationarity and the mean
@@ -346,6 +348,11 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float
     a centred one (sigma >= ``centring``, no second-order correction): slower, the retry for
     rows on which Mehrotra's heuristic stalls. :func:`torch_mpcrl.qp.polish` then solves the
     solved rows exactly on their active set.
+
+    ``start`` (a solution of a nearby QP of the same shapes, e.g. the last call's shifted by one
+    stage, or an SQP iterate's multipliers) replaces Mehrotra's starting point: its states, inputs and
+    multipliers, moved into the interior (inputs at least 1e-2 inside their box where it is that wide,
+    slacks and multipliers at least 1e-2; the IPM starts infeasible, as from any point).
 
     Examples
     --------
@@ -362,7 +369,10 @@ def solve_ocp(qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float
     (['solved'], -0.5)
     """
     v = _start(qp)
-    _mehrotra_start(qp, v)
+    if start is None:
+        _mehrotra_start(qp, v)
+    else:
+        _warm_start(qp, v, start)
     Bsz = v["x"].shape[0]
     infeasible = (qp.u_lo > qp.u_hi).expand_as(v["u"]).reshape(Bsz, -1).any(1)
     scale_p = 1.0 + torch.cat([t.expand(Bsz, *t.shape[1:]).reshape(Bsz, -1).abs() for t in
@@ -469,6 +479,31 @@ def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
         m = v[mask] > 0
         v[t] = torch.where(m, new[t] + _b(dt, new[t]), v[t])
         v[lam] = torch.where(m, new[lam] + _b(dl, new[lam]), v[lam])
+
+
+def _warm_start(qp: OCPQP, v: dict[str, torch.Tensor], start: OCPSolution, floor: float = 1e-2) -> None:
+    """``start``'s primal and dual point moved into the interior (:func:`solve_ocp`): x_0 = s, free inputs
+    ``floor`` inside their box (or its middle, if narrower), slacks recomputed from the primal point and
+    at least ``floor``, multipliers at least ``floor``."""
+    x = torch.cat([qp.x0[:, None], start.x[:, 1:]], 1)
+    lo, hi, free = v["lo"], v["hi"], v["free"] > 0
+    width = torch.where((v["m_lo"] > 0) & (v["m_hi"] > 0), hi - lo, torch.inf)
+    gap = torch.minimum(torch.full_like(width, floor), 0.5 * width)
+    u = torch.where(v["m_lo"] > 0, torch.maximum(start.u, lo + gap), start.u)
+    u = torch.where(v["m_hi"] > 0, torch.minimum(u, hi - gap), u)
+    v.update(x=x, u=torch.where(free, u, v["u"]), pi=start.pi.clone())
+    v["t_hi"] = torch.where(v["m_hi"] > 0, (hi - v["u"]).clamp(min=floor), v["t_hi"])
+    v["t_lo"] = torch.where(v["m_lo"] > 0, (v["u"] - lo).clamp(min=floor), v["t_lo"])
+    v["z_hi"] = v["m_hi"] * start.z_hi.clamp(min=floor)
+    v["z_lo"] = v["m_lo"] * start.z_lo.clamp(min=floor)
+    viol = _cx(qp.C, x[:, :-1]) + _cx(qp.D, v["u"]) - qp.e
+    violN = _cx(qp.C_N, x[:, -1]) - qp.e_N
+    v["sig"] = torch.maximum(start.sigma, viol).clamp(min=0.0) + floor
+    v["t1"] = v["sig"] - viol
+    v["sigN"] = torch.maximum(start.sigma_N, violN).clamp(min=0.0) + floor
+    v["tN"] = v["sigN"] - violN
+    v["lam1"], v["lam2"] = start.lam.clamp(min=floor), start.lam_s.clamp(min=floor)
+    v["lamN"], v["lam2N"] = start.lam_N.clamp(min=floor), start.lam_sN.clamp(min=floor)
 
 
 def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
