@@ -36,6 +36,8 @@ from typing import Any, NamedTuple
 
 import torch
 
+from torch_mpcrl.qp import _riccati_host
+
 __all__ = ["OCPQP", "OCPSolution", "solve_ocp", "RiccatiFactors", "riccati_factor", "riccati_solve"]
 
 
@@ -115,6 +117,33 @@ class RiccatiFactors(NamedTuple):
     L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
     Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
     AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
+    #: (L, Acl) stacked, (B, N, m, m) and (B, N, n, n), where the host kernel made the factors
+    host: tuple[torch.Tensor, torch.Tensor] | None = None
+
+
+#: the compiled host path (:mod:`torch_mpcrl.qp._riccati_host`) for CPU float64 data outside autograd;
+#: False forces the torch path (the tests compare the two)
+_HOST = True
+
+
+def _on_host(*ts: torch.Tensor) -> bool:
+    """Whether the host kernels can take these tensors: CPU float64, no autograd graph through them."""
+    if not _HOST:
+        return False
+    grad = torch.is_grad_enabled()
+    return all(t.device.type == "cpu" and t.dtype == torch.float64 and not (grad and t.requires_grad) for t in ts)
+
+
+def _np(t: torch.Tensor) -> Any:
+    """A C-contiguous NumPy view (or copy) of t; a batch dimension expanded from 1 stays 1."""
+    t = t.detach()
+    if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
+        t = t[:1]
+    return t.contiguous().numpy()
+
+
+def _batch(*ts: torch.Tensor) -> int:
+    return max(t.shape[0] for t in ts)
 
 
 def riccati_factor(
@@ -129,8 +158,26 @@ def riccati_factor(
     factor fails gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with
     R_k positive definite, which the MPC checks).
     """
-    N, n = Q.shape[1], Q.shape[-1]
     AB = torch.cat([A, Bm], -1)
+    if _on_host(A, Bm, Q, S, R, QN, free):
+        Bsz, N, n, m = _batch(A, Bm, Q, S, R, QN, free), Q.shape[1], Q.shape[-1], R.shape[-1]
+        P = torch.empty(Bsz, N + 1, n, n, dtype=Q.dtype)
+        K = torch.empty(Bsz, N, m, n, dtype=Q.dtype)
+        L = torch.empty(Bsz, N, m, m, dtype=Q.dtype)
+        Acl = torch.empty(Bsz, N, n, n, dtype=Q.dtype)
+        _riccati_host.factor(
+            _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy(), Acl.numpy()
+        )
+        return RiccatiFactors(P, K, list(L.unbind(1)), list(Acl.unbind(1)), AB, (L, Acl))
+    return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
+
+
+def _factor_torch(
+    A: torch.Tensor, Bm: torch.Tensor, Q: torch.Tensor, S: torch.Tensor, R: torch.Tensor, QN: torch.Tensor,
+    free: torch.Tensor, AB: torch.Tensor,
+) -> RiccatiFactors:  # fmt: skip
+    """:func:`riccati_factor` in torch (any device, differentiable)."""
+    N, n = Q.shape[1], Q.shape[-1]
     P = QN
     Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
     for k in range(N - 1, -1, -1):
@@ -164,6 +211,25 @@ def riccati_solve(
     and du = 0 where ``free`` is 0; pi_k (B, N, n) are the multipliers of the model (the
     costates, P_{k+1} dx_{k+1} + p_{k+1}).
     """
+    if factors.host is not None and _on_host(factors.P, factors.K, A, Bm, q, r, qN, b, free):
+        Bsz, N, n, m = _batch(factors.P, q, r, qN, b, free), q.shape[1], q.shape[-1], r.shape[-1]
+        X = torch.empty(Bsz, N + 1, n, dtype=q.dtype)
+        du = torch.empty(Bsz, N, m, dtype=q.dtype)
+        pi = torch.empty(Bsz, N, n, dtype=q.dtype)
+        Lh, Ah = factors.host
+        _riccati_host.solve(
+            _np(factors.P), _np(factors.K), _np(Lh), _np(Ah), _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b),
+            _np(free), X.numpy(), du.numpy(), pi.numpy(),
+        )  # fmt: skip
+        return X, du, pi
+    return _solve_torch(factors, A, Bm, q, r, qN, b, free)
+
+
+def _solve_torch(
+    factors: RiccatiFactors, A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor,
+    b: torch.Tensor, free: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """:func:`riccati_solve` in torch (any device, differentiable)."""
     P, K, AB = factors.P, factors.K, factors.AB
     N, n = q.shape[1], q.shape[-1]
     p = qN
