@@ -6,9 +6,13 @@ per-call overhead costs more than the arithmetic. These kernels do the same recu
 one call over all rows and stages: :func:`factor` the backward Riccati recursion (cost-to-go
 Hessians P, gains K, Cholesky factors L of the masked R_k + B_k'P_{k+1}B_k and closed-loop
 matrices A_k + B_k K_k), :func:`solve` the backward pass of the linear terms and the forward
-rollout (dx, du, pi). Every input has a leading dimension 1 (shared by the batch) or B. They
-compute what the torch path computes (to rounding; tests/test_riccati_host.py compares the
-two at 1e-10, and solve_ocp on both).
+rollout (dx, du, pi).
+
+The factors are kept batch-last, P (N+1, n, n, B) and so on, so that every innermost loop runs
+over the B rows (contiguous: it vectorises; matrices of n = 8 do not); the data (b, N, ...)
+in torch's layout, b = 1 (shared by the batch) or B, are gathered stage by stage. They compute
+what the torch path computes (to rounding; tests/test_riccati_host.py compares the two at
+1e-10, and solve_ocp on both).
 """
 
 from __future__ import annotations
@@ -20,42 +24,118 @@ __all__: list[str] = []
 
 
 @numba.njit(cache=True, nogil=True)
-def _chol(M: np.ndarray, L: np.ndarray, eps: float) -> bool:  # pragma: no cover
-    """Lower Cholesky factor of M + eps I (m, m) into L; False where a pivot is not positive
-    (as LAPACK's potrf: the rest of L is then left as it is)."""
-    m = M.shape[0]
-    for j in range(m):
-        d = M[j, j] + eps
-        for c in range(j):
-            d -= L[j, c] * L[j, c]
-        if not d > 0.0:  # also NaN
-            return False
-        d = np.sqrt(d)
-        L[j, j] = d
-        for i in range(j + 1, m):
-            s = M[i, j]
-            for c in range(j):
-                s -= L[i, c] * L[j, c]
-            L[i, j] = s / d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
+def _gather2(src: np.ndarray, k: int, dst: np.ndarray) -> None:  # pragma: no cover
+    """dst (p, q, B) := src[:, k] of src (b, N, p, q), b = 1 (broadcast) or B."""
+    p, q, Bsz = dst.shape[0], dst.shape[1], dst.shape[2]
+    if src.shape[0] == 1:
+        for i in range(p):
+            for j in range(q):
+                dst[i, j, :] = src[0, k, i, j]
+    else:
+        for r in range(Bsz):
+            for i in range(p):
+                for j in range(q):
+                    dst[i, j, r] = src[r, k, i, j]
 
 
 @numba.njit(cache=True, nogil=True)
-def _chol_solve(L: np.ndarray, x: np.ndarray) -> None:  # pragma: no cover
-    """x (m,) := (L L')^{-1} x in place."""
-    m = L.shape[0]
+def _gather1(src: np.ndarray, k: int, dst: np.ndarray) -> None:  # pragma: no cover
+    """dst (p, B) := src[:, k] of src (b, N, p)."""
+    p, Bsz = dst.shape[0], dst.shape[1]
+    if src.shape[0] == 1:
+        for i in range(p):
+            dst[i, :] = src[0, k, i]
+    else:
+        for r in range(Bsz):
+            for i in range(p):
+                dst[i, r] = src[r, k, i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol(Re: np.ndarray, eps: np.ndarray, L: np.ndarray, d: np.ndarray) -> bool:  # pragma: no cover
+    """Lower Cholesky factors L (m, m, B) of Re + diag(eps) (m, m, B), from the lower triangle of Re;
+    False where a pivot of some row is not positive (that row's L is then not finite)."""
+    m, Bsz = Re.shape[0], Re.shape[2]
+    ok = True
+    for j in range(m):
+        for r in range(Bsz):
+            d[r] = Re[j, j, r] + eps[r]
+        for c in range(j):
+            Ljc = L[j, c]
+            for r in range(Bsz):
+                d[r] -= Ljc[r] * Ljc[r]
+        for r in range(Bsz):
+            if not d[r] > 0.0:  # also NaN
+                ok = False
+        Ljj = L[j, j]
+        for r in range(Bsz):
+            Ljj[r] = np.sqrt(d[r]) if d[r] > 0.0 else np.nan
+        for i in range(j + 1, m):
+            Lij = L[i, j]
+            Lij[:] = Re[i, j]
+            for c in range(j):
+                Lic, Ljc = L[i, c], L[j, c]
+                for r in range(Bsz):
+                    Lij[r] -= Lic[r] * Ljc[r]
+            for r in range(Bsz):
+                Lij[r] /= Ljj[r]
+        for i in range(j):
+            L[i, j, :] = 0.0
+    return ok
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol_solve(L: np.ndarray, X: np.ndarray) -> None:  # pragma: no cover
+    """X (m, c, B) := (L L')^{-1} X per row, L (m, m, B) lower."""
+    m, nc, Bsz = X.shape[0], X.shape[1], X.shape[2]
     for i in range(m):
-        s = x[i]
         for c in range(i):
-            s -= L[i, c] * x[c]
-        x[i] = s / L[i, i]
+            Lic = L[i, c]
+            for j in range(nc):
+                Xi, Xc = X[i, j], X[c, j]
+                for r in range(Bsz):
+                    Xi[r] -= Lic[r] * Xc[r]
+        Lii = L[i, i]
+        for j in range(nc):
+            Xi = X[i, j]
+            for r in range(Bsz):
+                Xi[r] /= Lii[r]
     for i in range(m - 1, -1, -1):
-        s = x[i]
         for c in range(i + 1, m):
-            s -= L[c, i] * x[c]
-        x[i] = s / L[i, i]
+            Lci = L[c, i]
+            for j in range(nc):
+                Xi, Xc = X[i, j], X[c, j]
+                for r in range(Bsz):
+                    Xi[r] -= Lci[r] * Xc[r]
+        Lii = L[i, i]
+        for j in range(nc):
+            Xi = X[i, j]
+            for r in range(Bsz):
+                Xi[r] /= Lii[r]
+
+
+@numba.njit(cache=True, nogil=True)
+def _matmul(
+    X: np.ndarray, Y: np.ndarray, out: np.ndarray, tx: bool, add: bool, upper: bool
+) -> None:  # pragma: no cover
+    """out (p, q, B) (+)= X Y per row, X (p, c, B) (or X' for X (c, p, B) where ``tx``), Y (c, q, B);
+    ``upper``: only the upper triangle (j >= i), then mirrored (a symmetric product)."""
+    p, q, Bsz = out.shape[0], out.shape[1], out.shape[2]
+    nc = Y.shape[0]
+    for i in range(p):
+        for j in range(i if upper else 0, q):
+            o = out[i, j]
+            if not add:
+                o[:] = 0.0
+            for c in range(nc):
+                x = X[c, i] if tx else X[i, c]
+                y = Y[c, j]
+                for r in range(Bsz):
+                    o[r] += x[r] * y[r]
+    if upper:
+        for i in range(p):
+            for j in range(i):
+                out[i, j, :] = out[j, i]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -72,126 +152,85 @@ def factor(
     L: np.ndarray,
     Acl: np.ndarray,
 ) -> None:  # pragma: no cover
-    """Backward Riccati recursion of riccati_factor, written into P (B, N+1, n, n), K (B, N, m, n),
-    L (B, N, m, m) and Acl (B, N, n, n).
+    """Backward Riccati recursion of riccati_factor on the data (b, N, ...), written batch-last into
+    P (N+1, n, n, B), K (N, m, n, B), L (N, m, m, B) and Acl (N, n, n, B).
 
-    Stage by stage over all rows: where any row's factor of a stage fails, every row of that
-    stage is factored again with the primal regularisation 1e-10 (1 + max |diag|), as the torch
-    path does with its batched Cholesky.
+    Where any row's factor of a stage fails, every row of that stage is factored again with the
+    primal regularisation 1e-10 (1 + max |diag|), as the torch path does with its batched Cholesky.
     """
-    Bsz, N, n, m = P.shape[0], Q.shape[1], Q.shape[3], R.shape[3]
-    Re = np.empty((Bsz, m, m))
-    Se = np.empty((Bsz, m, n))
-    Mxx = np.empty((Bsz, n, n))
-    PA = np.empty((n, n))
-    PB = np.empty((n, m))
-    for r in range(Bsz):
-        iq = r if QN.shape[0] > 1 else 0
+    N, n, m, Bsz = Q.shape[1], Q.shape[3], R.shape[3], P.shape[3]
+    a, bm = np.empty((n, n, Bsz)), np.empty((n, m, Bsz))
+    Qk, Sk, Rk, f = np.empty((n, n, Bsz)), np.empty((m, n, Bsz)), np.empty((m, m, Bsz)), np.empty((m, Bsz))
+    PA, PB, Se, Re = np.empty((n, n, Bsz)), np.empty((n, m, Bsz)), np.empty((m, n, Bsz)), np.empty((m, m, Bsz))
+    eps, d = np.zeros(Bsz), np.empty(Bsz)
+    if QN.shape[0] == 1:
         for i in range(n):
             for j in range(n):
-                P[r, N, i, j] = QN[iq, i, j]
-    for k in range(N - 1, -1, -1):
-        failed = False
+                P[N, i, j, :] = QN[0, i, j]
+    else:
         for r in range(Bsz):
-            a = A[r if A.shape[0] > 1 else 0, k]
-            bm = Bm[r if Bm.shape[0] > 1 else 0, k]
-            f = free[r if free.shape[0] > 1 else 0, k]
-            Rk = R[r if R.shape[0] > 1 else 0, k]
-            Sk = S[r if S.shape[0] > 1 else 0, k]
-            Pn = P[r, k + 1]
-            # inner loops over contiguous rows (they vectorise): PA = P A, PB = P B, then
-            # Mxx = A'PA, Se = f (S + B'PA), Re = f (R + B'PB) f + diag(1 - f)
-            PA[:] = 0.0
-            PB[:] = 0.0
             for i in range(n):
-                for c in range(n):
-                    pic = Pn[i, c]
-                    for j in range(n):
-                        PA[i, j] += pic * a[c, j]
-                    for j in range(m):
-                        PB[i, j] += pic * bm[c, j]
-            Mr, Sr, Rr = Mxx[r], Se[r], Re[r]
-            Mr[:] = 0.0
-            Sr[:] = 0.0
-            Rr[:] = 0.0
-            for c in range(n):
-                for i in range(n):
-                    aci = a[c, i]
-                    for j in range(n):
-                        Mr[i, j] += aci * PA[c, j]
-                for i in range(m):
-                    bci = bm[c, i]
-                    for j in range(n):
-                        Sr[i, j] += bci * PA[c, j]
-                    for j in range(m):
-                        Rr[i, j] += bci * PB[c, j]
-            for i in range(m):
                 for j in range(n):
-                    Sr[i, j] = f[i] * (Sk[i, j] + Sr[i, j])
-                for j in range(m):
-                    Rr[i, j] = f[i] * (Rk[i, j] + Rr[i, j]) * f[j]
-                Rr[i, i] += 1.0 - f[i]
-            if not failed and not _chol(Re[r], L[r, k], 0.0):
-                failed = True
-        if failed:
+                    P[N, i, j, r] = QN[r, i, j]
+    for k in range(N - 1, -1, -1):
+        _gather2(A, k, a)
+        _gather2(Bm, k, bm)
+        _gather2(Q, k, Qk)
+        _gather2(S, k, Sk)
+        _gather2(R, k, Rk)
+        _gather1(free, k, f)
+        Pn, Pk, Kk = P[k + 1], P[k], K[k]
+        _matmul(Pn, a, PA, False, False, False)  # P A, P B
+        _matmul(Pn, bm, PB, False, False, False)
+        # Se = f (S + B'PA), Re = f (R + B'PB) f + diag(1 - f)
+        _matmul(bm, PA, Se, True, False, False)
+        _matmul(bm, PB, Re, True, False, False)
+        for i in range(m):
+            fi = f[i]
+            for j in range(n):
+                o, s = Se[i, j], Sk[i, j]
+                for r in range(Bsz):
+                    o[r] = fi[r] * (s[r] + o[r])
+            for j in range(m):
+                o, s, fj = Re[i, j], Rk[i, j], f[j]
+                for r in range(Bsz):
+                    o[r] = fi[r] * (s[r] + o[r]) * fj[r]
+            o = Re[i, i]
+            for r in range(Bsz):
+                o[r] += 1.0 - fi[r]
+        if not _chol(Re, eps, L[k], d):
             for r in range(Bsz):
                 big = 0.0
                 for i in range(m):
-                    big = max(big, abs(Re[r, i, i]))
-                _chol(Re[r], L[r, k], 1e-10 * (1.0 + big))
-        for r in range(Bsz):
-            a = A[r if A.shape[0] > 1 else 0, k]
-            bm = Bm[r if Bm.shape[0] > 1 else 0, k]
-            Qk = Q[r if Q.shape[0] > 1 else 0, k]
-            Lk = L[r, k]
-            Kk = K[r, k]
-            Sr = Se[r]
-            # K = -(L L')^{-1} Se, the triangular solves on whole rows
-            for i in range(m):
-                for j in range(n):
-                    Kk[i, j] = Sr[i, j]
-                for c in range(i):
-                    lic = Lk[i, c]
-                    for j in range(n):
-                        Kk[i, j] -= lic * Kk[c, j]
-                d = Lk[i, i]
-                for j in range(n):
-                    Kk[i, j] /= d
-            for i in range(m - 1, -1, -1):
-                for c in range(i + 1, m):
-                    lci = Lk[c, i]
-                    for j in range(n):
-                        Kk[i, j] -= lci * Kk[c, j]
-                d = Lk[i, i]
-                for j in range(n):
-                    Kk[i, j] /= d
-            for i in range(m):
-                for j in range(n):
-                    Kk[i, j] = -Kk[i, j]
-            # P = sym(Q + Mxx + Se'K), Acl = A + B K
-            Pk = P[r, k]
-            Mr = Mxx[r]
-            for i in range(n):
-                for j in range(n):
-                    Pk[i, j] = Qk[i, j] + Mr[i, j]
-            for c in range(m):
-                for i in range(n):
-                    sci = Sr[c, i]
-                    for j in range(n):
-                        Pk[i, j] += sci * Kk[c, j]
-            for i in range(n):
-                for j in range(i + 1, n):
-                    h = 0.5 * (Pk[i, j] + Pk[j, i])
-                    Pk[i, j] = h
-                    Pk[j, i] = h
-            Ak = Acl[r, k]
-            for i in range(n):
-                for j in range(n):
-                    Ak[i, j] = a[i, j]
-                for c in range(m):
-                    bic = bm[i, c]
-                    for j in range(n):
-                        Ak[i, j] += bic * Kk[c, j]
+                    big = max(big, abs(Re[i, i, r]))
+                eps[r] = 1e-10 * (1.0 + big)
+            _chol(Re, eps, L[k], d)
+            eps[:] = 0.0
+        # K = -(L L')^{-1} Se
+        Kk[:] = Se
+        _chol_solve(L[k], Kk)
+        for i in range(m):
+            for j in range(n):
+                o = Kk[i, j]
+                for r in range(Bsz):
+                    o[r] = -o[r]
+        # P = sym(Q + A'PA + Se'K): A'PA is symmetric where P_{k+1} is (all but P_N = Q_N, given)
+        _matmul(a, PA, Pk, True, False, k < N - 1)
+        _matmul(Se, Kk, Pk, True, True, False)
+        for i in range(n):
+            for j in range(n):
+                Pk[i, j] += Qk[i, j]
+        for i in range(n):
+            for j in range(i + 1, n):
+                u, v = Pk[i, j], Pk[j, i]
+                for r in range(Bsz):
+                    h = 0.5 * (u[r] + v[r])
+                    u[r] = h
+                    v[r] = h
+        # Acl = A + B K
+        Ak = Acl[k]
+        Ak[:] = a
+        _matmul(bm, Kk, Ak, False, True, False)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -211,75 +250,102 @@ def solve(
     du: np.ndarray,
     pi: np.ndarray,
 ) -> None:  # pragma: no cover
-    """riccati_solve on the factors of :func:`factor`: X (B, N+1, n), du (B, N, m), pi (B, N, n).
+    """riccati_solve on the factors of :func:`factor` (batch-last): X (B, N+1, n), du (B, N, m),
+    pi (B, N, n) in torch's layout.
 
-    Per row, the backward pass of the linear terms p_k (kept in pi: pi_k = P_{k+1} dx_{k+1} +
-    p_{k+1}) and feedforward terms k_k (kept in du), then the forward rollout.
+    The backward pass of the linear terms p_k and feedforward terms k_k, then the forward rollout
+    dx_{k+1} = Acl_k dx_k + (B_k k_k + b_k), du_k = K_k dx_k + k_k, pi_k = P_{k+1} dx_{k+1} + p_{k+1}.
     """
-    Bsz, N, n, m = X.shape[0], q.shape[1], q.shape[2], r_.shape[2]
-    p = np.empty(n)
-    w = np.empty(n)
-    ge = np.empty(m)
+    N, n, m, Bsz = K.shape[0], K.shape[2], K.shape[1], K.shape[3]
+    a, bm = np.empty((n, n, Bsz)), np.empty((n, m, Bsz))
+    bk, qk, rk, f = np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((m, Bsz)), np.empty((m, Bsz))
+    p = np.empty((N + 1, n, Bsz))  # p_k, p_N = q_N
+    kk = np.empty((N, m, 1, Bsz))
+    drift = np.empty((N, n, Bsz))
+    w, x, xn, u = np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((m, Bsz))
     for r in range(Bsz):
-        jr = r if P.shape[0] > 1 else 0  # the factors' row
-        iq = r if qN.shape[0] > 1 else 0
+        ir = r if qN.shape[0] > 1 else 0
         for i in range(n):
-            p[i] = qN[iq, i]
-        for k in range(N - 1, -1, -1):
-            a = A[r if A.shape[0] > 1 else 0, k]
-            bm = Bm[r if Bm.shape[0] > 1 else 0, k]
-            bk = b[r if b.shape[0] > 1 else 0, k]
-            f = free[r if free.shape[0] > 1 else 0, k]
-            qk = q[r if q.shape[0] > 1 else 0, k]
-            rk = r_[r if r_.shape[0] > 1 else 0, k]
-            Pn = P[jr, k + 1]
-            for i in range(n):
-                pi[r, k, i] = p[i]  # p_{k+1}, the costate's offset
-                s = p[i]
-                for c in range(n):
-                    s += Pn[i, c] * bk[c]
-                w[i] = s
-            for i in range(m):
-                s = 0.0
-                for c in range(n):
-                    s += bm[c, i] * w[c]
-                ge[i] = f[i] * (rk[i] + s)
-            Kk = K[jr, k]
-            for i in range(n):
-                s = qk[i]
-                for c in range(n):
-                    s += a[c, i] * w[c]
-                for c in range(m):
-                    s += Kk[c, i] * ge[c]
-                p[i] = s
-            _chol_solve(L[jr, k], ge)
-            for i in range(m):
-                du[r, k, i] = -ge[i]
+            p[N, i, r] = qN[ir, i]
+    for k in range(N - 1, -1, -1):
+        _gather2(A, k, a)
+        _gather2(Bm, k, bm)
+        _gather1(b, k, bk)
+        _gather1(q, k, qk)
+        _gather1(r_, k, rk)
+        _gather1(free, k, f)
+        Pn, Kk, pn, ge = P[k + 1], K[k], p[k + 1], kk[k]
+        for i in range(n):  # w = P_{k+1} b_k + p_{k+1}
+            o = w[i]
+            o[:] = pn[i]
+            for c in range(n):
+                y, z = Pn[i, c], bk[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+        for i in range(m):  # ge = f (r_k + B'w)
+            o = ge[i, 0]
+            o[:] = 0.0
+            for c in range(n):
+                y, z = bm[c, i], w[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+            fi, ri = f[i], rk[i]
+            for s in range(Bsz):
+                o[s] = fi[s] * (ri[s] + o[s])
+        for i in range(n):  # p_k = q_k + A'w + K'ge
+            o = p[k, i]
+            o[:] = qk[i]
+            for c in range(n):
+                y, z = a[c, i], w[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+            for c in range(m):
+                y, z = Kk[c, i], ge[c, 0]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+        _chol_solve(L[k], ge)  # k_k = -(L L')^{-1} ge
+        for i in range(m):
+            o = ge[i, 0]
+            for s in range(Bsz):
+                o[s] = -o[s]
+        for i in range(n):  # drift = B_k k_k + b_k
+            o = drift[k, i]
+            o[:] = bk[i]
+            for c in range(m):
+                y, z = bm[i, c], ge[c, 0]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+    x[:] = 0.0
+    for r in range(Bsz):
         for i in range(n):
             X[r, 0, i] = 0.0
-        for k in range(N):
-            bm = Bm[r if Bm.shape[0] > 1 else 0, k]
-            bk = b[r if b.shape[0] > 1 else 0, k]
-            Ak = Acl[jr, k]
-            Kk = K[jr, k]
-            x = X[r, k]
-            for i in range(m):
-                s = du[r, k, i]
-                for c in range(n):
-                    s += Kk[i, c] * x[c]
-                ge[i] = s
+    for k in range(N):
+        Kk, Ak, Pn = K[k], Acl[k], P[k + 1]
+        for i in range(m):  # du_k = K_k dx_k + k_k
+            o = u[i]
+            o[:] = kk[k, i, 0]
+            for c in range(n):
+                y, z = Kk[i, c], x[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+            for s in range(Bsz):
+                du[s, k, i] = o[s]
+        for i in range(n):  # dx_{k+1}
+            o = xn[i]
+            o[:] = drift[k, i]
+            for c in range(n):
+                y, z = Ak[i, c], x[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+        x[:] = xn
+        for i in range(n):  # pi_k
+            o = w[i]
+            o[:] = p[k + 1, i]
+            for c in range(n):
+                y, z = Pn[i, c], x[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+        for s in range(Bsz):
             for i in range(n):
-                s = bk[i]
-                for c in range(m):
-                    s += bm[i, c] * du[r, k, c]  # the feedforward k_k: drift B_k k_k + b_k
-                for c in range(n):
-                    s += Ak[i, c] * x[c]
-                X[r, k + 1, i] = s
-            for i in range(m):
-                du[r, k, i] = ge[i]
-            Pn = P[jr, k + 1]
-            for i in range(n):
-                s = pi[r, k, i]
-                for c in range(n):
-                    s += Pn[i, c] * X[r, k + 1, c]
-                pi[r, k, i] = s
+                X[s, k + 1, i] = x[i, s]
+                pi[s, k, i] = w[i, s]

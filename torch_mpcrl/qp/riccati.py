@@ -117,8 +117,9 @@ class RiccatiFactors(NamedTuple):
     L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
     Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
     AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
-    #: (L, Acl) stacked, (B, N, m, m) and (B, N, n, n), where the host kernel made the factors
-    host: tuple[torch.Tensor, torch.Tensor] | None = None
+    #: where the host kernels made the factors: (P, K, L, Acl) batch-last, (N+1, n, n, B) and so on
+    #: (the fields above are views of them)
+    host: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
 
 #: the compiled host path (:mod:`torch_mpcrl.qp._riccati_host`) for CPU float64 data outside autograd;
@@ -161,14 +162,15 @@ def riccati_factor(
     AB = torch.cat([A, Bm], -1)
     if _on_host(A, Bm, Q, S, R, QN, free):
         Bsz, N, n, m = _batch(A, Bm, Q, S, R, QN, free), Q.shape[1], Q.shape[-1], R.shape[-1]
-        P = torch.empty(Bsz, N + 1, n, n, dtype=Q.dtype)
-        K = torch.empty(Bsz, N, m, n, dtype=Q.dtype)
-        L = torch.empty(Bsz, N, m, m, dtype=Q.dtype)
-        Acl = torch.empty(Bsz, N, n, n, dtype=Q.dtype)
+        P = torch.empty(N + 1, n, n, Bsz, dtype=Q.dtype)
+        K = torch.empty(N, m, n, Bsz, dtype=Q.dtype)
+        L = torch.empty(N, m, m, Bsz, dtype=Q.dtype)
+        Acl = torch.empty(N, n, n, Bsz, dtype=Q.dtype)
         _riccati_host.factor(
             _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy(), Acl.numpy()
         )
-        return RiccatiFactors(P, K, list(L.unbind(1)), list(Acl.unbind(1)), AB, (L, Acl))
+        Pt, Kt, Lt, At = (t.permute(3, 0, 1, 2) for t in (P, K, L, Acl))
+        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), list(At.unbind(1)), AB, (P, K, L, Acl))
     return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
 
 
@@ -211,15 +213,16 @@ def riccati_solve(
     and du = 0 where ``free`` is 0; pi_k (B, N, n) are the multipliers of the model (the
     costates, P_{k+1} dx_{k+1} + p_{k+1}).
     """
-    if factors.host is not None and _on_host(factors.P, factors.K, A, Bm, q, r, qN, b, free):
-        Bsz, N, n, m = _batch(factors.P, q, r, qN, b, free), q.shape[1], q.shape[-1], r.shape[-1]
+    Bsz = _batch(factors.P, q, r, qN, b, free)
+    if factors.host is not None and factors.P.shape[0] == Bsz and _on_host(A, Bm, q, r, qN, b, free):
+        N, n, m = q.shape[1], q.shape[-1], r.shape[-1]
         X = torch.empty(Bsz, N + 1, n, dtype=q.dtype)
         du = torch.empty(Bsz, N, m, dtype=q.dtype)
         pi = torch.empty(Bsz, N, n, dtype=q.dtype)
-        Lh, Ah = factors.host
+        P, K, L, Acl = (t.numpy() for t in factors.host)
         _riccati_host.solve(
-            _np(factors.P), _np(factors.K), _np(Lh), _np(Ah), _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b),
-            _np(free), X.numpy(), du.numpy(), pi.numpy(),
+            P, K, L, Acl, _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b), _np(free), X.numpy(), du.numpy(),
+            pi.numpy(),
         )  # fmt: skip
         return X, du, pi
     return _solve_torch(factors, A, Bm, q, r, qN, b, free)
