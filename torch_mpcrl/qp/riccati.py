@@ -140,7 +140,8 @@ def _np(t: torch.Tensor) -> Any:
     t = t.detach()
     if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
         t = t[:1]
-    return t.contiguous().numpy()
+    a = t.numpy()  # NumPy copies the transposed layouts of the QP data (C'WD and the like) faster than torch
+    return a if a.flags.c_contiguous else a.copy(order="C")
 
 
 def _batch(*ts: torch.Tensor) -> int:
