@@ -55,7 +55,7 @@ def check(monkeypatch, data, lin):
     close(fh.P, ft.P)
     close(fh.K, ft.K)
     close(torch.stack(fh.L, 1), torch.stack(ft.L, 1))
-    close(torch.stack(fh.Acl, 1), torch.stack(ft.Acl, 1))
+    close(torch.stack(list(fh.Acl), 1), torch.stack(list(ft.Acl), 1))  # formed from K on the host path
     close(fh.AB, ft.AB, 0.0)
     for a, b in zip(sh, st, strict=True):
         close(a, b)
@@ -122,6 +122,15 @@ def test_autograd_and_other_dtypes_take_the_torch_path(monkeypatch):
     with torch.no_grad():
         assert riccati.riccati_factor(A, Bm, Qg, *rest).host is not None
     assert riccati.riccati_factor(*(t.float() for t in data)).host is None
+    # host-made factors in the torch form of the solve (its data in autograd): the closed loop formed there
+    fh = riccati.riccati_factor(*data)
+    q = lin[0].clone().requires_grad_(True)
+    out = riccati.riccati_solve(fh, A, Bm, q, *lin[1:], rest[-1])
+    assert out[0].requires_grad
+    monkeypatch.setattr(riccati, "_HOST", False)
+    ref = riccati.riccati_solve(riccati.riccati_factor(*data), A, Bm, *lin, rest[-1])
+    for a, b in zip(out, ref, strict=True):
+        close(a.detach(), b)
 
 
 def random_ocp(seed=0, Bsz=5, N=8, n=3, m=2, umax=0.5):

@@ -4,9 +4,8 @@
 loop in Python over the N stages with small batched ``torch`` products; on the CPU their
 per-call overhead costs more than the arithmetic. These kernels do the same recursion in
 one call over all rows and stages: :func:`factor` the backward Riccati recursion (cost-to-go
-Hessians P, gains K, Cholesky factors L of the masked R_k + B_k'P_{k+1}B_k and closed-loop
-matrices A_k + B_k K_k), :func:`solve` the backward pass of the linear terms and the forward
-rollout (dx, du, pi).
+Hessians P, gains K, Cholesky factors L of the masked R_k + B_k'P_{k+1}B_k), :func:`solve` the
+backward pass of the linear terms and the forward rollout (dx, du, pi).
 
 The factors are kept batch-last, P (N+1, n, n, B) and so on, so that every innermost loop runs
 over the B rows (contiguous: it vectorises; matrices of n = 8 do not); the data (b, N, ...)
@@ -150,10 +149,10 @@ def factor(
     P: np.ndarray,
     K: np.ndarray,
     L: np.ndarray,
-    Acl: np.ndarray,
 ) -> None:  # pragma: no cover
     """Backward Riccati recursion of riccati_factor on the data (b, N, ...), written batch-last into
-    P (N+1, n, n, B), K (N, m, n, B), L (N, m, m, B) and Acl (N, n, n, B).
+    P (N+1, n, n, B), K (N, m, n, B) and L (N, m, m, B) (the closed-loop A_k + B_k K_k are left to
+    the torch path, which needs them: :func:`solve` rolls out with A_k and B_k).
 
     Where any row's factor of a stage fails, every row of that stage is factored again with the
     primal regularisation 1e-10 (1 + max |diag|), as the torch path does with its batched Cholesky.
@@ -227,10 +226,6 @@ def factor(
                     h = 0.5 * (u[r] + v[r])
                     u[r] = h
                     v[r] = h
-        # Acl = A + B K
-        Ak = Acl[k]
-        Ak[:] = a
-        _matmul(bm, Kk, Ak, False, True, False)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -238,7 +233,6 @@ def solve(
     P: np.ndarray,
     K: np.ndarray,
     L: np.ndarray,
-    Acl: np.ndarray,
     A: np.ndarray,
     Bm: np.ndarray,
     q: np.ndarray,
@@ -254,14 +248,13 @@ def solve(
     pi (B, N, n) in torch's layout.
 
     The backward pass of the linear terms p_k and feedforward terms k_k, then the forward rollout
-    dx_{k+1} = Acl_k dx_k + (B_k k_k + b_k), du_k = K_k dx_k + k_k, pi_k = P_{k+1} dx_{k+1} + p_{k+1}.
+    du_k = K_k dx_k + k_k, dx_{k+1} = A_k dx_k + B_k du_k + b_k, pi_k = P_{k+1} dx_{k+1} + p_{k+1}.
     """
     N, n, m, Bsz = K.shape[0], K.shape[2], K.shape[1], K.shape[3]
     a, bm = np.empty((n, n, Bsz)), np.empty((n, m, Bsz))
     bk, qk, rk, f = np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((m, Bsz)), np.empty((m, Bsz))
     p = np.empty((N + 1, n, Bsz))  # p_k, p_N = q_N
     kk = np.empty((N, m, 1, Bsz))
-    drift = np.empty((N, n, Bsz))
     w, x, xn, u = np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((n, Bsz)), np.empty((m, Bsz))
     for r in range(Bsz):
         ir = r if qN.shape[0] > 1 else 0
@@ -308,19 +301,15 @@ def solve(
             o = ge[i, 0]
             for s in range(Bsz):
                 o[s] = -o[s]
-        for i in range(n):  # drift = B_k k_k + b_k
-            o = drift[k, i]
-            o[:] = bk[i]
-            for c in range(m):
-                y, z = bm[i, c], ge[c, 0]
-                for s in range(Bsz):
-                    o[s] += y[s] * z[s]
     x[:] = 0.0
     for r in range(Bsz):
         for i in range(n):
             X[r, 0, i] = 0.0
     for k in range(N):
-        Kk, Ak, Pn = K[k], Acl[k], P[k + 1]
+        _gather2(A, k, a)
+        _gather2(Bm, k, bm)
+        _gather1(b, k, bk)
+        Kk, Pn = K[k], P[k + 1]
         for i in range(m):  # du_k = K_k dx_k + k_k
             o = u[i]
             o[:] = kk[k, i, 0]
@@ -332,9 +321,13 @@ def solve(
                 du[s, k, i] = o[s]
         for i in range(n):  # dx_{k+1}
             o = xn[i]
-            o[:] = drift[k, i]
+            o[:] = bk[i]
             for c in range(n):
-                y, z = Ak[i, c], x[c]
+                y, z = a[i, c], x[c]
+                for s in range(Bsz):
+                    o[s] += y[s] * z[s]
+            for c in range(m):
+                y, z = bm[i, c], u[c]
                 for s in range(Bsz):
                     o[s] += y[s] * z[s]
         x[:] = xn

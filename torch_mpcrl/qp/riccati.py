@@ -32,6 +32,7 @@ batch: a theta shared by all rows forms its model once) or B.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
@@ -115,11 +116,33 @@ class RiccatiFactors(NamedTuple):
     P: torch.Tensor  #: (B, N+1, n, n), cost-to-go Hessians, P[:, N] = Q_N
     K: torch.Tensor  #: (B, N, m, n), feedback gains (du = K dx + k)
     L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
-    Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
+    #: N closed-loop matrices A_k + B_k K_k (B, n, n) (formed on first use where the host kernels made the factors)
+    Acl: Sequence[torch.Tensor]
     AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
-    #: where the host kernels made the factors: (P, K, L, Acl) batch-last, (N+1, n, n, B) and so on
-    #: (the fields above are views of them)
-    host: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    #: where the host kernels made the factors: (P, K, L) batch-last, (N+1, n, n, B) and so on (P, K
+    #: and L above are views of them)
+    host: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+
+class _ClosedLoop(Sequence[torch.Tensor]):
+    """The A_k + B_k K_k of host-made factors, formed on first use: only the torch form of
+    :func:`riccati_solve` needs them (the host kernel rolls out with A_k and B_k)."""
+
+    def __init__(self, A: torch.Tensor, Bm: torch.Tensor, K: torch.Tensor) -> None:
+        self._data = (A, Bm, K)
+        self._mats: list[torch.Tensor] | None = None
+
+    def _list(self) -> list[torch.Tensor]:
+        if self._mats is None:
+            A, Bm, K = self._data
+            self._mats = [A[:, k] + _lmul(Bm[:, k], K[:, k]) for k in range(K.shape[1])]
+        return self._mats
+
+    def __len__(self) -> int:
+        return self._data[2].shape[1]
+
+    def __getitem__(self, k: Any) -> Any:
+        return self._list()[k]
 
 
 #: the compiled host path (:mod:`torch_mpcrl.qp._riccati_host`) for CPU float64 data outside autograd;
@@ -166,12 +189,11 @@ def riccati_factor(
         P = torch.empty(N + 1, n, n, Bsz, dtype=Q.dtype)
         K = torch.empty(N, m, n, Bsz, dtype=Q.dtype)
         L = torch.empty(N, m, m, Bsz, dtype=Q.dtype)
-        Acl = torch.empty(N, n, n, Bsz, dtype=Q.dtype)
         _riccati_host.factor(
-            _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy(), Acl.numpy()
+            _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy()
         )
-        Pt, Kt, Lt, At = (t.permute(3, 0, 1, 2) for t in (P, K, L, Acl))
-        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), list(At.unbind(1)), AB, (P, K, L, Acl))
+        Pt, Kt, Lt = (t.permute(3, 0, 1, 2) for t in (P, K, L))
+        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), _ClosedLoop(A, Bm, Kt), AB, (P, K, L))
     return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
 
 
@@ -220,9 +242,9 @@ def riccati_solve(
         X = torch.empty(Bsz, N + 1, n, dtype=q.dtype)
         du = torch.empty(Bsz, N, m, dtype=q.dtype)
         pi = torch.empty(Bsz, N, n, dtype=q.dtype)
-        P, K, L, Acl = (t.numpy() for t in factors.host)
+        P, K, L = (t.numpy() for t in factors.host)
         _riccati_host.solve(
-            P, K, L, Acl, _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b), _np(free), X.numpy(), du.numpy(),
+            P, K, L, _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b), _np(free), X.numpy(), du.numpy(),
             pi.numpy(),
         )  # fmt: skip
         return X, du, pi
