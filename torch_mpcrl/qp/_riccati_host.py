@@ -16,6 +16,9 @@ what the torch path computes (to rounding; tests/test_riccati_host.py compares t
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 import numba
 import numpy as np
 
@@ -137,8 +140,7 @@ def _matmul(
                 out[i, j, :] = out[j, i]
 
 
-@numba.njit(cache=True, nogil=True)
-def factor(
+def _factor(
     A: np.ndarray,
     Bm: np.ndarray,
     Q: np.ndarray,
@@ -152,7 +154,7 @@ def factor(
 ) -> None:  # pragma: no cover
     """Backward Riccati recursion of riccati_factor on the data (b, N, ...), written batch-last into
     P (N+1, n, n, B), K (N, m, n, B) and L (N, m, m, B) (the closed-loop A_k + B_k K_k are left to
-    the torch path, which needs them: :func:`solve` rolls out with A_k and B_k).
+    the torch path, which needs them: the solve rolls out with A_k and B_k).
 
     Where any row's factor of a stage fails, every row of that stage is factored again with the
     primal regularisation 1e-10 (1 + max |diag|), as the torch path does with its batched Cholesky.
@@ -228,8 +230,7 @@ def factor(
                     v[r] = h
 
 
-@numba.njit(cache=True, nogil=True)
-def solve(
+def _solve(
     P: np.ndarray,
     K: np.ndarray,
     L: np.ndarray,
@@ -244,7 +245,7 @@ def solve(
     du: np.ndarray,
     pi: np.ndarray,
 ) -> None:  # pragma: no cover
-    """riccati_solve on the factors of :func:`factor` (batch-last): X (B, N+1, n), du (B, N, m),
+    """riccati_solve on the factors of the factor kernel (batch-last): X (B, N+1, n), du (B, N, m),
     pi (B, N, n) in torch's layout.
 
     The backward pass of the linear terms p_k and feedforward terms k_k, then the forward rollout
@@ -342,3 +343,17 @@ def solve(
             for i in range(n):
                 X[s, k + 1, i] = x[i, s]
                 pi[s, k, i] = w[i, s]
+
+
+@functools.cache
+def kernels() -> tuple[Any, Any]:
+    """(factor, solve) compiled on first use for their one signature: the data (b, N, ...) of any
+    strides (transposed, broadcast: the QP data often are, and a copy to C order costs more than
+    gathering them stage by stage), the factors and outputs C-contiguous."""
+    f8 = numba.float64
+    data4, data3, data2 = f8[:, :, :, :], f8[:, :, :], f8[:, :]
+    out4, out3 = f8[:, :, :, ::1], f8[:, :, ::1]
+    factor_sig = numba.void(data4, data4, data4, data4, data4, data3, data3, out4, out4, out4)
+    solve_sig = numba.void(out4, out4, out4, data4, data4, data3, data3, data2, data3, data3, out3, out3, out3)
+    jit = functools.partial(numba.njit, cache=True, nogil=True)
+    return jit(factor_sig)(_factor), jit(solve_sig)(_solve)

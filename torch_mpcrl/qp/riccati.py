@@ -159,12 +159,11 @@ def _on_host(*ts: torch.Tensor) -> bool:
 
 
 def _np(t: torch.Tensor) -> Any:
-    """A C-contiguous NumPy view (or copy) of t; a batch dimension expanded from 1 stays 1."""
+    """A NumPy view of t for the host kernels; a batch dimension expanded from 1 stays 1."""
     t = t.detach()
     if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
         t = t[:1]
-    a = t.numpy()  # NumPy copies the transposed layouts of the QP data (C'WD and the like) faster than torch
-    return a if a.flags.c_contiguous else a.copy(order="C")
+    return t.numpy()  # any strides: the kernels gather the data stage by stage
 
 
 def _batch(*ts: torch.Tensor) -> int:
@@ -189,9 +188,8 @@ def riccati_factor(
         P = torch.empty(N + 1, n, n, Bsz, dtype=Q.dtype)
         K = torch.empty(N, m, n, Bsz, dtype=Q.dtype)
         L = torch.empty(N, m, m, Bsz, dtype=Q.dtype)
-        _riccati_host.factor(
-            _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy()
-        )
+        factor, _ = _riccati_host.kernels()
+        factor(_np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy())
         Pt, Kt, Lt = (t.permute(3, 0, 1, 2) for t in (P, K, L))
         return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), _ClosedLoop(A, Bm, Kt), AB, (P, K, L))
     return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
@@ -243,7 +241,8 @@ def riccati_solve(
         du = torch.empty(Bsz, N, m, dtype=q.dtype)
         pi = torch.empty(Bsz, N, n, dtype=q.dtype)
         P, K, L = (t.numpy() for t in factors.host)
-        _riccati_host.solve(
+        _, solve = _riccati_host.kernels()
+        solve(
             P, K, L, _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b), _np(free), X.numpy(), du.numpy(),
             pi.numpy(),
         )  # fmt: skip
