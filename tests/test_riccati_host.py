@@ -87,6 +87,14 @@ def test_shared_and_expanded_inputs_broadcast_as_in_torch(monkeypatch):
     check(monkeypatch, data, (q, r, qN[:1].expand(Bsz, -1), b[:1]))
 
 
+def test_an_empty_batch_stays_empty(monkeypatch):
+    (A, Bm, Q, S, R, QN, free), (q, r, qN, b) = system(7, 2, 3, 2, 1, shared=True)
+    data, lin = (A, Bm, Q[:0], S[:0], R[:0], QN[:0], free[:0]), (q[:0], r[:0], qN[:0], b[:0])
+    (fh, sh), (ft, st) = both(monkeypatch, data, lin)
+    assert fh.P.shape == ft.P.shape == (0, 4, 2, 2)
+    assert [t.shape for t in sh] == [t.shape for t in st]
+
+
 def test_all_inputs_fixed_gives_zero_steps_of_the_inputs(monkeypatch):
     data, lin = system(4, 3, 5, 3, 2, fixed=2.0)  # free all 0
     fh, _ = check(monkeypatch, data, lin)

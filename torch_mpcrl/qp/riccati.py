@@ -14,8 +14,10 @@ Each Newton step eliminates the slacks sigma (a diagonal, per constraint) and th
 inequality multipliers, and solves the remaining equality-constrained QP in (dx, du) by a
 backward Riccati recursion and a forward rollout (:func:`riccati_factor`,
 :func:`riccati_solve`): O(N) in the horizon, batched over rows with ``torch.linalg``
-(Cholesky factors of (B, m, m) matrices), on any device. The predictor and the corrector
-share one factorisation. The costates of the recursion are the model's multipliers.
+(Cholesky factors of (B, m, m) matrices), on any device; on the CPU in float64 outside
+autograd the two run as compiled kernels instead (:mod:`torch_mpcrl.qp._riccati_host`, the
+same recursion in one call, the per-stage torch calls' overhead gone). The predictor and the
+corrector share one factorisation. The costates of the recursion are the model's multipliers.
 
 :mod:`torch_mpcrl.qp.ocp_kkt` holds :func:`polish` and :class:`OCPSensitivity`, the exact
 derivative of the optimum (x, u) by the implicit
@@ -167,7 +169,9 @@ def _np(t: torch.Tensor) -> Any:
 
 
 def _batch(*ts: torch.Tensor) -> int:
-    return max(t.shape[0] for t in ts)
+    """The broadcast batch size of leading dimensions 1 and B (0 where one is 0)."""
+    sizes = [t.shape[0] for t in ts]
+    return 0 if 0 in sizes else max(sizes)
 
 
 def riccati_factor(
