@@ -87,6 +87,14 @@ def test_shared_and_expanded_inputs_broadcast_as_in_torch(monkeypatch):
     check(monkeypatch, data, (q, r, qN[:1].expand(Bsz, -1), b[:1]))
 
 
+def test_transposed_and_strided_data_as_in_torch(monkeypatch):
+    (A, Bm, Q, S, R, QN, free), (q, r, qN, b) = system(8, 7, 6, 5, 3)
+    tr = lambda t: t.mT.contiguous().mT  # noqa: E731  (same values, transposed strides, as C'WD gives)
+    data = (tr(A), Bm, tr(Q), tr(S), tr(R), tr(QN), torch.stack([free, 1 - free], -1)[..., 0])
+    assert not data[3].is_contiguous() and not data[6].is_contiguous()
+    check(monkeypatch, data, (q[..., ::1], r, qN, b.mT.contiguous().mT))
+
+
 def test_an_empty_batch_stays_empty(monkeypatch):
     (A, Bm, Q, S, R, QN, free), (q, r, qN, b) = system(7, 2, 3, 2, 1, shared=True)
     data, lin = (A, Bm, Q[:0], S[:0], R[:0], QN[:0], free[:0]), (q[:0], r[:0], qN[:0], b[:0])
