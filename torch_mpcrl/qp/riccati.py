@@ -14,8 +14,10 @@ Each Newton step eliminates the slacks sigma (a diagonal, per constraint) and th
 inequality multipliers, and solves the remaining equality-constrained QP in (dx, du) by a
 backward Riccati recursion and a forward rollout (:func:`riccati_factor`,
 :func:`riccati_solve`): O(N) in the horizon, batched over rows with ``torch.linalg``
-(Cholesky factors of (B, m, m) matrices), on any device. The predictor and the corrector
-share one factorisation. The costates of the recursion are the model's multipliers.
+(Cholesky factors of (B, m, m) matrices), on any device; on the CPU in float64 outside
+autograd the two run as compiled kernels instead (:mod:`torch_mpcrl.qp._riccati_host`, the
+same recursion in one call, the per-stage torch calls' overhead gone). The predictor and the
+corrector share one factorisation. The costates of the recursion are the model's multipliers.
 
 :mod:`torch_mpcrl.qp.ocp_kkt` holds :func:`polish` and :class:`OCPSensitivity`, the exact
 derivative of the optimum (x, u) by the implicit
@@ -37,9 +39,12 @@ or B.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
+
+from torch_mpcrl.qp import _riccati_host
 
 __all__ = ["OCPQP", "OCPSolution", "solve_ocp", "RiccatiFactors", "riccati_factor", "riccati_solve"]
 
@@ -118,8 +123,60 @@ class RiccatiFactors(NamedTuple):
     P: torch.Tensor  #: (B, N+1, n, n), cost-to-go Hessians, P[:, N] = Q_N
     K: torch.Tensor  #: (B, N, m, n), feedback gains (du = K dx + k)
     L: list[torch.Tensor]  #: N Cholesky factors (B, m, m) of the masked R_k + B_k'P_{k+1}B_k
-    Acl: list[torch.Tensor]  #: N closed-loop matrices A_k + B_k K_k (B, n, n)
+    #: N closed-loop matrices A_k + B_k K_k (B, n, n) (formed on first use where the host kernels made the factors)
+    Acl: Sequence[torch.Tensor]
     AB: torch.Tensor  #: (b, N, n, n+m), [A_k, B_k]
+    #: where the host kernels made the factors: (P, K, L) batch-last, (N+1, n, n, B) and so on (P, K
+    #: and L above are views of them)
+    host: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+
+class _ClosedLoop(Sequence[torch.Tensor]):
+    """The A_k + B_k K_k of host-made factors, formed on first use: only the torch form of
+    :func:`riccati_solve` needs them (the host kernel rolls out with A_k and B_k)."""
+
+    def __init__(self, A: torch.Tensor, Bm: torch.Tensor, K: torch.Tensor) -> None:
+        self._data = (A, Bm, K)
+        self._mats: list[torch.Tensor] | None = None
+
+    def _list(self) -> list[torch.Tensor]:
+        if self._mats is None:
+            A, Bm, K = self._data
+            self._mats = [A[:, k] + _lmul(Bm[:, k], K[:, k]) for k in range(K.shape[1])]
+        return self._mats
+
+    def __len__(self) -> int:
+        return self._data[2].shape[1]
+
+    def __getitem__(self, k: Any) -> Any:
+        return self._list()[k]
+
+
+#: the compiled host path (:mod:`torch_mpcrl.qp._riccati_host`) for CPU float64 data outside autograd;
+#: False forces the torch path (the tests compare the two)
+_HOST = True
+
+
+def _on_host(*ts: torch.Tensor) -> bool:
+    """Whether the host kernels can take these tensors: CPU float64, no autograd graph through them."""
+    if not _HOST:
+        return False
+    grad = torch.is_grad_enabled()
+    return all(t.device.type == "cpu" and t.dtype == torch.float64 and not (grad and t.requires_grad) for t in ts)
+
+
+def _np(t: torch.Tensor) -> Any:
+    """A NumPy view of t for the host kernels; a batch dimension expanded from 1 stays 1."""
+    t = t.detach()
+    if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
+        t = t[:1]
+    return t.numpy()  # any strides: the kernels gather the data stage by stage
+
+
+def _batch(*ts: torch.Tensor) -> int:
+    """The broadcast batch size of leading dimensions 1 and B (0 where one is 0)."""
+    sizes = [t.shape[0] for t in ts]
+    return 0 if 0 in sizes else max(sizes)
 
 
 def riccati_factor(
@@ -134,8 +191,25 @@ def riccati_factor(
     factor fails gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with
     R_k positive definite, which the MPC checks).
     """
-    N, n = Q.shape[1], Q.shape[-1]
     AB = torch.cat([A, Bm], -1)
+    if _on_host(A, Bm, Q, S, R, QN, free):
+        Bsz, N, n, m = _batch(A, Bm, Q, S, R, QN, free), Q.shape[1], Q.shape[-1], R.shape[-1]
+        P = torch.empty(N + 1, n, n, Bsz, dtype=Q.dtype)
+        K = torch.empty(N, m, n, Bsz, dtype=Q.dtype)
+        L = torch.empty(N, m, m, Bsz, dtype=Q.dtype)
+        factor, _ = _riccati_host.kernels()
+        factor(_np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy())
+        Pt, Kt, Lt = (t.permute(3, 0, 1, 2) for t in (P, K, L))
+        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), _ClosedLoop(A, Bm, Kt), AB, (P, K, L))
+    return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
+
+
+def _factor_torch(
+    A: torch.Tensor, Bm: torch.Tensor, Q: torch.Tensor, S: torch.Tensor, R: torch.Tensor, QN: torch.Tensor,
+    free: torch.Tensor, AB: torch.Tensor,
+) -> RiccatiFactors:  # fmt: skip
+    """:func:`riccati_factor` in torch (any device, differentiable)."""
+    N, n = Q.shape[1], Q.shape[-1]
     P = QN
     Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
     for k in range(N - 1, -1, -1):
@@ -169,6 +243,27 @@ def riccati_solve(
     and du = 0 where ``free`` is 0; pi_k (B, N, n) are the multipliers of the model (the
     costates, P_{k+1} dx_{k+1} + p_{k+1}).
     """
+    Bsz = _batch(factors.P, q, r, qN, b, free)
+    if factors.host is not None and factors.P.shape[0] == Bsz and _on_host(A, Bm, q, r, qN, b, free):
+        N, n, m = q.shape[1], q.shape[-1], r.shape[-1]
+        X = torch.empty(Bsz, N + 1, n, dtype=q.dtype)
+        du = torch.empty(Bsz, N, m, dtype=q.dtype)
+        pi = torch.empty(Bsz, N, n, dtype=q.dtype)
+        P, K, L = (t.numpy() for t in factors.host)
+        _, solve = _riccati_host.kernels()
+        solve(
+            P, K, L, _np(A), _np(Bm), _np(q), _np(r), _np(qN), _np(b), _np(free), X.numpy(), du.numpy(),
+            pi.numpy(),
+        )  # fmt: skip
+        return X, du, pi
+    return _solve_torch(factors, A, Bm, q, r, qN, b, free)
+
+
+def _solve_torch(
+    factors: RiccatiFactors, A: torch.Tensor, Bm: torch.Tensor, q: torch.Tensor, r: torch.Tensor, qN: torch.Tensor,
+    b: torch.Tensor, free: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """:func:`riccati_solve` in torch (any device, differentiable)."""
     P, K, AB = factors.P, factors.K, factors.AB
     N, n = q.shape[1], q.shape[-1]
     p = qN
