@@ -1,4 +1,4 @@
-"""The stage-wise QP core (torch_mpcrl.qp.riccati) and backend "ocp" of MPC.
+"""The stage-wise QP core (torch_mpcrl.qp.riccati, ocp_interior, ocp_kkt) and backend "ocp" of MPC.
 
 References: cvxpy + Clarabel solved directly (tight tolerances); central finite differences
 for dV/dtheta, dQ/dtheta, du_0/dtheta and dV/ds; a slice of benchmarks/ocp_sweep.py.

@@ -13,7 +13,7 @@ Modules, from the top:
   program (5) in a ``CvxpyLayer``.
 * :mod:`~torch_mpcrl.mpc.ocp`: backend "ocp" (the default with theta in the model (5b)
   or the bounds (5c)-(5d)), (5) stage by stage on the Riccati interior point of
-  :mod:`torch_mpcrl.qp.riccati`.
+  :mod:`torch_mpcrl.qp.ocp_interior`.
 * :mod:`~torch_mpcrl.mpc.sparse`: backend "sparse" (on request only), (5) reduced per
   row by a QR of its equalities.
 * :mod:`~torch_mpcrl.mpc.sensitivity`: the envelope-theorem gradients of the value.

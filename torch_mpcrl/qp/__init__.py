@@ -14,9 +14,11 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
 * :mod:`~torch_mpcrl.qp.active_set`: :func:`solve_active_set` (warm-started primal-dual
   active set), :func:`solve_on_active_set` (the exact Schur solve on a given active set),
   :func:`daqp_active_set` (the compiled cold solve) and :func:`active_order`.
-* :mod:`~torch_mpcrl.qp.riccati`: :func:`solve_ocp`, the batched interior point for the
-  stage-wise (OCP-structured) QP :class:`OCPQP` whose Newton step is a Riccati recursion
-  (:func:`riccati_factor`, :func:`riccati_solve`).
+* :mod:`~torch_mpcrl.qp.riccati`: the stage-wise (OCP-structured) QP :class:`OCPQP` and the
+  Riccati recursion of its Newton / KKT system (:func:`riccati_factor`, :func:`riccati_solve`;
+  compiled on the CPU by :mod:`~torch_mpcrl.qp._riccati_host`).
+* :mod:`~torch_mpcrl.qp.ocp_interior`: :func:`solve_ocp`, the batched interior point for that QP
+  (cold or warm-started).
 * :mod:`~torch_mpcrl.qp.ocp_kkt`: :func:`polish` (that QP solved exactly on its active set)
   and :class:`OCPSensitivity`, the implicit-function derivative of its optimum on the
   active set (:func:`kkt_solve`).
@@ -34,8 +36,9 @@ from torch_mpcrl.qp.active_set import active_order, daqp_active_set, solve_activ
 from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
+from torch_mpcrl.qp.ocp_interior import solve_ocp
 from torch_mpcrl.qp.ocp_kkt import OCPSensitivity, active_set, kkt_solve, polish
-from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, riccati_factor, riccati_solve, solve_ocp
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, riccati_factor, riccati_solve
 
 __all__ = [
     "NativeQP",

@@ -13,7 +13,8 @@ from typing import Any
 
 import torch
 
-from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _b, _ct, _cx, _mv, _rowmax, riccati_factor, riccati_solve
+from torch_mpcrl.qp.ocp_interior import _b, _ct, _cx, _rowmax
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _mv, riccati_factor, riccati_solve
 
 __all__ = ["active_set", "polish", "OCPSensitivity", "kkt_solve"]
 
