@@ -1,8 +1,8 @@
-"""Cost of theta in the model: the sparse path against the structured one (not a test).
+"""Cost of theta in the model: the stage-wise core (backend "ocp") against the structured path (not a test).
 
 The LQR task's MPC with the cost-only theta (p = 5, the structured native path) and
-with theta holding the model too (``make("lqr", learn_model=True)``, p = 15, the
-sparse path), at the same states and the same nominal parameters: Q_theta(s, a)
+with theta holding the model too (``make("lqr", learn_model=True)``, p = 15, backend
+"ocp", its default), at the same states and the same nominal parameters: Q_theta(s, a)
 with dQ/dtheta, per row, at batch sizes 1 and 45, interleaved call by call. Both
 give the same values (the model entries of theta are the nominal ones), checked.
 The process's CPU time is reported with the load average.
@@ -36,7 +36,7 @@ def main() -> None:
     cost_only, with_model = make("lqr").mpc, make("lqr", learn_model=True).mpc
     gen = torch.Generator().manual_seed(0)
     print(f"load average at start {os.getloadavg()[0]:.2f} (2 cores)")
-    print(f"{'rows':>5} {'cost-only theta (structured)':>30} {'theta with the model (sparse)':>31} {'ratio':>7}")
+    print(f"{'rows':>5} {'cost-only theta (structured)':>30} {'theta with the model (ocp)':>31} {'ratio':>7}")
     for B in (1, 45):
         s = 0.3 * torch.randn(B, 2, generator=gen, dtype=torch.float64)
         a = 0.1 * torch.randn(B, 2, generator=gen, dtype=torch.float64)

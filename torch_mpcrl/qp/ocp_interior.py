@@ -287,6 +287,8 @@ def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
     for key in ("x", "u", "pi"):
         v[key] = v[key] + d[key]
     pairs = _pairs(v)
+    if not any(bool(v[mask].any()) for _, _, mask in pairs):  # no inequality: that step solved the QP
+        return
     new = {k: v[k] + d[k] for t, lam, _ in pairs for k in (t, lam)}
     Bsz = v["x"].shape[0]
     low_t, low_l = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)

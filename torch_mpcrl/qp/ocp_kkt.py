@@ -52,7 +52,7 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30, max_changes: int =
     equality) and are polished again, up to ``max_changes`` times.
     """
     solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
-    if not bool(solved.any()):
+    if not bool(solved.any()) or not _has_inequalities(qp):  # without any, the solve was one exact Newton step
         return sol
     free, eq, eqN = active_set(sol, qp)
     at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
@@ -72,6 +72,13 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30, max_changes: int =
         if not changed:
             break
     return OCPSolution(*out, sol.status, sol.iterations)  # type: ignore[arg-type, call-arg]
+
+
+def _has_inequalities(qp: OCPQP) -> bool:
+    """Whether (5) has an inequality: a finite bound on an input that moves, or a soft constraint."""
+    moves = qp.u_lo < qp.u_hi
+    bounded = moves & (torch.isfinite(qp.u_lo) | torch.isfinite(qp.u_hi))
+    return bool(bounded.any()) or qp.e.shape[-1] > 0 or qp.e_N.shape[-1] > 0
 
 
 def _polish_on(
