@@ -120,9 +120,9 @@ def bounds(th):
 THETA = np.array([0.1, 0.2, 0.03, 0.1, 0.02, 0.8, 0.3])
 
 
-def make_mpc():
+def make_mpc(**kw):
     return MPC(np.eye(2), np.ones((2, 1)), horizon=N_H, cost=cost, theta0=THETA, gamma=GAMMA, u_min=[-1.0],
-               u_max=[1.0], soft=SOFT, model=stage_model, bounds=bounds)  # fmt: skip
+               u_max=[1.0], soft=SOFT, model=stage_model, bounds=bounds, **kw)  # fmt: skip
 
 
 def reference_value(th, s, a=None):
@@ -277,6 +277,37 @@ def test_a_warm_start_from_a_nearby_solution_reaches_the_same_optimum_in_fewer_i
     torch.testing.assert_close(warm.u, cold.u, rtol=0, atol=1e-12)
     torch.testing.assert_close(warm.lam, cold.lam, rtol=0, atol=1e-10)
     assert warm.iterations < cold.iterations / 2  # 4 against 16 (measured)
+
+
+def test_warm_start_in_closed_loop_gives_the_cold_solutions_in_fewer_iterations(monkeypatch):
+    import torch_mpcrl.mpc.ocp as ocp_module
+
+    iterations = []
+    solve = ocp_module.solve_ocp
+
+    def counted(*args, **kwargs):
+        sol = solve(*args, **kwargs)
+        iterations.append(sol.iterations)
+        return sol
+
+    monkeypatch.setattr(ocp_module, "solve_ocp", counted)
+    runs = {}
+    for warm in (False, True):
+        mpc, s = make_mpc(solver_options={"warm_start": warm}), 0.1 * torch.as_tensor(STATES, dtype=DT)
+        theta = mpc.theta.detach()
+        iterations.clear()
+        out = []
+        for _ in range(6):  # closed loop on the MPC's own model near the origin: the shift fits the next call
+            with torch.no_grad():
+                sol = mpc(s, theta=theta)
+            out.append(sol.value)
+            s = sol.states[:, 1]
+        runs[warm] = (torch.stack(out), list(iterations))
+    torch.testing.assert_close(runs[True][0], runs[False][0], rtol=1e-12, atol=1e-12)
+    assert runs[True][1][0] == runs[False][1][0]  # the first call has nothing to start from
+    assert sum(runs[True][1][1:]) < 0.75 * sum(runs[False][1][1:]), runs  # 29 against 46 (measured)
+    with pytest.raises(ValueError, match="warm_start"):
+        make_mpc(solver_options={"warm_start": "shift"})
 
 
 def _sweep():

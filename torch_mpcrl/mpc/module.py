@@ -21,7 +21,7 @@ backend (``MPC.backend``): the structured reduction (:mod:`~torch_mpcrl.mpc.stru
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
@@ -127,7 +127,11 @@ class MPC(torch.nn.Module):
         (interior-point iterations, 60) and, for ``"native"``,
         ``active_set_iterations`` (8) and ``fallback`` (``"daqp"``: the compiled
         DAQP solver for rows whose warm start fails, on CPU; ``"ipm"``: the batched
-        interior point only). Retry policy: a solve that runs out of
+        interior point only); for ``"ocp"``, ``warm_start`` (False): start the interior
+        point from the last solution of the same batch size and kind (V or Q rows),
+        shifted by one stage, the same optimum after the polish (closed loop on the
+        Frey problem at umax 1: 12-16 -> 5 iterations a call; with a 5-stage horizon
+        and states leaving the last prediction it took more: 55 -> 64). Retry policy: a solve that runs out of
         interior-point iterations is solved once more with four times the limit
         (``solver_stats["retries"]``); if that fails too, ``solver_stats["failures"]``
         grows and :class:`MPCSolveError` is raised. Solutions that violate the MPC's
@@ -219,7 +223,8 @@ class MPC(torch.nn.Module):
             raise ValueError("solver_options['active_set_iterations'] must be >= 0")
         self._model_fn, self._bounds_fn = model, bounds
         self._programs: dict[tuple[torch.dtype, torch.device], _Program] = {}
-        self._warm: dict[tuple, torch.Tensor] = {}  # (batch size, device) -> active set of the last solve
+        self._warm: dict[tuple, Any] = {}  # (batch size, device) -> active set of the last structured solve;
+        # ("ocp", batch size, device, V rows) -> last solution of backend "ocp" (solver_options["warm_start"])
         self.theta_names = names
         self.cost = cost
         self.storage = storage

@@ -189,10 +189,21 @@ def _kkt_residuals(
     return Fx, Fu, Fdyn, Feq, FeqN
 
 
-def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC) -> OCPSolution:
-    """solve_ocp, and once more, centred (``centring=0.1``, no Mehrotra correction) with four times
-    the iterations, for rows that ran out of them."""
-    sol = solve_ocp(qp, tol, max_iter)
+def _shifted(last: OCPSolution | None, qp: OCPQP) -> OCPSolution | None:
+    """The last solution of the same batch size and kind shifted by one stage (the last stage repeated),
+    as the interior point's start (``solver_options["warm_start"]``); None if there is none of these shapes."""
+    if last is None or last.x.shape[:2] != (qp.x0.shape[0], qp.A.shape[1] + 1) or last.u.shape[2] != qp.B.shape[3]:
+        return None
+    sh = lambda t: torch.cat([t[:, 1:], t[:, -1:]], 1)  # noqa: E731
+    stage = (last.x, last.u, last.sigma, last.pi, last.z_hi, last.z_lo, last.lam, last.lam_s)
+    x, u, sigma, pi, z_hi, z_lo, lam, lam_s = (sh(t) for t in stage)
+    return last._replace(x=x, u=u, sigma=sigma, pi=pi, z_hi=z_hi, z_lo=z_lo, lam=lam, lam_s=lam_s)
+
+
+def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSolution | None = None) -> OCPSolution:
+    """solve_ocp (from ``start`` where given), and once more, cold and centred (``centring=0.1``, no
+    Mehrotra correction) with four times the iterations, for rows that ran out of them."""
+    sol = solve_ocp(qp, tol, max_iter, start=start)
     again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
     if not again:
         return sol
@@ -243,8 +254,12 @@ def solve_ocp_path(
     qp, const = stage_qp(mpc, qc, model, bounds, state, lo, hi)
     data = OCPQP(*(t.detach() for t in qp))
     opts = mpc.solver_options
-    sol = polish(data, _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc))
+    key = ("ocp", Bsz, state.device, action is None)
+    start = _shifted(mpc._warm.get(key), data) if opts.get("warm_start", False) else None
+    sol = polish(data, _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc, start))
     failed = [i for i, s in enumerate(sol.status) if s != "solved"]
+    if opts.get("warm_start", False):
+        mpc._warm[key] = None if failed else sol
     if failed:
         mpc.solver_stats["failures"] += 1
         status = [sol.status[i] for i in failed]

@@ -320,9 +320,12 @@ def _check_theta0(
 
 
 def _check_solver_options(options: dict[str, Any]) -> None:
-    unknown = sorted(set(options) - {"tol", "max_iter", "active_set_iterations", "fallback"})
+    known = ("tol", "max_iter", "active_set_iterations", "fallback", "warm_start")
+    unknown = sorted(set(options) - set(known))
     if unknown:
-        raise ValueError(f"unknown solver_options {unknown}; expected tol, max_iter, active_set_iterations, fallback")
+        raise ValueError(f"unknown solver_options {unknown}; expected {', '.join(known)}")
+    if not isinstance(options.get("warm_start", False), bool):
+        raise ValueError(f"solver_options['warm_start'] must be True or False; got {options['warm_start']!r}")
     if options.get("fallback", "daqp") not in ("daqp", "ipm"):  # unset: DAQP on the CPU, the interior point elsewhere
         raise ValueError(f"solver_options['fallback'] must be 'daqp' or 'ipm'; got {options['fallback']!r}")
 
