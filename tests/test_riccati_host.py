@@ -129,6 +129,25 @@ def test_a_failed_factor_is_regularised_for_the_whole_stage_as_in_torch(monkeypa
     close(fh.L[k][0] @ fh.L[k][0].mT, Re[0] + eps * torch.eye(m, dtype=DT), 1e-14)
 
 
+def test_an_indefinite_stage_gets_a_larger_regularisation_on_both_paths(monkeypatch):
+    """R_k indefinite in one row (as rounding made it under barrier weights of 1e22 in the sweep): the
+    first regularisation does not make it definite, the escalated one does; both paths alike, finite."""
+    Bsz, N, n, m = 3, 5, 2, 2
+    (A, Bm, Q, S, R, QN, free), lin = system(7, Bsz, N, n, m, fixed=-1.0)
+    R = R.clone()
+    k = 3
+    R[2, k] = torch.tensor([[-4.0e5, 0.0], [0.0, 15.0]], dtype=DT)  # a negative eigenvalue of 1e5 its scale
+    data = (A, Bm, Q, S, R, QN, free)
+    fh, ft = check(monkeypatch, data, lin)
+    assert torch.isfinite(fh.P).all() and torch.isfinite(ft.P).all()
+    Lk = ft.L[k][2]
+    Re = R[2, k] + Bm[2, k].mT @ ft.P[2, k + 1] @ Bm[2, k]
+    shift = (Lk @ Lk.mT - Re).diagonal()
+    # the factor is that of Re + eps I, eps grown from 1e-10 (1 + max |diag Re|) ~ 4e-5 by 100^5 to ~4e5
+    eps = 1e-10 * (1.0 + float(Re.diagonal().abs().max())) * 100.0**5
+    torch.testing.assert_close(shift, torch.full_like(shift, eps), rtol=1e-9, atol=0)
+
+
 def test_autograd_and_other_dtypes_take_the_torch_path(monkeypatch):
     data, lin = system(6, 3, 4, 2, 1)
     A, Bm, Q, *rest = data

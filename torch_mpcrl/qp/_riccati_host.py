@@ -24,6 +24,10 @@ import numpy as np
 
 __all__: list[str] = []
 
+REGULARISATION_TRIES = 12
+"""How often a stage's primal regularisation is multiplied by 100 while its factor still fails (both paths;
+1e-10 (1 + max |diag|) times 100^12 covers an indefinite matrix whose negative eigenvalue is 1e14 its diagonal)."""
+
 
 @numba.njit(cache=True, nogil=True)
 def _gather2(src: np.ndarray, k: int, dst: np.ndarray) -> None:  # pragma: no cover
@@ -54,11 +58,12 @@ def _gather1(src: np.ndarray, k: int, dst: np.ndarray) -> None:  # pragma: no co
 
 
 @numba.njit(cache=True, nogil=True)
-def _chol(Re: np.ndarray, eps: np.ndarray, L: np.ndarray, d: np.ndarray) -> bool:  # pragma: no cover
+def _chol(Re: np.ndarray, eps: np.ndarray, L: np.ndarray, d: np.ndarray, bad: np.ndarray) -> bool:  # pragma: no cover
     """Lower Cholesky factors L (m, m, B) of Re + diag(eps) (m, m, B), from the lower triangle of Re;
-    False where a pivot of some row is not positive (that row's L is then not finite)."""
+    False where a pivot of some row is not positive (``bad[r]`` True; that row's L is then not finite)."""
     m, Bsz = Re.shape[0], Re.shape[2]
     ok = True
+    bad[:] = False
     for j in range(m):
         for r in range(Bsz):
             d[r] = Re[j, j, r] + eps[r]
@@ -69,6 +74,7 @@ def _chol(Re: np.ndarray, eps: np.ndarray, L: np.ndarray, d: np.ndarray) -> bool
         for r in range(Bsz):
             if not d[r] > 0.0:  # also NaN
                 ok = False
+                bad[r] = True
         Ljj = L[j, j]
         for r in range(Bsz):
             Ljj[r] = np.sqrt(d[r]) if d[r] > 0.0 else np.nan
@@ -157,13 +163,14 @@ def _factor(
     the torch path, which needs them: the solve rolls out with A_k and B_k).
 
     Where any row's factor of a stage fails, every row of that stage is factored again with the
-    primal regularisation 1e-10 (1 + max |diag|), as the torch path does with its batched Cholesky.
+    primal regularisation 1e-10 (1 + max |diag|), that of the rows still failing multiplied by 100 up
+    to ``REGULARISATION_TRIES`` times, as the torch path does with its batched Cholesky.
     """
     N, n, m, Bsz = Q.shape[1], Q.shape[3], R.shape[3], P.shape[3]
     a, bm = np.empty((n, n, Bsz)), np.empty((n, m, Bsz))
     Qk, Sk, Rk, f = np.empty((n, n, Bsz)), np.empty((m, n, Bsz)), np.empty((m, m, Bsz)), np.empty((m, Bsz))
     PA, PB, Se, Re = np.empty((n, n, Bsz)), np.empty((n, m, Bsz)), np.empty((m, n, Bsz)), np.empty((m, m, Bsz))
-    eps, d = np.zeros(Bsz), np.empty(Bsz)
+    eps, d, bad = np.zeros(Bsz), np.empty(Bsz), np.zeros(Bsz, dtype=np.bool_)
     if QN.shape[0] == 1:
         for i in range(n):
             for j in range(n):
@@ -199,13 +206,18 @@ def _factor(
             o = Re[i, i]
             for r in range(Bsz):
                 o[r] += 1.0 - fi[r]
-        if not _chol(Re, eps, L[k], d):
+        if not _chol(Re, eps, L[k], d, bad):
             for r in range(Bsz):
                 big = 0.0
                 for i in range(m):
                     big = max(big, abs(Re[i, i, r]))
                 eps[r] = 1e-10 * (1.0 + big)
-            _chol(Re, eps, L[k], d)
+            tries = 0
+            while not _chol(Re, eps, L[k], d, bad) and tries < REGULARISATION_TRIES:
+                for r in range(Bsz):
+                    if bad[r]:
+                        eps[r] *= 100.0
+                tries += 1
             eps[:] = 0.0
         # K = -(L L')^{-1} Se
         Kk[:] = Se

@@ -249,8 +249,8 @@ def solve_ocp(
         alpha = 0.995 * _step(v, d)
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
-        for key, dk in d.items():
-            v[key] = v[key] + alpha.reshape(-1, *([1] * (dk.dim() - 1))) * dk
+        for key, dk in d.items():  # rows that are done keep their iterate (also where their step is not finite)
+            v[key] = torch.where(_b(done, dk), v[key], v[key] + alpha.reshape(-1, *([1] * (dk.dim() - 1))) * dk)
     status = [
         "infeasible" if bool(i) else "non_finite" if bool(b) else "solved" if bool(c) else "max_iter"
         for i, b, c in zip(infeasible.tolist(), bad.tolist(), conv.tolist(), strict=True)

@@ -178,8 +178,10 @@ def riccati_factor(
     ``A`` (b, N, n, n), ``Bm`` (b, N, n, m), ``Q``, ``S``, ``R`` (B, N, .), ``QN`` (B, n, n);
     ``free`` (B, N, m) is 1.0 for the inputs that move and 0.0 for those fixed (their step is
     zero: the masked rows and columns of R_k + B_k'P B_k become the identity). A row whose
-    factor fails gets a primal regularisation 1e-10 (1 + max |diag|) (it never happens with
-    R_k positive definite, which the MPC checks).
+    factor fails gets a primal regularisation 1e-10 (1 + max |diag|), multiplied by 100 while it
+    still fails (at most ``REGULARISATION_TRIES`` times). With R_k positive definite, which the MPC
+    checks, a factor fails only by rounding: interior-point barrier weights of 1e22 made a stage's
+    R_k + B_k'P B_k indefinite in one row of the 1000-problem sweep (benchmarks/ocp_sweep.py).
     """
     AB = torch.cat([A, Bm], -1)
     if _on_host(A, Bm, Q, S, R, QN, free):
@@ -211,9 +213,13 @@ def _factor_torch(
         L, info = torch.linalg.cholesky_ex(Re)
         if bool((info != 0).any()):
             eps = 1e-10 * (1.0 + Re.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
-            L, _ = torch.linalg.cholesky_ex(
-                Re + eps[:, None, None] * torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
-            )
+            eye = torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
+            L, info = torch.linalg.cholesky_ex(Re + eps[:, None, None] * eye)
+            for _ in range(_riccati_host.REGULARISATION_TRIES):  # an indefinite Re: more, on the failing rows
+                if not bool((info != 0).any()):
+                    break
+                eps = torch.where(info != 0, 100.0 * eps, eps)
+                L, info = torch.linalg.cholesky_ex(Re + eps[:, None, None] * eye)
         K = -torch.cholesky_solve(Se, L)
         P = Q[:, k] + M[..., :n, :n] + Se.mT @ K
         P = 0.5 * (P + P.mT)
