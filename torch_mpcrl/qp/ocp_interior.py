@@ -149,18 +149,26 @@ def _start(qp: OCPQP) -> dict[str, torch.Tensor]:
     return v
 
 
+def _flat(v: dict[str, torch.Tensor], keys: list[str]) -> torch.Tensor:
+    """The tensors ``keys`` of v (B, ...) side by side, (B, total)."""
+    Bsz = v["x"].shape[0]
+    return torch.cat([v[k].reshape(Bsz, -1) for k in keys], 1)
+
+
+def _families(v: dict[str, torch.Tensor]) -> tuple[list[str], list[str], list[str]]:
+    """(slacks, multipliers, masks) of the inequality families (:func:`_pairs`), in one order."""
+    pairs = _pairs(v)
+    return [p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs]
+
+
 def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None, alpha: Any = None) -> torch.Tensor:
     """Mean complementarity t'lam per row (of the point v + alpha * extra when given)."""
-    Bsz = v["x"].shape[0]
-    total, count = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
-    for t, lam, mask in _pairs(v):
-        tt, ll = v[t], v[lam]
-        if extra is not None:
-            a = alpha.reshape(-1, *([1] * (tt.dim() - 1)))
-            tt, ll = tt + a * extra[t], ll + a * extra[lam]
-        total = total + (v[mask] * tt * ll).reshape(Bsz, -1).sum(1)
-        count = count + v[mask].reshape(Bsz, -1).sum(1)
-    return total / count.clamp(min=1.0)
+    ts, lams, masks = _families(v)
+    tt, ll, mask = _flat(v, ts), _flat(v, lams), _flat(v, masks)
+    if extra is not None:
+        a = alpha[:, None]
+        tt, ll = tt + a * _flat(extra, ts), ll + a * _flat(extra, lams)
+    return (mask * tt * ll).sum(1) / mask.sum(1).clamp(min=1.0)
 
 
 @torch.no_grad()
@@ -269,10 +277,13 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
     Weff = v["m1"] * W["lam1"] * W["lam2"] / (W["lam1"] + W["lam2"])
     WeffN = v["mN"] * W["lamN"] * W["lam2N"] / (W["lamN"] + W["lam2N"])
-    Qt = qp.Q + (qp.C.mT * Weff[..., None, :]) @ qp.C
-    St = qp.S + (qp.D.mT * Weff[..., None, :]) @ qp.C
-    Rt = qp.R + (qp.D.mT * Weff[..., None, :]) @ qp.D + torch.diag_embed(W["z_hi"] + W["z_lo"])
-    QNt = qp.QN + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
+    Qt, St, Rt, QNt = qp.Q, qp.S, qp.R + torch.diag_embed(W["z_hi"] + W["z_lo"]), qp.QN
+    if qp.C.shape[-2]:  # without soft constraints their terms are zero
+        Qt = Qt + (qp.C.mT * Weff[..., None, :]) @ qp.C
+        St = St + (qp.D.mT * Weff[..., None, :]) @ qp.C
+        Rt = Rt + (qp.D.mT * Weff[..., None, :]) @ qp.D
+    if qp.C_N.shape[-2]:
+        QNt = QNt + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
     Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
     return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
 
@@ -344,8 +355,6 @@ def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tensor:
     """The largest step in (0, 1] that keeps every slack and multiplier nonnegative, per row."""
-    alpha = v["x"].new_ones(v["x"].shape[0])
-    for t, lam, mask in _pairs(v):
-        m = v[mask] > 0
-        alpha = torch.minimum(alpha, torch.minimum(_max_step(v[t], d[t], m), _max_step(v[lam], d[lam], m)))
-    return alpha
+    ts, lams, masks = _families(v)
+    mask = _flat(v, masks) > 0
+    return _max_step(_flat(v, ts + lams), _flat(d, ts + lams), torch.cat([mask, mask], 1))

@@ -87,9 +87,14 @@ class OCPSolution(NamedTuple):
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product."""
-    if M.dim() == 3 and M.shape[0] == 1 and v.dim() == 2:
-        return v @ M[0].mT
+    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product, and one
+    shared per stage (M (1, N, r, c), v (B, N, c)) as N products (a broadcast batched matrix-vector
+    product costs twice that on the CPU)."""
+    if M.shape[0] == 1 and v.shape[0] > 1 and v.dim() == M.dim() - 1:
+        if v.dim() == 2:
+            return v @ M[0].mT
+        if v.dim() == 3:
+            return (v.transpose(0, 1) @ M[0].mT).transpose(0, 1)
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
