@@ -42,23 +42,42 @@ def _ct(C: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
     return lam @ C if C.dim() == 2 else (C.mT @ lam.unsqueeze(-1)).squeeze(-1)
 
 
-def _residuals(qp: OCPQP, v: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Gradients of the objective, model and inequality residuals of the current iterate."""
+def _stage_blocks(qp: OCPQP) -> dict[str, torch.Tensor]:
+    """The stage matrices of (5a)-(5b) side by side, formed once per solve: H_k = [[Q, S'], [S, R]],
+    [A_k, B_k], [q; r], and the transposes the products need, contiguous (so that :func:`_residuals`
+    forms its eight stage products as three, each of N matmuls where the matrices are shared)."""
+    b = max(t.shape[0] for t in (qp.Q, qp.S, qp.R))
+    Q, S, R = (t.expand(b, *t.shape[1:]) for t in (qp.Q, qp.S, qp.R))
+    H = torch.cat([torch.cat([Q, S.mT], -1), torch.cat([S, R], -1)], -2)
+    bd = max(qp.A.shape[0], qp.B.shape[0])
+    AB = torch.cat([qp.A.expand(bd, *qp.A.shape[1:]), qp.B.expand(bd, *qp.B.shape[1:])], -1)
+    bq = max(qp.q.shape[0], qp.r.shape[0])
+    h = torch.cat([qp.q.expand(bq, *qp.q.shape[1:]), qp.r.expand(bq, *qp.r.shape[1:])], -1)
+    # _mv(M, v) multiplies by M[0].mT where M is shared: M = X.mT of a contiguous X is the fast case
+    return {"H": H.mT.contiguous().mT, "AB": AB.mT.contiguous().mT, "ABt": AB.contiguous().mT, "h": h}
+
+
+def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Gradients of the objective, model and inequality residuals of the current iterate
+    (``blocks`` of :func:`_stage_blocks`)."""
     x, u, pi = v["x"], v["u"], v["pi"]
+    n = x.shape[-1]
     xk = x[:, :-1]
-    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q
-    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r
+    z = torch.cat([xk, u], -1)
+    g = _mv(blocks["H"], z) + blocks["h"]
+    gx, gu = g[..., :n], g[..., n:]
     gN = _mv(qp.QN, x[:, -1]) + qp.qN
-    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
+    dyn = _mv(blocks["AB"], z) + qp.c - x[:, 1:]
+    abp = _mv(blocks["ABt"], pi)  # [A'pi; B'pi]
     out = {"gx": gx, "gu": gu, "gN": gN, "dyn": dyn}
     out["p_hi"] = u - v["hi"] + v["t_hi"]
     out["p_lo"] = v["lo"] - u + v["t_lo"]
     out["p1"] = _cx(qp.C, xk) + _cx(qp.D, u) - v["sig"] + v["t1"] - qp.e
     out["pN"] = _cx(qp.C_N, x[:, -1]) - v["sigN"] + v["tN"] - qp.e_N
     # dual residuals (x_0 is fixed, so its row is left out; fixed inputs too)
-    rx = gx + _mv(qp.A.mT, pi) + _ct(qp.C, v["lam1"])
+    rx = gx + abp[..., :n] + _ct(qp.C, v["lam1"])
     rx = torch.cat([rx[:, 1:] - pi[:, :-1], (gN - pi[:, -1] + _ct(qp.C_N, v["lamN"]))[:, None]], 1)
-    ru = v["free"] * (gu + _mv(qp.B.mT, pi) + _ct(qp.D, v["lam1"]) + v["z_hi"] - v["z_lo"])
+    ru = v["free"] * (gu + abp[..., n:] + _ct(qp.D, v["lam1"]) + v["z_hi"] - v["z_lo"])
     rs = qp.psi - v["lam1"] - v["lam2"]
     rsN = qp.psi_N - v["lamN"] - v["lam2N"]
     out["dual"] = torch.cat([t.reshape(t.shape[0], -1) for t in (rx, ru, rs, rsN)], 1)
@@ -71,42 +90,68 @@ def _pairs(v: dict[str, torch.Tensor]) -> list[tuple[str, str, str]]:
             ("tN", "lamN", "mN"), ("sigN", "lam2N", "mN")]  # fmt: skip
 
 
-def _newton(
-    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], rc: dict[str, torch.Tensor],
-    factors: Any, W: dict[str, torch.Tensor],
-) -> dict[str, torch.Tensor]:  # fmt: skip
-    """One Newton direction of the interior point for complementarity residuals ``rc`` (per multiplier)."""
-    # v = (lam r_p - r_c) / t for each family (r_p of sigma >= 0 is zero: its slack is sigma)
-    pr = {"z_hi": res["p_hi"], "z_lo": res["p_lo"], "lam1": res["p1"], "lamN": res["pN"]}
-    vv = {}
+def _spans(v: dict[str, torch.Tensor]) -> list[tuple[str, str, str, tuple[int, ...], int, int]]:
+    """(slack, multiplier, mask, shape, first, last column) of each family in the packed (B, K) layout
+    of :func:`_pack`: the families side by side, in the order of :func:`_pairs`."""
+    out, first = [], 0
     for t, lam, mask in _pairs(v):
-        rp = pr.get(lam, torch.zeros_like(v[t]))
-        vv[lam] = v[mask] * (v[lam] * rp - rc[lam]) / v[t]
-    d1, dN = W["lam1"] + W["lam2"], W["lamN"] + W["lam2N"]
-    gs = qp.psi - (v["lam1"] + vv["lam1"]) - (v["lam2"] + vv["lam2"])
-    gsN = qp.psi_N - (v["lamN"] + vv["lamN"]) - (v["lam2N"] + vv["lam2N"])
-    coef = v["m1"] * ((v["lam1"] + vv["lam1"]) + W["lam1"] * gs / d1)
-    coefN = v["mN"] * ((v["lamN"] + vv["lamN"]) + W["lamN"] * gsN / dN)
+        shape = tuple(v[t].shape)
+        last = first + v[t][0].numel()
+        out.append((t, lam, mask, shape, first, last))
+        first = last
+    return out
+
+
+def _pack(v: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The slacks, multipliers and masks of all families as (B, K) tensors (the families side by side),
+    so that the interior point's elementwise work is a few operations on them, not a few per family."""
+    ts, lams, masks = _families(v)
+    return _flat(v, ts), _flat(v, lams), _flat(v, masks)
+
+
+def _unpack(v: dict[str, torch.Tensor], spans: list[Any], T: torch.Tensor, L: torch.Tensor) -> None:
+    """v's slacks and multipliers as views of the packed T and L (:func:`_pack`)."""
+    for t, lam, _, shape, first, last in spans:
+        v[t], v[lam] = T[:, first:last].reshape(shape), L[:, first:last].reshape(shape)
+
+
+def _views(spans: list[Any], X: torch.Tensor, which: int) -> dict[str, torch.Tensor]:
+    """A packed (B, K) tensor per family: keyed by slack (which = 0) or multiplier (which = 1)."""
+    return {sp[which]: X[:, sp[4] : sp[5]].reshape(sp[3]) for sp in spans}
+
+
+def _newton(
+    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], rc: torch.Tensor, factors: Any,
+    W: torch.Tensor, packed: tuple[torch.Tensor, torch.Tensor, torch.Tensor], spans: list[Any],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """One Newton direction of the interior point for complementarity residuals ``rc`` (packed, per
+    multiplier; W the packed barrier weights lam / t): (dx, du, dpi, dT, dL), dT and dL packed."""
+    T, L, M = packed
+    Bsz = T.shape[0]
+    # r_p of each family (that of sigma >= 0 is zero: its slack is sigma)
+    zero1, zeroN = res["p1"].new_zeros(Bsz, res["p1"][0].numel()), res["pN"].new_zeros(Bsz, res["pN"][0].numel())
+    RP = torch.cat([res["p_hi"].reshape(Bsz, -1), res["p_lo"].reshape(Bsz, -1), res["p1"].reshape(Bsz, -1), zero1,
+                    res["pN"].reshape(Bsz, -1), zeroN], 1)  # fmt: skip
+    VV = M * (L * RP - rc) / T  # v = (lam r_p - r_c) / t for each family
+    w, lv = _views(spans, W, 1), _views(spans, L + VV, 1)
+    d1, dN = w["lam1"] + w["lam2"], w["lamN"] + w["lam2N"]
+    gs = qp.psi - lv["lam1"] - lv["lam2"]
+    gsN = qp.psi_N - lv["lamN"] - lv["lam2N"]
+    coef = v["m1"] * (lv["lam1"] + w["lam1"] * gs / d1)
+    coefN = v["mN"] * (lv["lamN"] + w["lamN"] * gsN / dN)
     qt = res["gx"] + _ct(qp.C, coef)
-    rt = res["gu"] + _ct(qp.D, coef) + (v["z_hi"] + vv["z_hi"]) - (v["z_lo"] + vv["z_lo"])
+    rt = res["gu"] + _ct(qp.D, coef) + lv["z_hi"] - lv["z_lo"]
     qNt = res["gN"] + _ct(qp.C_N, coefN)
     dx, du, pi_new = riccati_solve(factors, qp.A, qp.B, qt, rt * v["free"], qNt, res["dyn"], v["free"])
     a1 = _cx(qp.C, dx[:, :-1]) + _cx(qp.D, du)
     aN = _cx(qp.C_N, dx[:, -1])
-    dsig = v["m1"] * (W["lam1"] * a1 - gs) / d1
-    dsigN = v["mN"] * (W["lamN"] * aN - gsN) / dN
-    d = {"x": dx, "u": du, "pi": pi_new - v["pi"], "sig": dsig, "sigN": dsigN}
-    d["t_hi"] = v["m_hi"] * (-res["p_hi"] - du)
-    d["z_hi"] = v["m_hi"] * (vv["z_hi"] + W["z_hi"] * du)
-    d["t_lo"] = v["m_lo"] * (-res["p_lo"] + du)
-    d["z_lo"] = v["m_lo"] * (vv["z_lo"] - W["z_lo"] * du)
-    d["t1"] = v["m1"] * (-res["p1"] - (a1 - dsig))
-    d["lam1"] = v["m1"] * (vv["lam1"] + W["lam1"] * (a1 - dsig))
-    d["lam2"] = v["m1"] * (vv["lam2"] - W["lam2"] * dsig)
-    d["tN"] = v["mN"] * (-res["pN"] - (aN - dsigN))
-    d["lamN"] = v["mN"] * (vv["lamN"] + W["lamN"] * (aN - dsigN))
-    d["lam2N"] = v["mN"] * (vv["lam2N"] - W["lam2N"] * dsigN)
-    return d
+    dsig = v["m1"] * (w["lam1"] * a1 - gs) / d1
+    dsigN = v["mN"] * (w["lamN"] * aN - gsN) / dN
+    # the step of each family's constraint value: t + G >= 0 is the linearised constraint
+    G = torch.cat([t.reshape(Bsz, -1) for t in (du, -du, a1 - dsig, -dsig, aN - dsigN, -dsigN)], 1)
+    dT = M * (-RP - G)
+    dL = M * (VV + W * G)
+    return dx, du, pi_new - v["pi"], dT, dL
 
 
 def _start(qp: OCPQP) -> dict[str, torch.Tensor]:
@@ -161,14 +206,9 @@ def _families(v: dict[str, torch.Tensor]) -> tuple[list[str], list[str], list[st
     return [p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs]
 
 
-def _mu(v: dict[str, torch.Tensor], extra: dict[str, torch.Tensor] | None = None, alpha: Any = None) -> torch.Tensor:
-    """Mean complementarity t'lam per row (of the point v + alpha * extra when given)."""
-    ts, lams, masks = _families(v)
-    tt, ll, mask = _flat(v, ts), _flat(v, lams), _flat(v, masks)
-    if extra is not None:
-        a = alpha[:, None]
-        tt, ll = tt + a * _flat(extra, ts), ll + a * _flat(extra, lams)
-    return (mask * tt * ll).sum(1) / mask.sum(1).clamp(min=1.0)
+def _mu(T: torch.Tensor, L: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """Mean complementarity t'lam per row of packed slacks T and multipliers L (:func:`_pack`), masks M."""
+    return (M * T * L).sum(1) / M.sum(1).clamp(min=1.0)
 
 
 @torch.no_grad()
@@ -206,8 +246,9 @@ def solve_ocp(
     (['solved'], -0.5)
     """
     v = _start(qp)
+    blocks = _stage_blocks(qp)
     if start is None:
-        _mehrotra_start(qp, v)
+        _mehrotra_start(qp, v, blocks)
     else:
         _warm_start(qp, v, start)
     Bsz = v["x"].shape[0]
@@ -220,10 +261,15 @@ def solve_ocp(
     done = infeasible.clone()
     bad = torch.zeros_like(done)
     mu_last = torch.full_like(scale_p, torch.inf)[:, None].repeat(1, 3)  # the last three
+    spans = _spans(v)
+    T, L, M = _pack(v)
+    _unpack(v, spans, T, L)
+    on = M > 0
+    on2 = torch.cat([on, on], 1)
     it = 0
     while True:
-        res = _residuals(qp, v)
-        mu = _mu(v)
+        res = _residuals(qp, v, blocks)
+        mu = _mu(T, L, M)
         prim = torch.cat([(res[k] * w).reshape(Bsz, -1) for k, w in (("dyn", 1.0), ("p_hi", v["m_hi"]),
                           ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
         prim = _rowmax(prim.abs())
@@ -239,42 +285,47 @@ def solve_ocp(
         if bool(done.all()) or it == max_iter:
             break
         it += 1
-        W, factors = _factor(qp, v)
+        W = M * L / T
+        factors = _factor(qp, v, _views(spans, W, 1))
         # predictor (affine scaling), then Mehrotra's corrector on the same factors
-        rc = {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}
-        d_aff = _newton(qp, v, res, rc, factors, W)
-        a_aff = _step(v, d_aff)
-        mu_aff = _mu(v, d_aff, a_aff)
+        TL = T * L
+        _, _, _, dT, dL = _newton(qp, v, res, TL, factors, W, (T, L, M), spans)
+        a_aff = _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)[:, None]
+        mu_aff = _mu(T + a_aff * dT, L + a_aff * dL, M)
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
         # safeguard: a row whose mean complementarity did not halve in its last three steps after 15
         # (Mehrotra's heuristic can cycle) takes a centred step without the second-order term
         slow = ((mu > 0.5 * mu_last[:, 0]) & (it > 15)) | (centring > 0)
         sigma = torch.where(slow, sigma.clamp(min=centring if centring > 0 else 0.3), sigma)
         so = (~slow).to(mu.dtype)
-        rc = {lam: v[t] * v[lam] + _b(so, d_aff[t]) * d_aff[t] * d_aff[lam] - _b(sigma * mu, v[t])
-              for t, lam, _ in _pairs(v)}  # fmt: skip
-        d = _newton(qp, v, res, rc, factors, W)
-        alpha = 0.995 * _step(v, d)
+        rc = TL + so[:, None] * dT * dL - (sigma * mu)[:, None]
+        dx, du, dpi, dT, dL = _newton(qp, v, res, rc, factors, W, (T, L, M), spans)
+        alpha = 0.995 * _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
-        for key, dk in d.items():
-            v[key] = v[key] + alpha.reshape(-1, *([1] * (dk.dim() - 1))) * dk
+        v["x"], v["u"], v["pi"] = (
+            v["x"] + _b(alpha, dx) * dx,
+            v["u"] + _b(alpha, du) * du,
+            v["pi"] + _b(alpha, dpi) * dpi,
+        )
+        T, L = T + alpha[:, None] * dT, L + alpha[:, None] * dL
+        _unpack(v, spans, T, L)
     status = [
         "infeasible" if bool(i) else "non_finite" if bool(b) else "solved" if bool(c) else "max_iter"
         for i, b, c in zip(infeasible.tolist(), bad.tolist(), conv.tolist(), strict=True)
     ]
     z = {k: v[k] * v[m] for k, m in (("z_hi", "m_hi"), ("z_lo", "m_lo"))}
+    c = {k: v[k].contiguous() for k in ("sig", "sigN", "lam1", "lam2", "lamN", "lam2N", "t_hi", "t_lo", "t1", "tN")}
     sol = OCPSolution(
-        v["x"], v["u"], v["sig"], v["sigN"], v["pi"], z["z_hi"], z["z_lo"], v["lam1"], v["lam2"], v["lamN"],
-        v["lam2N"], v["t_hi"], v["t_lo"], v["t1"], v["tN"], status, it,
+        v["x"], v["u"], c["sig"], c["sigN"], v["pi"], z["z_hi"], z["z_lo"], c["lam1"], c["lam2"], c["lamN"],
+        c["lam2N"], c["t_hi"], c["t_lo"], c["t1"], c["tN"], status, it,
     )  # fmt: skip
     return sol
 
 
-def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], RiccatiFactors]:
-    """The barrier weights lam / t of each family and the Riccati factors of the Newton system."""
+def _factor(qp: OCPQP, v: dict[str, torch.Tensor], W: dict[str, torch.Tensor]) -> RiccatiFactors:
+    """The Riccati factors of the Newton system, ``W`` the barrier weights lam / t of each family."""
     Bsz = v["x"].shape[0]
-    W = {lam: v[mask] * v[lam] / v[t] for t, lam, mask in _pairs(v)}
     Weff = v["m1"] * W["lam1"] * W["lam2"] / (W["lam1"] + W["lam2"])
     WeffN = v["mN"] * W["lamN"] * W["lam2N"] / (W["lamN"] + W["lam2N"])
     Qt, St, Rt, QNt = qp.Q, qp.S, qp.R + torch.diag_embed(W["z_hi"] + W["z_lo"]), qp.QN
@@ -285,42 +336,30 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     if qp.C_N.shape[-2]:
         QNt = QNt + (qp.C_N.mT * WeffN[..., None, :]) @ qp.C_N
     Qt, St, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, QNt))
-    return W, riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
+    return riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
 
 
-def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor]) -> None:
+def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Tensor]) -> None:
     """Mehrotra's starting point (as in OOQP): the full affine Newton step from ``_start``'s point
     for the primal variables (it satisfies the model (5b)), slacks and multipliers shifted per row
     to be positive and then balanced (each by half their complementarity over the other's sum)."""
-    W, factors = _factor(qp, v)
-    res = _residuals(qp, v)
-    d = _newton(qp, v, res, {lam: v[t] * v[lam] for t, lam, _ in _pairs(v)}, factors, W)
-    for key in ("x", "u", "pi"):
-        v[key] = v[key] + d[key]
-    pairs = _pairs(v)
-    if not any(bool(v[mask].any()) for _, _, mask in pairs):  # no inequality: that step solved the QP
+    spans = _spans(v)
+    T, L, M = _pack(v)
+    W = M * L / T
+    factors = _factor(qp, v, _views(spans, W, 1))
+    res = _residuals(qp, v, blocks)
+    dx, du, dpi, dT, dL = _newton(qp, v, res, T * L, factors, W, (T, L, M), spans)
+    v["x"], v["u"], v["pi"] = v["x"] + dx, v["u"] + du, v["pi"] + dpi
+    on = M > 0
+    if not bool(on.any()):  # no inequality: that step solved the QP
         return
-    new = {k: v[k] + d[k] for t, lam, _ in pairs for k in (t, lam)}
-    Bsz = v["x"].shape[0]
-    low_t, low_l = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
-    for t, lam, mask in pairs:
-        m = v[mask] > 0
-        low_t = torch.maximum(low_t, _rowmax(torch.where(m, -new[t], 0.0).reshape(Bsz, -1)))
-        low_l = torch.maximum(low_l, _rowmax(torch.where(m, -new[lam], 0.0).reshape(Bsz, -1)))
-    shift_t, shift_l = 1.5 * low_t + 1e-2, 1.5 * low_l + 1e-2
-    tl, st, sl = v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz), v["x"].new_zeros(Bsz)
-    for t, lam, mask in pairs:
-        m = v[mask]
-        tt, ll = new[t] + _b(shift_t, new[t]), new[lam] + _b(shift_l, new[lam])
-        new[t], new[lam] = tt, ll
-        tl = tl + (m * tt * ll).reshape(Bsz, -1).sum(1)
-        st = st + (m * tt).reshape(Bsz, -1).sum(1)
-        sl = sl + (m * ll).reshape(Bsz, -1).sum(1)
+    Tn, Ln = T + dT, L + dL
+    shift_t = 1.5 * _rowmax(torch.where(on, -Tn, 0.0)) + 1e-2
+    shift_l = 1.5 * _rowmax(torch.where(on, -Ln, 0.0)) + 1e-2
+    Tn, Ln = Tn + shift_t[:, None], Ln + shift_l[:, None]
+    tl, st, sl = (M * Tn * Ln).sum(1), (M * Tn).sum(1), (M * Ln).sum(1)
     dt, dl = 0.5 * tl / sl.clamp(min=1e-300), 0.5 * tl / st.clamp(min=1e-300)
-    for t, lam, mask in pairs:
-        m = v[mask] > 0
-        v[t] = torch.where(m, new[t] + _b(dt, new[t]), v[t])
-        v[lam] = torch.where(m, new[lam] + _b(dl, new[lam]), v[lam])
+    _unpack(v, spans, torch.where(on, Tn + dt[:, None], T), torch.where(on, Ln + dl[:, None], L))
 
 
 def _warm_start(qp: OCPQP, v: dict[str, torch.Tensor], start: OCPSolution, floor: float = 1e-2) -> None:
@@ -351,10 +390,3 @@ def _warm_start(qp: OCPQP, v: dict[str, torch.Tensor], start: OCPSolution, floor
 def _b(row: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """A per-row (B,) tensor shaped to broadcast against ``like`` (B, ...)."""
     return row.reshape(-1, *([1] * (like.dim() - 1)))
-
-
-def _step(v: dict[str, torch.Tensor], d: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The largest step in (0, 1] that keeps every slack and multiplier nonnegative, per row."""
-    ts, lams, masks = _families(v)
-    mask = _flat(v, masks) > 0
-    return _max_step(_flat(v, ts + lams), _flat(d, ts + lams), torch.cat([mask, mask], 1))
