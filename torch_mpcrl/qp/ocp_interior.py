@@ -15,7 +15,8 @@ from typing import Any
 
 import torch
 
-from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, _mv, riccati_factor, riccati_solve
+from torch_mpcrl.qp import _ocp_interior_host
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, _mv, _on_host, riccati_factor, riccati_solve
 
 __all__ = ["solve_ocp"]
 
@@ -24,6 +25,26 @@ def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Te
     """Largest alpha in (0, 1] per row with v + alpha dv >= 0 on the masked entries; v, dv (B, ...)."""
     ratio = torch.where((dv < 0) & mask, -v / dv.clamp(max=-1e-300), torch.ones_like(v))
     return -_rowmax(-ratio.reshape(v.shape[0], -1).clamp(max=1.0), -1.0)
+
+
+#: the compiled host kernels (:mod:`torch_mpcrl.qp._ocp_interior_host`) for CPU float64 data (with
+#: riccati._HOST); False forces the torch path (the tests compare the two)
+_HOST = True
+
+
+def _step(
+    T: torch.Tensor, L: torch.Tensor, dT: torch.Tensor, dL: torch.Tensor, M: torch.Tensor, on2: torch.Tensor,
+    with_mu: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+    """The largest step alpha in (0, 1] per row that keeps the packed slacks T and multipliers L (:func:`_pack`)
+    nonnegative where M > 0 (``on2`` = [M > 0, M > 0]), and where ``with_mu`` the mean complementarity there."""
+    if _HOST and _on_host(T, L, dT, dL, M):
+        alpha, mu = T.new_empty(T.shape[0]), T.new_empty(T.shape[0] if with_mu else 0)
+        _ocp_interior_host.kernels()(*(t.numpy() for t in (T, L, dT, dL, M, alpha, mu)), with_mu)
+        return alpha, (mu if with_mu else None)
+    alpha = _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)
+    a = alpha[:, None]
+    return alpha, (_mu(T + a * dT, L + a * dL, M) if with_mu else None)
 
 
 def _rowmax(t: torch.Tensor, floor: float = 0.0) -> torch.Tensor:
@@ -290,8 +311,8 @@ def solve_ocp(
         # predictor (affine scaling), then Mehrotra's corrector on the same factors
         TL = T * L
         _, _, _, dT, dL = _newton(qp, v, res, TL, factors, W, (T, L, M), spans)
-        a_aff = _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)[:, None]
-        mu_aff = _mu(T + a_aff * dT, L + a_aff * dL, M)
+        _, mu_aff = _step(T, L, dT, dL, M, on2, with_mu=True)
+        assert mu_aff is not None
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
         # safeguard: a row whose mean complementarity did not halve in its last three steps after 15
         # (Mehrotra's heuristic can cycle) takes a centred step without the second-order term
@@ -300,7 +321,7 @@ def solve_ocp(
         so = (~slow).to(mu.dtype)
         rc = TL + so[:, None] * dT * dL - (sigma * mu)[:, None]
         dx, du, dpi, dT, dL = _newton(qp, v, res, rc, factors, W, (T, L, M), spans)
-        alpha = 0.995 * _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)
+        alpha = 0.995 * _step(T, L, dT, dL, M, on2)[0]
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
         v["x"], v["u"], v["pi"] = (
