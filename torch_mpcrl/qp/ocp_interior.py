@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from torch_mpcrl.qp import _ocp_interior_host
-from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, _mv, _on_host, riccati_factor, riccati_solve
+from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, _mv, _np, _on_host, riccati_factor, riccati_solve
 
 __all__ = ["solve_ocp"]
 
@@ -40,7 +40,7 @@ def _step(
     nonnegative where M > 0 (``on2`` = [M > 0, M > 0]), and where ``with_mu`` the mean complementarity there."""
     if _HOST and _on_host(T, L, dT, dL, M):
         alpha, mu = T.new_empty(T.shape[0]), T.new_empty(T.shape[0] if with_mu else 0)
-        _ocp_interior_host.kernels()(*(t.numpy() for t in (T, L, dT, dL, M, alpha, mu)), with_mu)
+        _ocp_interior_host.kernels()[0](*(t.numpy() for t in (T, L, dT, dL, M, alpha, mu)), with_mu)
         return alpha, (mu if with_mu else None)
     alpha = _max_step(torch.cat([T, L], 1), torch.cat([dT, dL], 1), on2)
     a = alpha[:, None]
@@ -88,8 +88,10 @@ def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Te
     g = _mv(blocks["H"], z) + blocks["h"]
     gx, gu = g[..., :n], g[..., n:]
     gN = _mv(qp.QN, x[:, -1]) + qp.qN
-    dyn = _mv(blocks["AB"], z) + qp.c - x[:, 1:]
     abp = _mv(blocks["ABt"], pi)  # [A'pi; B'pi]
+    if _HOST and _on_host(x, u, pi, g, gN, abp, qp.c, qp.C, qp.D, qp.C_N, qp.e, qp.e_N, qp.psi, qp.psi_N):
+        return _residuals_host(qp, v, g, gN, _mv(blocks["AB"], z), abp)
+    dyn = _mv(blocks["AB"], z) + qp.c - x[:, 1:]
     out = {"gx": gx, "gu": gu, "gN": gN, "dyn": dyn}
     out["p_hi"] = u - v["hi"] + v["t_hi"]
     out["p_lo"] = v["lo"] - u + v["t_lo"]
@@ -102,6 +104,33 @@ def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Te
     rs = qp.psi - v["lam1"] - v["lam2"]
     rsN = qp.psi_N - v["lamN"] - v["lam2N"]
     out["dual"] = torch.cat([t.reshape(t.shape[0], -1) for t in (rx, ru, rs, rsN)], 1)
+    return out
+
+
+def _host_soft(qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """C (b, N, n_c, n), D (b, N, n_c, m), C_N (b, n_cN, n) for the host kernels (constant ones as views)."""
+    N = qp.R.shape[1]
+    C = qp.C if qp.C.dim() == 4 else qp.C.expand(1, N, *qp.C.shape)
+    D = qp.D if qp.D.dim() == 4 else qp.D.expand(1, N, *qp.D.shape)
+    return C, D, qp.C_N if qp.C_N.dim() == 3 else qp.C_N[None]
+
+
+def _residuals_host(
+    qp: OCPQP, v: dict[str, torch.Tensor], g: torch.Tensor, gN: torch.Tensor, ABz: torch.Tensor, abp: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """:func:`_residuals` after its stage products in one host kernel, with the convergence test's terms
+    per row (``"stats"``, :mod:`torch_mpcrl.qp._ocp_interior_host`) in place of the dual residuals."""
+    x, u = v["x"], v["u"]
+    Bsz, n = x.shape[0], x.shape[-1]
+    T, L, M = v["_T"], v["_L"], v["_M"]
+    out = {"gx": g[..., :n], "gu": g[..., n:], "gN": gN, "dyn": torch.empty_like(v["pi"])}
+    out["p_hi"], out["p_lo"] = torch.empty_like(u), torch.empty_like(u)
+    out["p1"], out["pN"] = torch.empty_like(v["t1"]), torch.empty_like(v["tN"])
+    out["stats"] = x.new_empty(Bsz, 4)
+    data = (x, u, v["pi"], out["gx"], out["gu"], gN, ABz, qp.c, abp, T, L, M, v["lo"], v["hi"], v["free"])
+    soft = (*_host_soft(qp), qp.e, qp.e_N, qp.psi, qp.psi_N)
+    res = (out["dyn"], out["p_hi"], out["p_lo"], out["p1"], out["pN"], out["stats"])
+    _ocp_interior_host.kernels()[3](*(_np(t) for t in (*data, *soft, *res)))
     return out
 
 
@@ -131,7 +160,8 @@ def _pack(v: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 def _unpack(v: dict[str, torch.Tensor], spans: list[Any], T: torch.Tensor, L: torch.Tensor) -> None:
-    """v's slacks and multipliers as views of the packed T and L (:func:`_pack`)."""
+    """v's slacks and multipliers as views of the packed T and L (:func:`_pack`), kept as "_T", "_L" too."""
+    v["_T"], v["_L"] = T, L
     for t, lam, _, shape, first, last in spans:
         v[t], v[lam] = T[:, first:last].reshape(shape), L[:, first:last].reshape(shape)
 
@@ -149,6 +179,9 @@ def _newton(
     multiplier; W the packed barrier weights lam / t): (dx, du, dpi, dT, dL), dT and dL packed."""
     T, L, M = packed
     Bsz = T.shape[0]
+    data = (T, L, M, W, rc, res["p_hi"], res["p_lo"], res["p1"], res["pN"], res["gx"], res["gu"], res["gN"])
+    if _HOST and _on_host(*data, v["free"], qp.C, qp.D, qp.C_N, qp.psi, qp.psi_N):
+        return _newton_host(qp, v, res, factors, data)
     # r_p of each family (that of sigma >= 0 is zero: its slack is sigma)
     zero1, zeroN = res["p1"].new_zeros(Bsz, res["p1"][0].numel()), res["pN"].new_zeros(Bsz, res["pN"][0].numel())
     RP = torch.cat([res["p_hi"].reshape(Bsz, -1), res["p_lo"].reshape(Bsz, -1), res["p1"].reshape(Bsz, -1), zero1,
@@ -172,6 +205,25 @@ def _newton(
     G = torch.cat([t.reshape(Bsz, -1) for t in (du, -du, a1 - dsig, -dsig, aN - dsigN, -dsigN)], 1)
     dT = M * (-RP - G)
     dL = M * (VV + W * G)
+    return dx, du, pi_new - v["pi"], dT, dL
+
+
+def _newton_host(
+    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], factors: Any, data: tuple[torch.Tensor, ...]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_newton` with its elementwise work before and after the Riccati solve in two host kernels
+    (:mod:`torch_mpcrl.qp._ocp_interior_host`)."""
+    T, L, M, W = data[:4]
+    N, n, n_c = qp.R.shape[1], qp.Q.shape[-1], qp.e.shape[-1]
+    C, D, CN = _host_soft(qp)
+    VV, gs, gsN = torch.empty_like(T), T.new_empty(T.shape[0], N, n_c), T.new_empty(T.shape[0], qp.e_N.shape[-1])
+    qt, rt, qNt = T.new_empty(T.shape[0], N, n), torch.empty_like(v["u"]), T.new_empty(T.shape[0], n)
+    _, pre, post, _ = _ocp_interior_host.kernels()
+    np_ = lambda t: t.numpy()  # noqa: E731
+    pre(*map(np_, data), *map(np_, (v["free"], C, D, CN, qp.psi, qp.psi_N, VV, qt, rt, qNt, gs, gsN)))
+    dx, du, pi_new = riccati_solve(factors, qp.A, qp.B, qt, rt, qNt, res["dyn"], v["free"])
+    dT, dL = torch.empty_like(T), torch.empty_like(T)
+    post(*map(np_, (M, W, VV, *data[5:9], gs, gsN, dx, du, C, D, CN, dT, dL)))
     return dx, du, pi_new - v["pi"], dT, dL
 
 
@@ -232,6 +284,21 @@ def _mu(T: torch.Tensor, L: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
     return (M * T * L).sum(1) / M.sum(1).clamp(min=1.0)
 
 
+def _conv_terms(
+    v: dict[str, torch.Tensor], res: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per row: the largest masked primal residual, the largest dual residual, and the largest terms
+    they are measured against (|x|, |u|, |sigma|; |gx|, |gu|, |gN|, |pi|)."""
+    if "stats" in res:
+        return res["stats"].unbind(1)  # type: ignore[return-value]
+    Bsz = v["x"].shape[0]
+    prim = torch.cat([(res[k] * w).reshape(Bsz, -1) for k, w in (("dyn", 1.0), ("p_hi", v["m_hi"]),
+                      ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
+    flat = lambda *ts: torch.cat([t.reshape(Bsz, -1).abs() for t in ts], 1)  # noqa: E731
+    return (_rowmax(prim.abs()), _rowmax(res["dual"].abs()), _rowmax(flat(v["x"], v["u"], v["sig"], v["sigN"])),
+            _rowmax(flat(res["gx"], res["gu"], res["gN"], v["pi"])))  # fmt: skip
+
+
 @torch.no_grad()
 def solve_ocp(
     qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0, start: OCPSolution | None = None
@@ -285,21 +352,17 @@ def solve_ocp(
     spans = _spans(v)
     T, L, M = _pack(v)
     _unpack(v, spans, T, L)
+    v["_M"] = M
     on = M > 0
     on2 = torch.cat([on, on], 1)
     it = 0
     while True:
         res = _residuals(qp, v, blocks)
         mu = _mu(T, L, M)
-        prim = torch.cat([(res[k] * w).reshape(Bsz, -1) for k, w in (("dyn", 1.0), ("p_hi", v["m_hi"]),
-                          ("p_lo", v["m_lo"]), ("p1", v["m1"]), ("pN", v["mN"]))], 1)  # fmt: skip
-        prim = _rowmax(prim.abs())
-        dual = _rowmax(res["dual"].abs())
+        prim, dual, sp, sd = _conv_terms(v, res)
         # relative to the size of the terms in each residual (states far from the origin and
         # unstable models make them large, and the round-off floor with them)
-        flat = lambda *ts: torch.cat([t.reshape(Bsz, -1).abs() for t in ts], 1)  # noqa: E731
-        sp = torch.maximum(scale_p, 1.0 + _rowmax(flat(v["x"], v["u"], v["sig"], v["sigN"])))
-        sd = torch.maximum(scale_d, 1.0 + _rowmax(flat(res["gx"], res["gu"], res["gN"], v["pi"])))
+        sp, sd = torch.maximum(scale_p, 1.0 + sp), torch.maximum(scale_d, 1.0 + sd)
         conv = (prim <= tol * sp) & (dual <= tol * sd) & (mu <= tol * sp)
         bad |= ~(torch.isfinite(prim) & torch.isfinite(dual) & torch.isfinite(mu))
         done |= conv | bad
@@ -366,6 +429,8 @@ def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, tor
     to be positive and then balanced (each by half their complementarity over the other's sum)."""
     spans = _spans(v)
     T, L, M = _pack(v)
+    _unpack(v, spans, T, L)
+    v["_M"] = M
     W = M * L / T
     factors = _factor(qp, v, _views(spans, W, 1))
     res = _residuals(qp, v, blocks)
