@@ -131,3 +131,41 @@ def test_warm_start_and_centred_steps_as_in_torch(monkeypatch):
     h, t = solve_both(monkeypatch, qp, centring=0.1, max_iter=200)
     assert h.status == ["solved"] * 4
     assert_same(h, t, 1e-9)
+
+
+def iterate(qp):
+    """An interior iterate of qp (Mehrotra's start) packed as solve_ocp packs it."""
+    v = ocp_interior._start(qp)
+    blocks = ocp_interior._stage_blocks(qp)
+    ocp_interior._mehrotra_start(qp, v, blocks)
+    spans = ocp_interior._spans(v)
+    T, L, M = ocp_interior._pack(v)
+    ocp_interior._unpack(v, spans, T, L)
+    v["_M"] = M
+    return v, blocks, spans, (T, L, M)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_residual_and_newton_kernels_equal_the_torch_path(monkeypatch, case):
+    qp = CASES[case]()
+    v, blocks, spans, (T, L, M) = iterate(qp)
+    out = {}
+    for host in (True, False):
+        monkeypatch.setattr(ocp_interior, "_HOST", host)
+        res = ocp_interior._residuals(qp, v, blocks)
+        W = M * L / T
+        factors = ocp_interior._factor(qp, v, ocp_interior._views(spans, W, 1))
+        rc = T * L - 0.1 * ocp_interior._mu(T, L, M)[:, None]
+        out[host] = (
+            res,
+            ocp_interior._conv_terms(v, res),
+            ocp_interior._newton(qp, v, res, rc, factors, W, (T, L, M), spans),
+        )
+    (rh, ch, nh), (rt, ct, nt) = out[True], out[False]
+    assert "stats" in rh and "stats" not in rt
+    for key in ("gx", "gu", "gN", "dyn", "p_hi", "p_lo", "p1", "pN"):
+        torch.testing.assert_close(rh[key], rt[key], rtol=1e-13, atol=1e-13)
+    for a, b in zip(ch, ct, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    for a, b in zip(nh, nt, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
