@@ -159,7 +159,7 @@ def test_the_residual_and_newton_kernels_equal_the_torch_path(monkeypatch, case)
         out[host] = (
             res,
             ocp_interior._conv_terms(v, res),
-            ocp_interior._newton(qp, v, res, rc, factors, W, (T, L, M), spans),
+            ocp_interior._newton(qp, v, res, rc, factors, W, (T, L, M), spans, blocks),
         )
     (rh, ch, nh), (rt, ct, nt) = out[True], out[False]
     assert "stats" in rh and "stats" not in rt

@@ -63,7 +63,7 @@ def _ct(C: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
     return lam @ C if C.dim() == 2 else (C.mT @ lam.unsqueeze(-1)).squeeze(-1)
 
 
-def _stage_blocks(qp: OCPQP) -> dict[str, torch.Tensor]:
+def _stage_blocks(qp: OCPQP) -> dict[str, Any]:
     """The stage matrices of (5a)-(5b) side by side, formed once per solve: H_k = [[Q, S'], [S, R]],
     [A_k, B_k], [q; r], and the transposes the products need, contiguous (so that :func:`_residuals`
     forms its eight stage products as three, each of N matmuls where the matrices are shared)."""
@@ -78,7 +78,7 @@ def _stage_blocks(qp: OCPQP) -> dict[str, torch.Tensor]:
     return {"H": H.mT.contiguous().mT, "AB": AB.mT.contiguous().mT, "ABt": AB.contiguous().mT, "h": h}
 
 
-def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, Any]) -> dict[str, torch.Tensor]:
     """Gradients of the objective, model and inequality residuals of the current iterate
     (``blocks`` of :func:`_stage_blocks`)."""
     x, u, pi = v["x"], v["u"], v["pi"]
@@ -90,7 +90,7 @@ def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Te
     gN = _mv(qp.QN, x[:, -1]) + qp.qN
     abp = _mv(blocks["ABt"], pi)  # [A'pi; B'pi]
     if _HOST and _on_host(x, u, pi, g, gN, abp, qp.c, qp.C, qp.D, qp.C_N, qp.e, qp.e_N, qp.psi, qp.psi_N):
-        return _residuals_host(qp, v, g, gN, _mv(blocks["AB"], z), abp)
+        return _residuals_host(qp, v, _host_data(qp, v, blocks), g, gN, _mv(blocks["AB"], z), abp)
     dyn = _mv(blocks["AB"], z) + qp.c - x[:, 1:]
     out = {"gx": gx, "gu": gu, "gN": gN, "dyn": dyn}
     out["p_hi"] = u - v["hi"] + v["t_hi"]
@@ -107,30 +107,39 @@ def _residuals(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Te
     return out
 
 
-def _host_soft(qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """C (b, N, n_c, n), D (b, N, n_c, m), C_N (b, n_cN, n) for the host kernels (constant ones as views)."""
-    N = qp.R.shape[1]
-    C = qp.C if qp.C.dim() == 4 else qp.C.expand(1, N, *qp.C.shape)
-    D = qp.D if qp.D.dim() == 4 else qp.D.expand(1, N, *qp.D.shape)
-    return C, D, qp.C_N if qp.C_N.dim() == 3 else qp.C_N[None]
+def _host_data(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, Any]) -> dict[str, Any]:
+    """NumPy views of the data the host kernels read in every iteration, formed once per solve (kept in
+    ``blocks``): the soft constraints' C (b, N, n_c, n), D, C_N (b, n_cN, n), e, e_N, psi, psi_N, the
+    model's c, the bounds and masks of :func:`_start`, and the packed masks M."""
+    if "host" not in blocks:
+        N = qp.R.shape[1]
+        C = qp.C if qp.C.dim() == 4 else qp.C.expand(1, N, *qp.C.shape)
+        D = qp.D if qp.D.dim() == 4 else qp.D.expand(1, N, *qp.D.shape)
+        CN = qp.C_N if qp.C_N.dim() == 3 else qp.C_N[None]
+        keys = ("C", "D", "CN", "e", "eN", "psi", "psiN", "c", "lo", "hi", "free", "M")
+        ts = (C, D, CN, qp.e, qp.e_N, qp.psi, qp.psi_N, qp.c, v["lo"], v["hi"], v["free"], v["_M"])
+        blocks["host"] = dict(zip(keys, map(_np, ts), strict=True))
+    return blocks["host"]
 
 
 def _residuals_host(
-    qp: OCPQP, v: dict[str, torch.Tensor], g: torch.Tensor, gN: torch.Tensor, ABz: torch.Tensor, abp: torch.Tensor
-) -> dict[str, torch.Tensor]:
+    qp: OCPQP, v: dict[str, torch.Tensor], h: dict[str, Any], g: torch.Tensor, gN: torch.Tensor, ABz: torch.Tensor,
+    abp: torch.Tensor,
+) -> dict[str, torch.Tensor]:  # fmt: skip
     """:func:`_residuals` after its stage products in one host kernel, with the convergence test's terms
-    per row (``"stats"``, :mod:`torch_mpcrl.qp._ocp_interior_host`) in place of the dual residuals."""
+    per row (``"stats"``, :mod:`torch_mpcrl.qp._ocp_interior_host`) in place of the dual residuals;
+    ``h`` of :func:`_host_data`."""
     x, u = v["x"], v["u"]
     Bsz, n = x.shape[0], x.shape[-1]
-    T, L, M = v["_T"], v["_L"], v["_M"]
     out = {"gx": g[..., :n], "gu": g[..., n:], "gN": gN, "dyn": torch.empty_like(v["pi"])}
     out["p_hi"], out["p_lo"] = torch.empty_like(u), torch.empty_like(u)
     out["p1"], out["pN"] = torch.empty_like(v["t1"]), torch.empty_like(v["tN"])
     out["stats"] = x.new_empty(Bsz, 4)
-    data = (x, u, v["pi"], out["gx"], out["gu"], gN, ABz, qp.c, abp, T, L, M, v["lo"], v["hi"], v["free"])
-    soft = (*_host_soft(qp), qp.e, qp.e_N, qp.psi, qp.psi_N)
+    data = [t.numpy() for t in (x, u, v["pi"], out["gx"], out["gu"], gN, ABz)]
+    data += [h["c"], abp.numpy(), v["_T"].numpy(), v["_L"].numpy(), h["M"], h["lo"], h["hi"], h["free"]]
+    data += [h[k] for k in ("C", "D", "CN", "e", "eN", "psi", "psiN")]
     res = (out["dyn"], out["p_hi"], out["p_lo"], out["p1"], out["pN"], out["stats"])
-    _ocp_interior_host.kernels()[3](*(_np(t) for t in (*data, *soft, *res)))
+    _ocp_interior_host.kernels()[3](*data, *(t.numpy() for t in res))
     return out
 
 
@@ -173,15 +182,16 @@ def _views(spans: list[Any], X: torch.Tensor, which: int) -> dict[str, torch.Ten
 
 def _newton(
     qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], rc: torch.Tensor, factors: Any,
-    W: torch.Tensor, packed: tuple[torch.Tensor, torch.Tensor, torch.Tensor], spans: list[Any],
+    W: torch.Tensor, packed: tuple[torch.Tensor, torch.Tensor, torch.Tensor], spans: list[Any], blocks: dict[str, Any],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """One Newton direction of the interior point for complementarity residuals ``rc`` (packed, per
-    multiplier; W the packed barrier weights lam / t): (dx, du, dpi, dT, dL), dT and dL packed."""
+    multiplier; W the packed barrier weights lam / t): (dx, du, dpi, dT, dL), dT and dL packed
+    (``blocks`` of :func:`_stage_blocks`)."""
     T, L, M = packed
     Bsz = T.shape[0]
     data = (T, L, M, W, rc, res["p_hi"], res["p_lo"], res["p1"], res["pN"], res["gx"], res["gu"], res["gN"])
     if _HOST and _on_host(*data, v["free"], qp.C, qp.D, qp.C_N, qp.psi, qp.psi_N):
-        return _newton_host(qp, v, res, factors, data)
+        return _newton_host(qp, v, res, factors, data, _host_data(qp, v, blocks))
     # r_p of each family (that of sigma >= 0 is zero: its slack is sigma)
     zero1, zeroN = res["p1"].new_zeros(Bsz, res["p1"][0].numel()), res["pN"].new_zeros(Bsz, res["pN"][0].numel())
     RP = torch.cat([res["p_hi"].reshape(Bsz, -1), res["p_lo"].reshape(Bsz, -1), res["p1"].reshape(Bsz, -1), zero1,
@@ -209,21 +219,28 @@ def _newton(
 
 
 def _newton_host(
-    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], factors: Any, data: tuple[torch.Tensor, ...]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    qp: OCPQP, v: dict[str, torch.Tensor], res: dict[str, torch.Tensor], factors: Any, data: tuple[torch.Tensor, ...],
+    h: dict[str, Any],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """:func:`_newton` with its elementwise work before and after the Riccati solve in two host kernels
-    (:mod:`torch_mpcrl.qp._ocp_interior_host`)."""
+    (:mod:`torch_mpcrl.qp._ocp_interior_host`); ``h`` of :func:`_host_data`."""
     T, L, M, W = data[:4]
     N, n, n_c = qp.R.shape[1], qp.Q.shape[-1], qp.e.shape[-1]
-    C, D, CN = _host_soft(qp)
     VV, gs, gsN = torch.empty_like(T), T.new_empty(T.shape[0], N, n_c), T.new_empty(T.shape[0], qp.e_N.shape[-1])
     qt, rt, qNt = T.new_empty(T.shape[0], N, n), torch.empty_like(v["u"]), T.new_empty(T.shape[0], n)
     _, pre, post, _ = _ocp_interior_host.kernels()
-    np_ = lambda t: t.numpy()  # noqa: E731
-    pre(*map(np_, data), *map(np_, (v["free"], C, D, CN, qp.psi, qp.psi_N, VV, qt, rt, qNt, gs, gsN)))
+    soft = [h[k] for k in ("C", "D", "CN")]
+    pre(
+        *(t.numpy() for t in data),
+        h["free"],
+        *soft,
+        h["psi"],
+        h["psiN"],
+        *(t.numpy() for t in (VV, qt, rt, qNt, gs, gsN)),
+    )
     dx, du, pi_new = riccati_solve(factors, qp.A, qp.B, qt, rt, qNt, res["dyn"], v["free"])
     dT, dL = torch.empty_like(T), torch.empty_like(T)
-    post(*map(np_, (M, W, VV, *data[5:9], gs, gsN, dx, du, C, D, CN, dT, dL)))
+    post(*(t.numpy() for t in (M, W, VV, *data[5:9], gs, gsN, dx, du)), *soft, dT.numpy(), dL.numpy())
     return dx, du, pi_new - v["pi"], dT, dL
 
 
@@ -373,7 +390,7 @@ def solve_ocp(
         factors = _factor(qp, v, _views(spans, W, 1))
         # predictor (affine scaling), then Mehrotra's corrector on the same factors
         TL = T * L
-        _, _, _, dT, dL = _newton(qp, v, res, TL, factors, W, (T, L, M), spans)
+        _, _, _, dT, dL = _newton(qp, v, res, TL, factors, W, (T, L, M), spans, blocks)
         _, mu_aff = _step(T, L, dT, dL, M, on2, with_mu=True)
         assert mu_aff is not None
         sigma = (mu_aff / mu.clamp(min=1e-300)).clamp(max=1.0) ** 3
@@ -383,7 +400,7 @@ def solve_ocp(
         sigma = torch.where(slow, sigma.clamp(min=centring if centring > 0 else 0.3), sigma)
         so = (~slow).to(mu.dtype)
         rc = TL + so[:, None] * dT * dL - (sigma * mu)[:, None]
-        dx, du, dpi, dT, dL = _newton(qp, v, res, rc, factors, W, (T, L, M), spans)
+        dx, du, dpi, dT, dL = _newton(qp, v, res, rc, factors, W, (T, L, M), spans, blocks)
         alpha = 0.995 * _step(T, L, dT, dL, M, on2)[0]
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
@@ -423,7 +440,7 @@ def _factor(qp: OCPQP, v: dict[str, torch.Tensor], W: dict[str, torch.Tensor]) -
     return riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, v["free"])
 
 
-def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, torch.Tensor]) -> None:
+def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, Any]) -> None:
     """Mehrotra's starting point (as in OOQP): the full affine Newton step from ``_start``'s point
     for the primal variables (it satisfies the model (5b)), slacks and multipliers shifted per row
     to be positive and then balanced (each by half their complementarity over the other's sum)."""
@@ -434,7 +451,7 @@ def _mehrotra_start(qp: OCPQP, v: dict[str, torch.Tensor], blocks: dict[str, tor
     W = M * L / T
     factors = _factor(qp, v, _views(spans, W, 1))
     res = _residuals(qp, v, blocks)
-    dx, du, dpi, dT, dL = _newton(qp, v, res, T * L, factors, W, (T, L, M), spans)
+    dx, du, dpi, dT, dL = _newton(qp, v, res, T * L, factors, W, (T, L, M), spans, blocks)
     v["x"], v["u"], v["pi"] = v["x"] + dx, v["u"] + du, v["pi"] + dpi
     on = M > 0
     if not bool(on.any()):  # no inequality: that step solved the QP
