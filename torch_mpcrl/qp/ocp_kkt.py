@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from torch_mpcrl.qp.ocp_interior import _b, _ct, _cx, _rowmax
+from torch_mpcrl.qp.ocp_interior import _b, _ct, _cx, _rowmax, _stage_blocks
 from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _mv, riccati_factor, riccati_solve
 
 __all__ = ["active_set", "polish", "OCPSensitivity", "kkt_solve"]
@@ -61,8 +61,9 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30, max_changes: int =
     )  # fmt: skip
     out = list(sol[:-2])
     done = ~solved
+    blocks = _stage_blocks(qp)
     for change in range(1 + max_changes):
-        cand, ok, raw = _polish_on(qp, sol, sets, max_sweeps)
+        cand, ok, raw = _polish_on(qp, sol, sets, max_sweeps, blocks)
         new = ok & ~done
         out = [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
         done |= ok
@@ -82,7 +83,7 @@ def _has_inequalities(qp: OCPQP) -> bool:
 
 
 def _polish_on(
-    qp: OCPQP, sol: OCPSolution, sets: tuple[torch.Tensor, ...], max_sweeps: int
+    qp: OCPQP, sol: OCPSolution, sets: tuple[torch.Tensor, ...], max_sweeps: int, blocks: dict[str, Any]
 ) -> tuple[list[torch.Tensor], torch.Tensor, tuple[torch.Tensor, ...]]:
     """The exact optimum of (5) on one active set ``sets`` = (at u_hi, at u_lo, soft equalities, terminal
     ones, soft rows with sigma > 0, terminal ones) (:func:`polish`): its OCPSolution fields, whether each
@@ -98,20 +99,19 @@ def _polish_on(
     lin = over * qp.psi
     linN = overN * qp.psi_N
     xk = x[:, :-1]
-    gx = _mv(qp.Q, xk) + _mv(qp.S.mT, u) + qp.q + _ct(qp.C, lin)
-    gu = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _ct(qp.D, lin)
+    n = x.shape[-1]
+    z = torch.cat([xk, u], -1)
+    g = _mv(blocks["H"], z) + blocks["h"]  # the stage products of (5a)-(5b) as in the interior point
+    gx = g[..., :n] + _ct(qp.C, lin)
+    gu = g[..., n:] + _ct(qp.D, lin)
     gN = _mv(qp.QN, x[:, -1]) + qp.qN + _ct(qp.C_N, linN)
-    dyn = _mv(qp.A, xk) + _mv(qp.B, u) + qp.c - x[:, 1:]
+    dyn = _mv(blocks["AB"], z) + qp.c - x[:, 1:]
     req = -eq * (_cx(qp.C, xk) + _cx(qp.D, u) - qp.e)  # C dx + D du = req on the equalities
     reqN = -eqN * (_cx(qp.C_N, x[:, -1]) - qp.e_N)
     Bsz = x.shape[0]
     scale = 1.0 + max(float(t.abs().max()) for t in (qp.Q, qp.S, qp.R, qp.QN))
     rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
+    Qt, St, Rt, QNt = _penalised(qp, rho, eq, eqN, Bsz)
     factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
     nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
     for _ in range(max_sweeps if bool(eq.any() or eqN.any()) else 1):
@@ -132,7 +132,8 @@ def _polish_on(
     czN = _cx(qp.C_N, x[:, -1]) - qp.e_N
     sigma = over * cz.clamp(min=0.0)
     sigmaN = overN * czN.clamp(min=0.0)
-    ru = _mv(qp.S, xk) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi) + _ct(qp.D, lam)  # + z_hi - z_lo = 0
+    gu = (_mv(blocks["H"], torch.cat([xk, u], -1)) + blocks["h"])[..., n:]
+    ru = gu + _mv(blocks["ABt"], pi)[..., n:] + _ct(qp.D, lam)  # + z_hi - z_lo = 0
     z_hi, z_lo = torch.where(at_hi, -ru, 0.0), torch.where(at_lo, ru, 0.0)
     fin_hi, fin_lo = torch.isfinite(hi), torch.isfinite(lo)
     t_hi = torch.where(fin_hi, hi - u, 1.0) * (lo < hi)
@@ -177,6 +178,21 @@ def _next_active_set(
     new = (new_hi, new_lo, new_eq, new_eqN, new_over, new_overN)
     out = tuple(torch.where(_b(rows, n), n, o) for n, o in zip(new, sets, strict=True))
     return out, any(bool((n != o).any()) for n, o in zip(out, sets, strict=True))
+
+
+def _penalised(
+    qp: OCPQP, rho: float, eq: torch.Tensor, eqN: torch.Tensor, Bsz: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Q, S, R, Q_N with the penalty rho C'C (and so on) of the soft equalities ``eq``, ``eqN``, (B, ...)
+    (as views of the QP's where there are no soft constraints: their terms are zero)."""
+    Qt, St, Rt, QNt = qp.Q, qp.S, qp.R, qp.QN
+    if qp.C.shape[-2]:
+        Qt = Qt + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
+        St = St + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
+        Rt = Rt + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
+    if qp.C_N.shape[-2]:
+        QNt = QNt + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
+    return tuple(t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))  # type: ignore[return-value]
 
 
 class OCPSensitivity(torch.autograd.Function):
@@ -226,11 +242,7 @@ def kkt_solve(
     H = [qp.Q, qp.S, qp.R, qp.QN]
     scale = 1.0 + max(float(t.detach().abs().max()) for t in H)
     rho = 1e4 * scale
-    Qt = qp.Q + rho * (qp.C.mT * eq[..., None, :]) @ qp.C
-    St = qp.S + rho * (qp.D.mT * eq[..., None, :]) @ qp.C
-    Rt = qp.R + rho * (qp.D.mT * eq[..., None, :]) @ qp.D
-    QNt = qp.QN + rho * (qp.C_N.mT * eqN[..., None, :]) @ qp.C_N
-    Qt, St, Rt, QNt = (t.expand(Bsz, *t.shape[1:]) for t in (Qt, St, Rt, QNt))
+    Qt, St, Rt, QNt = _penalised(qp, rho, eq, eqN, Bsz)
     factors = riccati_factor(qp.A, qp.B, Qt, St, Rt, QNt, free)
     nu, nuN = torch.zeros_like(sol.lam), torch.zeros_like(sol.lam_N)
     q0 = torch.cat([torch.zeros_like(gx[:, :1]), -gx[:, :-1]], 1)
