@@ -35,22 +35,18 @@ def _step(
     for r in range(Bsz):
         a = 1.0
         nan = False
-        for j in range(K):
-            if M[r, j] > 0.0:
-                d = dT[r, j]
-                if d < 0.0:
-                    q = -T[r, j] / min(d, -1e-300)
-                    if q != q:
-                        nan = True
-                    elif q < a:
-                        a = q
-                d = dL[r, j]
-                if d < 0.0:
-                    q = -L[r, j] / min(d, -1e-300)
-                    if q != q:
-                        nan = True
-                    elif q < a:
-                        a = q
+        for j in range(K):  # branch-free (selects): the signs of the steps are unpredictable
+            on = M[r, j] > 0.0
+            d = dT[r, j]
+            q = -T[r, j] / min(d, -1e-300)
+            q = q if on and d < 0.0 else 1.0
+            nan |= q != q
+            a = q if q < a else a
+            d = dL[r, j]
+            q = -L[r, j] / min(d, -1e-300)
+            q = q if on and d < 0.0 else 1.0
+            nan |= q != q
+            a = q if q < a else a
         alpha[r] = np.nan if nan else a
         if with_mu:
             a = alpha[r]
