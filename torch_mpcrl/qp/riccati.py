@@ -162,7 +162,8 @@ def _on_host(*ts: torch.Tensor) -> bool:
 
 def _np(t: torch.Tensor) -> Any:
     """A NumPy view of t for the host kernels; a batch dimension expanded from 1 stays 1."""
-    t = t.detach()
+    if t.requires_grad:
+        t = t.detach()
     if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
         t = t[:1]
     return t.numpy()  # any strides: the kernels gather the data stage by stage
