@@ -4,7 +4,12 @@ Mehrotra's predictor-corrector primal-dual interior point, from Mehrotra's start
 a nearby solution (a warm start). Each Newton step eliminates the slacks sigma (a diagonal, per
 constraint) and the inequality multipliers, and solves the remaining equality-constrained QP in
 (dx, du) by the Riccati recursion of :mod:`torch_mpcrl.qp.riccati`; the predictor and the corrector
-share one factorisation. :mod:`torch_mpcrl.qp.ocp_kkt` then solves the solved rows exactly on their
+share one factorisation. The slacks and multipliers of the six inequality families are packed side by
+side, (B, K) tensors (:func:`_pack`), so that the elementwise work of an iteration is a few operations
+on them; on the CPU in float64 the residuals, the Newton step's elimination and recovery of slacks and
+multipliers and the ratio test run as compiled kernels instead (:mod:`torch_mpcrl.qp._ocp_interior_host`,
+with the Riccati kernels of :mod:`torch_mpcrl.qp._riccati_host`), the torch code the path on any other
+device and dtype. :mod:`torch_mpcrl.qp.ocp_kkt` then solves the solved rows exactly on their
 active set (:func:`~torch_mpcrl.qp.polish`) and differentiates the optimum
 (:class:`~torch_mpcrl.qp.OCPSensitivity`).
 """
