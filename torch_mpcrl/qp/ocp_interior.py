@@ -409,12 +409,10 @@ def solve_ocp(
         alpha = 0.995 * _step(T, L, dT, dL, M, on2)[0]
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
-        v["x"], v["u"], v["pi"] = (
-            v["x"] + _b(alpha, dx) * dx,
-            v["u"] + _b(alpha, du) * du,
-            v["pi"] + _b(alpha, dpi) * dpi,
-        )
-        T, L = T + alpha[:, None] * dT, L + alpha[:, None] * dL
+        keep = lambda old, dk: torch.where(_b(done, dk), old, old + _b(alpha, dk) * dk)  # noqa: E731
+        # rows that are done keep their iterate (also where their step is not finite)
+        v["x"], v["u"], v["pi"] = keep(v["x"], dx), keep(v["u"], du), keep(v["pi"], dpi)
+        T, L = keep(T, dT), keep(L, dL)
         _unpack(v, spans, T, L)
     status = [
         "infeasible" if bool(i) else "non_finite" if bool(b) else "solved" if bool(c) else "max_iter"
