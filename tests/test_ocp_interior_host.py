@@ -169,3 +169,17 @@ def test_the_residual_and_newton_kernels_equal_the_torch_path(monkeypatch, case)
         torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
     for a, b in zip(nh, nt, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
+
+
+def test_the_update_kernel_keeps_done_rows_as_the_torch_path(monkeypatch):
+    T, L, dT, dL, _ = packed(4)
+    dT[1, 3] = torch.nan  # a done row's step that is not finite
+    alpha = torch.tensor([0.5, 0.0, 1.0, 0.25, 0.9, 0.1], dtype=DT)
+    done = torch.tensor([False, True, False, True, False, False])
+    out = {}
+    for host in (True, False):
+        monkeypatch.setattr(ocp_interior, "_HOST", host)
+        out[host] = ocp_interior._update((T.clone(), L.clone()), (dT, dL), alpha, done)
+    for h, t, old in zip(out[True], out[False], (T, L), strict=True):
+        torch.testing.assert_close(h, t, rtol=0, atol=0)
+        torch.testing.assert_close(h[done], old[done], rtol=0, atol=0)

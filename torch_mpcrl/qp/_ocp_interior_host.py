@@ -8,9 +8,10 @@ operations on (B, N, .) tensors, done here in one pass over the rows each: :func
 and the convergence test's terms (``ocp_interior._residuals``), :func:`_pre` and :func:`_post` the Newton
 step's elimination of slacks and multipliers before the Riccati solve and their recovery after it
 (``ocp_interior._newton``), :func:`_step` the ratio test and the mean complementarity at the step
-(``_max_step``, ``_mu``). They compute what the torch path computes, to rounding (sums in another
-order): tests/test_ocp_interior_host.py compares the two (``ocp_interior._HOST = False``), kernel by
-kernel and through solve_ocp.
+(``_max_step``, ``_mu``), :func:`_update` the step of the rows not yet done (``ocp_interior._update``).
+They compute what the torch path computes, to rounding (sums in another order):
+tests/test_ocp_interior_host.py compares the two (``ocp_interior._HOST = False``), kernel by kernel and
+through solve_ocp.
 """
 
 from __future__ import annotations
@@ -263,9 +264,19 @@ def _resid(
         stats[r, 0], stats[r, 1], stats[r, 2], stats[r, 3] = prim, dual, sp, sd
 
 
+def _update(X: np.ndarray, D: np.ndarray, alpha: np.ndarray, done: np.ndarray) -> None:  # pragma: no cover
+    """X (B, k) += alpha D in place on the rows that are not ``done`` (those keep their iterate, also
+    where their step is not finite)."""
+    for r in range(X.shape[0]):
+        if not done[r]:
+            a = alpha[r]
+            for j in range(X.shape[1]):
+                X[r, j] += a * D[r, j]
+
+
 @functools.cache
-def kernels() -> tuple[Any, Any, Any, Any]:
-    """(step, pre, post, resid) compiled on first use for their one signature each (any strides)."""
+def kernels() -> tuple[Any, Any, Any, Any, Any]:
+    """(step, pre, post, resid, update) compiled on first use for their one signature each (any strides)."""
     f8, b1 = numba.float64, numba.boolean
     d1, d2, d3, d4, o1 = f8[:], f8[:, :], f8[:, :, :], f8[:, :, :, :], f8[::1]
     jit = functools.partial(numba.njit, cache=True, nogil=True)
@@ -277,4 +288,5 @@ def kernels() -> tuple[Any, Any, Any, Any]:
         d3, d3, d3, d3, d3, d2, d3, d3, d3, d2, d2, d2, d3, d3, d3, d4, d4, d3, d3, d2, d1, d1, d3, d3, d3, d3, d2,
         f8[:, ::1],
     )  # fmt: skip
-    return step, pre, post, jit(resid_sig)(_resid)
+    update = jit(numba.void(f8[:, ::1], d2, o1, numba.boolean[::1]))(_update)
+    return step, pre, post, jit(resid_sig)(_resid), update

@@ -52,6 +52,21 @@ def _step(
     return alpha, (_mu(T + a * dT, L + a * dL, M) if with_mu else None)
 
 
+def _update(
+    olds: tuple[torch.Tensor, ...], steps: tuple[torch.Tensor, ...], alpha: torch.Tensor, done: torch.Tensor
+) -> tuple[torch.Tensor, ...]:
+    """old + alpha step per row of each pair, the rows that are ``done`` kept (also where their step is
+    not finite); in place by the host kernel where the iterates are its own contiguous CPU float64 tensors."""
+    if _HOST and alpha.shape[0] and _on_host(alpha, *olds, *steps) and all(t.is_contiguous() for t in olds):
+        update, Bsz = _ocp_interior_host.kernels()[4], alpha.shape[0]
+        for old, dk in zip(olds, steps, strict=True):
+            update(old.view(Bsz, -1).numpy(), dk.reshape(Bsz, -1).numpy(), alpha.numpy(), done.numpy())
+        return olds
+    if bool(done.any()):
+        return tuple(torch.where(_b(done, d), o, o + _b(alpha, d) * d) for o, d in zip(olds, steps, strict=True))
+    return tuple(o + _b(alpha, d) * d for o, d in zip(olds, steps, strict=True))
+
+
 def _rowmax(t: torch.Tensor, floor: float = 0.0) -> torch.Tensor:
     """max over dim 1 of a (B, k) tensor, ``floor`` where k = 0 or below it."""
     return torch.cat([t, t.new_full((t.shape[0], 1), floor)], 1).amax(1)
@@ -233,7 +248,7 @@ def _newton_host(
     N, n, n_c = qp.R.shape[1], qp.Q.shape[-1], qp.e.shape[-1]
     VV, gs, gsN = torch.empty_like(T), T.new_empty(T.shape[0], N, n_c), T.new_empty(T.shape[0], qp.e_N.shape[-1])
     qt, rt, qNt = T.new_empty(T.shape[0], N, n), torch.empty_like(v["u"]), T.new_empty(T.shape[0], n)
-    _, pre, post, _ = _ocp_interior_host.kernels()
+    _, pre, post, _, _ = _ocp_interior_host.kernels()
     soft = [h[k] for k in ("C", "D", "CN")]
     pre(
         *(t.numpy() for t in data),
@@ -409,10 +424,8 @@ def solve_ocp(
         alpha = 0.995 * _step(T, L, dT, dL, M, on2)[0]
         mu_last = torch.where(done[:, None], mu_last, torch.cat([mu_last[:, 1:], mu[:, None]], 1))
         alpha = torch.where(done, 0.0, alpha)
-        keep = lambda old, dk: torch.where(_b(done, dk), old, old + _b(alpha, dk) * dk)  # noqa: E731
         # rows that are done keep their iterate (also where their step is not finite)
-        v["x"], v["u"], v["pi"] = keep(v["x"], dx), keep(v["u"], du), keep(v["pi"], dpi)
-        T, L = keep(T, dT), keep(L, dL)
+        v["x"], v["u"], v["pi"], T, L = _update((v["x"], v["u"], v["pi"], T, L), (dx, du, dpi, dT, dL), alpha, done)
         _unpack(v, spans, T, L)
     status = [
         "infeasible" if bool(i) else "non_finite" if bool(b) else "solved" if bool(c) else "max_iter"
