@@ -87,9 +87,14 @@ class OCPSolution(NamedTuple):
 
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product."""
-    if M.dim() == 3 and M.shape[0] == 1 and v.dim() == 2:
-        return v @ M[0].mT
+    """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product, and one
+    shared per stage (M (1, N, r, c), v (B, N, c)) as N products (a broadcast batched matrix-vector
+    product costs twice that on the CPU)."""
+    if M.shape[0] == 1 and v.shape[0] > 1 and v.dim() == M.dim() - 1:
+        if v.dim() == 2:
+            return v @ M[0].mT
+        if v.dim() == 3:
+            return (v.transpose(0, 1) @ M[0].mT).transpose(0, 1)
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -157,7 +162,8 @@ def _on_host(*ts: torch.Tensor) -> bool:
 
 def _np(t: torch.Tensor) -> Any:
     """A NumPy view of t for the host kernels; a batch dimension expanded from 1 stays 1."""
-    t = t.detach()
+    if t.requires_grad:
+        t = t.detach()
     if t.dim() and t.shape[0] > 1 and t.stride(0) == 0:
         t = t[:1]
     return t.numpy()  # any strides: the kernels gather the data stage by stage
