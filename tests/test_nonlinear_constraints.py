@@ -3,11 +3,11 @@ and NonlinearMPC with a nonlinear h_theta(x, u) <= sigma against CasADi + IPOPT 
 
 from __future__ import annotations
 
-import cvxpy as cp
 import numpy as np
 import pytest
 import torch
 
+from tests.test_ocp import clarabel
 from torch_mpcrl.mpc import NonlinearMPC, SoftConstraints
 from torch_mpcrl.qp import OCPQP, kkt_solve, polish, solve_ocp
 
@@ -32,27 +32,6 @@ def varying_qp(seed=0, Bsz=3, N=5, n=3, m=2, n_c=2):
     )  # fmt: skip
 
 
-def clarabel(qp, b):
-    """u, sigma, sigma_N of row b by cvxpy + Clarabel, the constraint matrices per stage."""
-    N, n, m = qp.B.shape[1], qp.B.shape[2], qp.B.shape[3]
-    f = lambda t: t[b].numpy() if t.shape[0] > 1 else t[0].numpy()  # noqa: E731
-    X, U = cp.Variable((N + 1, n)), cp.Variable((N, m))
-    S, SN = cp.Variable((N, qp.e.shape[-1]), nonneg=True), cp.Variable(qp.e_N.shape[-1], nonneg=True)
-    obj, cons = 0, [X[0] == f(qp.x0)]
-    for k in range(N):
-        Hk = np.block([[f(qp.Q)[k], f(qp.S)[k].T], [f(qp.S)[k], f(qp.R)[k]]])
-        obj += 0.5 * cp.quad_form(cp.hstack([X[k], U[k]]), 0.5 * (Hk + Hk.T)) + f(qp.q)[k] @ X[k] + f(qp.r)[k] @ U[k]
-        obj += qp.psi.numpy() @ S[k]
-        cons += [X[k + 1] == f(qp.A)[k] @ X[k] + f(qp.B)[k] @ U[k] + f(qp.c)[k], U[k] <= f(qp.u_hi)[k]]
-        cons += [U[k] >= f(qp.u_lo)[k], f(qp.C)[k] @ X[k] + f(qp.D)[k] @ U[k] <= f(qp.e)[k] + S[k]]
-    obj += 0.5 * cp.quad_form(X[N], f(qp.QN)) + f(qp.qN) @ X[N] + qp.psi_N.numpy() @ SN
-    cons += [f(qp.C_N) @ X[N] <= f(qp.e_N) + SN]
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500)
-    assert prob.status == "optimal"
-    return U.value, S.value, SN.value
-
-
 def test_core_with_stage_varying_constraint_matrices_equals_clarabel():
     qp = varying_qp()
     sol = solve_ocp(qp)
@@ -60,7 +39,7 @@ def test_core_with_stage_varying_constraint_matrices_equals_clarabel():
     pol = polish(qp, sol)
     binding = 0
     for b in range(3):
-        u, s, sN = clarabel(qp, b)
+        u, s, _, sN = clarabel(qp, b)  # the constraint matrices per stage
         for got in (sol, pol):
             np.testing.assert_allclose(got.u[b].numpy(), u, atol=2e-6)
             np.testing.assert_allclose(got.sigma[b].numpy(), s, atol=2e-6)

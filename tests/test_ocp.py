@@ -41,24 +41,25 @@ def random_qp(seed=0, Bsz=4, N=6, n=3, m=2, umax=0.6, rho=1.4):
 
 
 def clarabel(qp, b):
-    """u, sigma and the objective of row b by cvxpy + Clarabel."""
+    """u, sigma, the objective and sigma_N of row b by cvxpy + Clarabel; C, D, C_N constant or per row and stage."""
     N, n, m = qp.B.shape[1], qp.B.shape[2], qp.B.shape[3]
-    f = lambda t: t[b].numpy()  # noqa: E731
+    f = lambda t: t[b].numpy() if t.shape[0] > 1 else t[0].numpy()  # noqa: E731
+    con = lambda M, k=None: M.numpy() if M.dim() == 2 else (f(M) if k is None else f(M)[k])  # noqa: E731
     X, U = cp.Variable((N + 1, n)), cp.Variable((N, m))
-    S, SN = cp.Variable((N, qp.C.shape[0]), nonneg=True), cp.Variable(qp.C_N.shape[0], nonneg=True)
+    S, SN = cp.Variable((N, qp.e.shape[-1]), nonneg=True), cp.Variable(qp.e_N.shape[-1], nonneg=True)
     obj, cons = 0, [X[0] == f(qp.x0)]
     for k in range(N):
         Hk = np.block([[f(qp.Q)[k], f(qp.S)[k].T], [f(qp.S)[k], f(qp.R)[k]]])
         obj += 0.5 * cp.quad_form(cp.hstack([X[k], U[k]]), 0.5 * (Hk + Hk.T)) + f(qp.q)[k] @ X[k] + f(qp.r)[k] @ U[k]
         obj += qp.psi.numpy() @ S[k]
         cons += [X[k + 1] == f(qp.A)[k] @ X[k] + f(qp.B)[k] @ U[k] + f(qp.c)[k], U[k] <= f(qp.u_hi)[k]]
-        cons += [U[k] >= f(qp.u_lo)[k], qp.C.numpy() @ X[k] + qp.D.numpy() @ U[k] <= f(qp.e)[k] + S[k]]
+        cons += [U[k] >= f(qp.u_lo)[k], con(qp.C, k) @ X[k] + con(qp.D, k) @ U[k] <= f(qp.e)[k] + S[k]]
     obj += 0.5 * cp.quad_form(X[N], f(qp.QN)) + f(qp.qN) @ X[N] + qp.psi_N.numpy() @ SN
-    cons += [qp.C_N.numpy() @ X[N] <= f(qp.e_N) + SN]
+    cons += [con(qp.C_N) @ X[N] <= f(qp.e_N) + SN]
     prob = cp.Problem(cp.Minimize(obj), cons)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500)
     assert prob.status == "optimal"
-    return U.value, S.value, prob.value
+    return U.value, S.value, prob.value, SN.value
 
 
 def test_core_equals_clarabel_with_binding_bounds_and_soft_constraints_unstable_model():
@@ -67,7 +68,7 @@ def test_core_equals_clarabel_with_binding_bounds_and_soft_constraints_unstable_
     assert sol.status == ["solved"] * 4
     bound, soft = 0, 0
     for b in range(4):
-        u, s, _ = clarabel(qp, b)
+        u, s, _, _ = clarabel(qp, b)
         np.testing.assert_allclose(sol.u[b].numpy(), u, atol=2e-6)
         np.testing.assert_allclose(sol.sigma[b].numpy(), s, atol=2e-6)
         bound += int((np.abs(u) > 0.6 - 1e-6).sum())
@@ -237,7 +238,7 @@ def test_active_set_of_the_optimum_is_the_clarabel_one():
     sol = solve_ocp(qp)
     free, _, _ = active_set(sol, qp)
     for b in range(4):
-        u, _, _ = clarabel(qp, b)
+        u, _, _, _ = clarabel(qp, b)
         np.testing.assert_array_equal(free[b].numpy() == 0, np.abs(u) > 0.6 - 1e-7)
 
 
@@ -257,7 +258,7 @@ def test_polish_corrects_a_wrong_active_set_of_the_interior_point():
     wrong.z_hi[b2, k2, j2], wrong.t_hi[b2, k2, j2] = 1e-6, 0.3
     fixed = riccati_module.polish(qp, wrong)
     for row in range(4):
-        u, s, _ = clarabel(qp, row)
+        u, s, _, _ = clarabel(qp, row)
         np.testing.assert_allclose(fixed.u[row].numpy(), u, atol=1e-8)
         np.testing.assert_allclose(fixed.sigma[row].numpy(), s, atol=1e-8)
     np.testing.assert_allclose(fixed.u.numpy(), sol.u.numpy(), atol=1e-12)
