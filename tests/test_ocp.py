@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.test_sparse import _fd
 from torch_mpcrl import MPC, Bounds, LinearModel, QuadraticCost, SoftConstraints
 from torch_mpcrl.qp import OCPQP, active_set, solve_ocp
 from torch_mpcrl.qp import ocp_kkt as riccati_module
@@ -160,15 +161,6 @@ def test_stage_varying_model_values_equal_clarabel_and_a_soft_constraint_holds_a
     # u_k = e exactly with sigma = 0 (0 < lam < psi) in some row and stage: the equality case of the KKT system
     at_e = (sol.inputs[..., 0] - THETA[6]).abs() < 1e-8
     assert bool(at_e.any())
-
-
-def _fd(f, th, h=1e-6):
-    cols = []
-    for j in range(th.numel()):
-        e = torch.zeros_like(th)
-        e[j] = h
-        cols.append((f(th + e) - f(th - e)) / (2 * h))
-    return torch.stack(cols, -1)
 
 
 @pytest.mark.parametrize("what", ["value", "q_value", "policy"])

@@ -213,14 +213,7 @@ def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSoluti
     shared = lambda name, t: name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)  # noqa: E731
     sub = OCPQP(*(t[idx] if t.dim() > 0 and t.shape[0] == Bsz and not shared(name, t) else t
                   for name, t in zip(OCPQP._fields, qp, strict=True)))  # fmt: skip
-    sol2 = solve_ocp(sub, tol, 4 * max_iter, centring=0.1)
-    fields = []
-    for t, t2 in zip(sol[:-2], sol2[:-2], strict=True):
-        fields.append(t.index_copy(0, idx, t2))
-    status = list(sol.status)
-    for j, i in enumerate(again):
-        status[i] = sol2.status[j]
-    return OCPSolution(*fields, status, sol.iterations + sol2.iterations)  # type: ignore[arg-type, call-arg]
+    return sol.with_rows(idx, solve_ocp(sub, tol, 4 * max_iter, centring=0.1))
 
 
 def solve_ocp_path(

@@ -470,12 +470,7 @@ def _interior_point_from(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int
 def _splice(qp: OCPQP, sol: OCPSolution, rows: torch.Tensor, qp_tol: float, qp_max_iter: int) -> OCPSolution:
     """``sol`` with its ``rows`` (B,) bool solved again by the interior point from its cold start."""
     idx = torch.nonzero(rows).flatten()
-    sub = solve_ocp(_qp_rows(qp, idx), qp_tol, qp_max_iter)
-    fields = [a.index_copy(0, idx, b) for a, b in zip(sol[:-2], sub[:-2], strict=True)]
-    status = list(sol.status)
-    for j, i in enumerate(idx.tolist()):
-        status[i] = sub.status[j]
-    return OCPSolution(*fields, status, sub.iterations)  # type: ignore[arg-type, call-arg]
+    return sol.with_rows(idx, solve_ocp(_qp_rows(qp, idx), qp_tol, qp_max_iter))
 
 
 def sqp(

@@ -85,6 +85,15 @@ class OCPSolution(NamedTuple):
     status: list[str]  #: per row: "solved", "max_iter", "infeasible" or "non_finite"
     iterations: int
 
+    def with_rows(self, rows: torch.Tensor, sub: OCPSolution) -> OCPSolution:
+        """This solution with its ``rows`` (indices, (k,)) replaced by those of ``sub`` (k rows, e.g. a
+        retry of them); the iterations are both solves'."""
+        fields = [t.index_copy(0, rows, t2) for t, t2 in zip(self[:-2], sub[:-2], strict=True)]
+        status = list(self.status)
+        for j, i in enumerate(rows.tolist()):
+            status[i] = sub.status[j]
+        return OCPSolution(*fields, status, self.iterations + sub.iterations)  # type: ignore[arg-type, call-arg]
+
 
 def _mv(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """M v per row; a matrix shared by the batch (M (1, r, c), v (B, c)) as one product, and one
