@@ -285,8 +285,9 @@ def test_warm_start_in_closed_loop_gives_the_cold_solutions_in_fewer_iterations(
 
     monkeypatch.setattr(ocp_module, "solve_ocp", counted)
     runs = {}
-    for warm in (False, True):
-        mpc, s = make_mpc(solver_options={"warm_start": warm}), 0.1 * torch.as_tensor(STATES, dtype=DT)
+    for warm in (False, True):  # the interior point's warm start: the active-set steps off
+        options = {"warm_start": warm, "active_set_iterations": 0}
+        mpc, s = make_mpc(solver_options=options), 0.1 * torch.as_tensor(STATES, dtype=DT)
         theta = mpc.theta.detach()
         iterations.clear()
         out = []

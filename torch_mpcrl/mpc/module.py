@@ -124,16 +124,20 @@ class MPC(torch.nn.Module):
         Frey benchmark (``benchmarks/frey_core.py``).
     solver_options : dict, optional
         For the native backends: ``tol`` (KKT tolerance, 1e-10), ``max_iter``
-        (interior-point iterations, 60) and, for ``"native"``,
-        ``active_set_iterations`` (8) and ``fallback`` (``"daqp"``: the compiled
+        (interior-point iterations, 60), ``active_set_iterations`` (8: active-set
+        steps before the interior point takes a row; ``"ocp"`` stops them early where a
+        step solves fewer than half the rows left, 0 skips them) and, for ``"native"``,
+        ``fallback`` (``"daqp"``: the compiled
         DAQP solver for rows whose warm start fails, on CPU; ``"ipm"``: the batched
-        interior point only); for ``"ocp"``, ``warm_start`` (False): start the interior
-        point from the last solution of the same batch size and kind (V or Q rows),
-        shifted by one stage, the same optimum after the polish (closed loop on the
-        Frey problem at umax 1: 12-16 -> 5 iterations a call; with a 5-stage horizon
-        and states leaving the last prediction it took more: 55 -> 64). Retry policy: a solve that runs out of
+        interior point only); for ``"ocp"``, ``warm_start`` (False): start from the last
+        solution of the same batch size and kind (V or Q rows), shifted by one stage:
+        the active-set steps from its active set, the interior point from its point
+        (closed loop on the Frey problem at umax 1: 12-16 -> 5 interior-point iterations
+        a call; with a 5-stage horizon and states leaving the last prediction it took
+        more: 55 -> 64); the same optimum either way. Retry policy: a solve that runs out of
         interior-point iterations is solved once more with four times the limit
-        (``solver_stats["retries"]``); if that fails too, ``solver_stats["failures"]``
+        (``solver_stats["retries"]``; for ``"ocp"`` cold, first with Mehrotra's corrector,
+        then centred); if that fails too, ``solver_stats["failures"]``
         grows and :class:`MPCSolveError` is raised. Solutions that violate the MPC's
         own constraints are never returned.
     dtype : torch.dtype

@@ -29,12 +29,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torch_mpcrl.mpc.problem import Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, _check_finite
-from torch_mpcrl.qp import OCPQP, OCPSensitivity, OCPSolution, active_set, polish, solve_ocp
+from torch_mpcrl.qp import OCPQP, OCPSensitivity, OCPSolution, active_set, polish, solve_ocp, solve_ocp_active_set
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
 
 __all__: list[str] = []
+
+#: primal-dual active-set changes before the interior point takes a row (``solver_options["active_set_iterations"]``)
+ACTIVE_SET_CHANGES = 8
 
 
 def _shared(theta: torch.Tensor) -> bool:
@@ -201,19 +204,36 @@ def _shifted(last: OCPSolution | None, qp: OCPQP) -> OCPSolution | None:
 
 
 def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSolution | None = None) -> OCPSolution:
-    """solve_ocp (from ``start`` where given), and once more, cold and centred (``centring=0.1``, no
-    Mehrotra correction) with four times the iterations, for rows that ran out of them."""
+    """(5) of every row: primal-dual active-set steps from ``start``'s active set or the empty one
+    (:func:`~torch_mpcrl.qp.solve_ocp_active_set`, ``solver_options["active_set_iterations"]``,
+    default 8, 0 to skip), then, for the rows they leave unsolved, the interior point (from ``start`` where
+    given) polished on its active set (:func:`_interior_point`)."""
+    changes = int(mpc.solver_options.get("active_set_iterations", ACTIVE_SET_CHANGES))
+    if changes > 0:
+        sol = solve_ocp_active_set(qp, start, changes)
+        rest = torch.tensor([s == "max_iter" for s in sol.status], device=qp.x0.device)
+        if not bool(rest.any()):
+            return sol
+        idx = torch.nonzero(rest).flatten()
+        sub = None if start is None else start.rows(idx)
+        return sol.with_rows(idx, _interior_point(qp.rows(idx), tol, max_iter, mpc, sub))
+    return _interior_point(qp, tol, max_iter, mpc, start)
+
+
+def _interior_point(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSolution | None) -> OCPSolution:
+    """solve_ocp (from ``start`` where given), polished on its active set; rows that run out of iterations
+    again, cold with ``4 * max_iter``: first with Mehrotra's corrector (an unstable model with tight bounds,
+    a Frey et al. draw, needed up to 214 iterations), then centred (``centring=0.1``, for rows on which
+    Mehrotra's heuristic stalls)."""
     sol = solve_ocp(qp, tol, max_iter, start=start)
-    again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
-    if not again:
-        return sol
-    mpc.solver_stats["retries"] += 1
-    Bsz = qp.x0.shape[0]
-    idx = torch.as_tensor(again, device=qp.x0.device)
-    shared = lambda name, t: name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)  # noqa: E731
-    sub = OCPQP(*(t[idx] if t.dim() > 0 and t.shape[0] == Bsz and not shared(name, t) else t
-                  for name, t in zip(OCPQP._fields, qp, strict=True)))  # fmt: skip
-    return sol.with_rows(idx, solve_ocp(sub, tol, 4 * max_iter, centring=0.1))
+    for centring in (0.0, 0.1):
+        again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
+        if not again:
+            break
+        mpc.solver_stats["retries"] += 1
+        idx = torch.as_tensor(again, device=qp.x0.device)
+        sol = sol.with_rows(idx, solve_ocp(qp.rows(idx), tol, 4 * max_iter, centring=centring))
+    return polish(qp, sol)
 
 
 def solve_ocp_path(
@@ -249,7 +269,7 @@ def solve_ocp_path(
     opts = mpc.solver_options
     key = ("ocp", Bsz, state.device, action is None)
     start = _shifted(mpc._warm.get(key), data) if opts.get("warm_start", False) else None
-    sol = polish(data, _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc, start))
+    sol = _solve_rows(data, float(opts.get("tol", 1e-10)), int(opts.get("max_iter", 60)), mpc, start)
     failed = [i for i, s in enumerate(sol.status) if s != "solved"]
     if opts.get("warm_start", False):
         mpc._warm[key] = None if failed else sol

@@ -38,7 +38,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import OCPQP, OCPSolution, polish, riccati_factor, riccati_solve, solve_ocp
+from torch_mpcrl.qp import OCPQP, OCPSolution, polish, solve_ocp, solve_ocp_active_set
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
 WARM_IPM_ITERATIONS = 20  # interior-point iterations from the last QP's multipliers before a cold retry
@@ -386,68 +386,23 @@ def line_search(
     return alpha
 
 
-def solve_on_guess(
-    qp: OCPQP, at_hi: torch.Tensor, at_lo: torch.Tensor
-) -> tuple[OCPSolution, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The QP (no soft constraints) on a guessed active set: the inputs ``at_hi``/``at_lo`` (B, N, m) held on
-    their bound, the others free; one Riccati factorisation and solve (the held inputs' values moved into the
-    linear terms and the model's offsets). Returns the solution, (B,) ``ok`` (the KKT conditions of the QP
-    hold: free inputs inside their bounds, multipliers of the held ones >= 0, so it is the QP's optimum) and
-    the next guess (a primal-dual active-set update: violated bounds added, negative multipliers dropped)."""
-    Bsz = qp.x0.shape[0]
-    movable = (qp.u_lo < qp.u_hi).expand_as(at_hi)
-    at_hi, at_lo = at_hi & movable & torch.isfinite(qp.u_hi), at_lo & movable & torch.isfinite(qp.u_lo) & ~at_hi
-    free = (movable & ~at_hi & ~at_lo).to(qp.x0.dtype)
-    held = torch.where(at_hi, qp.u_hi, torch.where(at_lo, qp.u_lo, 0.0))
-    mv = lambda M, v: (M @ v[..., None])[..., 0]  # noqa: E731
-    q, r, c = qp.q + mv(qp.S.mT, held), qp.r + mv(qp.R, held), qp.c + mv(qp.B, held)
-    factors = riccati_factor(qp.A, qp.B, qp.Q, qp.S, qp.R, qp.QN, free)
-    dx, dv, pi = riccati_solve(factors, qp.A, qp.B, q, r * free, qp.qN, c, free)
-    du = dv * free + held
-    g = mv(qp.S, dx[:, :-1]) + mv(qp.R, du) + qp.r + mv(qp.B.mT, pi)
-    z_hi, z_lo = -g * at_hi, g * at_lo
-    tol = 1e-9 * (1.0 + du.abs().reshape(Bsz, -1).amax(1) + g.abs().reshape(Bsz, -1).amax(1))[:, None, None]
-    over, under = (du > qp.u_hi + tol) & (free > 0), (du < qp.u_lo - tol) & (free > 0)
-    wrong_hi, wrong_lo = at_hi & (z_hi < -tol), at_lo & (z_lo < -tol)
-    ok = ~(over | under | wrong_hi | wrong_lo).reshape(Bsz, -1).any(1) & torch.isfinite(dx).reshape(Bsz, -1).all(1)
-    du = torch.minimum(torch.maximum(du, qp.u_lo), qp.u_hi)
-    t_hi = torch.where(torch.isfinite(qp.u_hi), qp.u_hi - du, 1.0)
-    t_lo = torch.where(torch.isfinite(qp.u_lo), du - qp.u_lo, 1.0)
-    e, eN = qp.x0.new_zeros(Bsz, du.shape[1], 0), qp.x0.new_zeros(Bsz, 0)
-    sol = OCPSolution(dx, du, e, eN, pi, z_hi.clamp(min=0.0), z_lo.clamp(min=0.0), e, e, eN, eN, t_hi, t_lo, e, eN,
-                      ["solved" if o else "guess_failed" for o in ok.tolist()], 1)  # fmt: skip
-    return sol, ok, (at_hi & ~wrong_hi) | over, (at_lo & ~wrong_lo) | under
-
-
-def _qp_rows(qp: OCPQP, rows: torch.Tensor) -> OCPQP:
-    """The QP of the given rows (psi, psi_N and constant C, D, C_N shared)."""
-    shared = lambda name, t: name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)  # noqa: E731
-    return OCPQP(*(t if shared(name, t) else t[rows] for name, t in zip(OCPQP._fields, qp, strict=True)))
-
-
 def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tuple[OCPSolution, int]:
     """The SQP step's QP: from the active set of the iterate (inputs on a bound with a positive multiplier)
-    by up to ``PDAS_STEPS`` (8) primal-dual active-set steps (:func:`solve_on_guess`) where they reach its
-    optimum, else by the interior point (:func:`~torch_mpcrl.qp.solve_ocp`) for the rows where they do not
-    (and always with soft constraints). Returns the solution and the number of rows the interior point
-    solved."""
+    by up to ``PDAS_STEPS`` (8) primal-dual active-set steps (:func:`~torch_mpcrl.qp.solve_ocp_active_set`)
+    where they reach its optimum, else by the interior point (:func:`~torch_mpcrl.qp.solve_ocp`) for the
+    rows where they do not (and always with soft constraints). Returns the solution and the number of
+    rows the interior point solved."""
     if qp.e.shape[-1] or qp.e_N.shape[-1]:
         return _interior_point_from(qp, it, qp_tol, qp_max_iter), qp.x0.shape[0]
-    at_hi, at_lo = (qp.u_hi == 0) & (it.z_hi > 0), (qp.u_lo == 0) & (it.z_lo > 0)
-    sol, ok, at_hi, at_lo = solve_on_guess(qp, at_hi, at_lo)
-    for _ in range(PDAS_STEPS - 1):  # primal-dual active-set steps, all rows (the solved ones stay solved)
-        if bool(ok.all()):
-            break
-        nxt, ok2, at_hi2, at_lo2 = solve_on_guess(qp, at_hi, at_lo)
-        take = ok2 & ~ok
-        sol = OCPSolution(*(torch.where(take.reshape(-1, *([1] * (a.dim() - 1))), b, a) for a, b in
-                            zip(sol[:-2], nxt[:-2], strict=True)), sol.status, 1)  # type: ignore[arg-type, call-arg]  # fmt: skip
-        ok = ok | ok2
-        at_hi, at_lo = at_hi2, at_lo2
-    sol = sol._replace(status=["solved" if o else "guess_failed" for o in ok.tolist()])
-    if bool(ok.all()):
+    zero = torch.zeros_like(it.u)
+    e, eN = it.lam, it.lam_N  # no soft constraints: (B, N, 0), (B, 0)
+    guess = OCPSolution(it.x, it.u, e, eN, it.pi, it.z_hi * (qp.u_hi == 0), it.z_lo * (qp.u_lo == 0), e, e, eN, eN,
+                        zero, zero, e, eN, [], 0)  # fmt: skip
+    sol = solve_ocp_active_set(qp, guess, PDAS_STEPS - 1, min_progress=0.0)
+    rest = torch.tensor([s == "max_iter" for s in sol.status], device=qp.x0.device)
+    if not bool(rest.any()):
         return sol, 0
-    return _splice(qp, sol, ~ok, qp_tol, qp_max_iter), int((~ok).sum())
+    return _splice(qp, sol, rest, qp_tol, qp_max_iter), int(rest.sum())
 
 
 def _interior_point_from(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> OCPSolution:
@@ -470,7 +425,7 @@ def _interior_point_from(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int
 def _splice(qp: OCPQP, sol: OCPSolution, rows: torch.Tensor, qp_tol: float, qp_max_iter: int) -> OCPSolution:
     """``sol`` with its ``rows`` (B,) bool solved again by the interior point from its cold start."""
     idx = torch.nonzero(rows).flatten()
-    return sol.with_rows(idx, solve_ocp(_qp_rows(qp, idx), qp_tol, qp_max_iter))
+    return sol.with_rows(idx, solve_ocp(qp.rows(idx), qp_tol, qp_max_iter))
 
 
 def sqp(

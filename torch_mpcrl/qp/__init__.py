@@ -19,7 +19,8 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
   compiled on the CPU by :mod:`~torch_mpcrl.qp._riccati_host`).
 * :mod:`~torch_mpcrl.qp.ocp_interior`: :func:`solve_ocp`, the batched interior point for that QP
   (cold or warm-started).
-* :mod:`~torch_mpcrl.qp.ocp_kkt`: :func:`polish` (that QP solved exactly on its active set)
+* :mod:`~torch_mpcrl.qp.ocp_kkt`: :func:`polish` (that QP solved exactly on its active set),
+  :func:`solve_ocp_active_set` (primal-dual active-set steps, the first try of the MPC and the SQP)
   and :class:`OCPSensitivity`, the implicit-function derivative of its optimum on the
   active set (:func:`kkt_solve`).
 * :mod:`~torch_mpcrl.qp._cvxpylayers`: the one module that imports cvxpylayers' private
@@ -37,7 +38,7 @@ from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
 from torch_mpcrl.qp.ocp_interior import solve_ocp
-from torch_mpcrl.qp.ocp_kkt import OCPSensitivity, active_set, kkt_solve, polish
+from torch_mpcrl.qp.ocp_kkt import OCPSensitivity, active_set, kkt_solve, polish, solve_ocp_active_set
 from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, riccati_factor, riccati_solve
 
 __all__ = [
@@ -59,6 +60,7 @@ __all__ = [
     "OCPSolution",
     "OCPSensitivity",
     "solve_ocp",
+    "solve_ocp_active_set",
     "kkt_solve",
     "riccati_factor",
     "riccati_solve",

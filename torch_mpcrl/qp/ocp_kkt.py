@@ -16,7 +16,7 @@ import torch
 from torch_mpcrl.qp.ocp_interior import _b, _ct, _cx, _rowmax, _stage_blocks
 from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, _mv, riccati_factor, riccati_solve
 
-__all__ = ["active_set", "polish", "OCPSensitivity", "kkt_solve"]
+__all__ = ["active_set", "polish", "solve_ocp_active_set", "OCPSensitivity", "kkt_solve"]
 
 
 def active_set(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -54,25 +54,146 @@ def polish(qp: OCPQP, sol: OCPSolution, max_sweeps: int = 30, max_changes: int =
     solved = torch.tensor([s == "solved" for s in sol.status], device=sol.x.device)
     if not bool(solved.any()) or not _has_inequalities(qp):  # without any, the solve was one exact Newton step
         return sol
+    out, _ = _active_set_steps(qp, sol, _sets_of(sol, qp), solved, max_sweeps, max_changes)
+    return OCPSolution(*out, sol.status, sol.iterations)  # type: ignore[arg-type, call-arg]
+
+
+@torch.no_grad()
+def solve_ocp_active_set(
+    qp: OCPQP, start: OCPSolution | None = None, max_changes: int = 10, min_progress: float = 0.5,
+    max_sweeps: int = 30,
+) -> OCPSolution:  # fmt: skip
+    """Solve the stage-wise QP (5) of every row by primal-dual active-set steps (the steps of :func:`polish`).
+
+    The first active set is ``start``'s (e.g. the last call's solution shifted by one stage) or, without
+    one, the empty set: the first step is then the unconstrained optimum, one Riccati factorisation and
+    solve, and where no bound or soft constraint is violated there, it is the QP's optimum. Each further
+    step changes the active set of the rows whose point violates the KKT conditions (a violated bound
+    or soft constraint activated, a multiplier of the wrong sign released) and solves (5) exactly on
+    it. The steps stop after ``max_changes`` changes, where the active set stops changing short of the
+    optimum (a cycle), or where a step solves fewer than the fraction ``min_progress`` of the rows still
+    unsolved (many changes to come: an interior point is faster there). Without soft constraints a step
+    is the lean one of :func:`_box_steps`. Status per row: ``"solved"`` where a step's
+    point satisfies the KKT conditions (the exact optimum), ``"infeasible"`` (u_lo > u_hi), else
+    ``"max_iter"``: the rows to hand to :func:`~torch_mpcrl.qp.solve_ocp`. Fast where few constraints
+    are active or the start's active set is nearly the optimum's.
+    """
+    Bsz, N = qp.x0.shape[0], qp.A.shape[1]
+    n, m, n_c, n_cN = qp.x0.shape[1], qp.B.shape[-1], qp.e.shape[-1], qp.e_N.shape[-1]
+    like: dict[str, Any] = dict(dtype=qp.x0.dtype, device=qp.x0.device)
+    infeasible = (qp.u_lo > qp.u_hi).expand(Bsz, N, m).reshape(Bsz, -1).any(1)
+    if start is not None:
+        sets = _sets_of(start, qp)
+    else:
+        no = lambda *s: torch.zeros(Bsz, *s, dtype=torch.bool, device=qp.x0.device)  # noqa: E731
+        sets = (no(N, m), no(N, m), no(N, n_c), no(n_cN), no(N, n_c), no(n_cN))
+    if n_c == 0 and n_cN == 0:
+        out, conv = _box_steps(qp, sets[0], sets[1], ~infeasible, max_changes, min_progress)
+    else:
+        status = ["infeasible" if bool(i) else "solved" for i in infeasible.tolist()]
+        zu, zc, zN = (torch.zeros(Bsz, *s, **like) for s in ((N, m), (N, n_c), (n_cN,)))
+        x = qp.x0[:, None].expand(Bsz, N + 1, n) if start is None else torch.cat([qp.x0[:, None], start.x[:, 1:]], 1)
+        first = OCPSolution(x, zu, zc, zN, torch.zeros(Bsz, N, n, **like), zu, zu, zc, zc, zN, zN, zu, zu, zc, zN,
+                            status, 0)  # fmt: skip
+        out, conv = _active_set_steps(qp, first, sets, ~infeasible, max_sweeps, max_changes, min_progress)
+    status = ["infeasible" if bool(i) else "solved" if bool(c) else "max_iter"
+              for i, c in zip(infeasible.tolist(), conv.tolist(), strict=True)]  # fmt: skip
+    return OCPSolution(*out, status, 1)  # type: ignore[arg-type, call-arg]
+
+
+def _box_steps(
+    qp: OCPQP, at_hi: torch.Tensor, at_lo: torch.Tensor, rows: torch.Tensor, max_changes: int, min_progress: float
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """:func:`_active_set_steps` for a QP without soft constraints, each step one Riccati factorisation and
+    solve of (5) with the inputs ``at_hi`` / ``at_lo`` (B, N, m) held on their bound and the others free
+    (the rows that no step solves keep the last step's point)."""
+    out: list[torch.Tensor] = []
+    done, conv = ~rows, torch.zeros_like(rows)
+    left = int(rows.sum())
+    for change in range(1 + max_changes):
+        cand, ok, at_hi, at_lo = _box_step(qp, at_hi, at_lo)
+        new = ok & ~done
+        out = cand if change == 0 else [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
+        conv |= new
+        done |= ok
+        solved_now, left = int(new.sum()), left - int(new.sum())
+        if left == 0 or change == max_changes or solved_now < min_progress * (left + solved_now):
+            break
+    return out, conv
+
+
+def _box_step(
+    qp: OCPQP, at_hi: torch.Tensor, at_lo: torch.Tensor
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(5) without soft constraints on the active set ``at_hi`` / ``at_lo``: the OCPSolution fields, (B,)
+    ``ok`` (the KKT conditions hold: free inputs within their bounds, multipliers of the held ones >= 0, so it
+    is the optimum) and the next active set (violated bounds added, negative multipliers released).
+
+    Linearised at x = (s, 0, ..., 0) and u = the held values (the fixed inputs, u_lo = u_hi, among them),
+    so that one Riccati solve with dx_0 = 0 gives the exact optimum on the active set."""
+    Bsz, n = qp.x0.shape
+    movable = (qp.u_lo < qp.u_hi).expand_as(at_hi)
+    at_hi = at_hi & movable & torch.isfinite(qp.u_hi)
+    at_lo = at_lo & movable & torch.isfinite(qp.u_lo) & ~at_hi
+    free = (movable & ~at_hi & ~at_lo).to(qp.x0.dtype)
+    held = torch.where(at_hi, qp.u_hi, torch.where(at_lo | ~movable, qp.u_lo, 0.0))
+    q, r, c = qp.q + _mv(qp.S.mT, held), qp.r + _mv(qp.R, held), qp.c + _mv(qp.B, held)
+    # x_0 = s: its terms in the first stage's input gradient and model
+    r = torch.cat([r[:, :1] + _mv(qp.S[:, :1], qp.x0[:, None]), r[:, 1:].expand(Bsz, -1, -1)], 1)
+    c = torch.cat([c[:, :1] + _mv(qp.A[:, :1], qp.x0[:, None]), c[:, 1:].expand(Bsz, -1, -1)], 1)
+    factors = riccati_factor(qp.A, qp.B, qp.Q, qp.S, qp.R, qp.QN, free)
+    dx, dv, pi = riccati_solve(factors, qp.A, qp.B, q, r * free, qp.qN, c, free)
+    x = torch.cat([qp.x0[:, None], dx[:, 1:]], 1)
+    u = dv * free + held
+    g = _mv(qp.S, x[:, :-1]) + _mv(qp.R, u) + qp.r + _mv(qp.B.mT, pi)  # stationarity in u, less z_hi - z_lo
+    z_hi, z_lo = -g * at_hi, g * at_lo
+    tol = 1e-9 * (1.0 + u.abs().reshape(Bsz, -1).amax(1) + g.abs().reshape(Bsz, -1).amax(1))[:, None, None]
+    over, under = (u > qp.u_hi + tol) & (free > 0), (u < qp.u_lo - tol) & (free > 0)
+    wrong_hi, wrong_lo = at_hi & (z_hi < -tol), at_lo & (z_lo < -tol)
+    ok = ~(over | under | wrong_hi | wrong_lo).reshape(Bsz, -1).any(1) & torch.isfinite(x).reshape(Bsz, -1).all(1)
+    u = torch.minimum(torch.maximum(u, qp.u_lo), qp.u_hi)
+    t_hi = torch.where(torch.isfinite(qp.u_hi), qp.u_hi - u, 1.0) * movable
+    t_lo = torch.where(torch.isfinite(qp.u_lo), u - qp.u_lo, 1.0) * movable
+    e, eN = u.new_zeros(Bsz, u.shape[1], 0), u.new_zeros(Bsz, 0)
+    cand = [x, u, e, eN, pi, z_hi.clamp(min=0.0), z_lo.clamp(min=0.0), e, e, eN, eN, t_hi, t_lo, e, eN]
+    return cand, ok, (at_hi & ~wrong_hi) | over, (at_lo & ~wrong_lo) | under
+
+
+def _sets_of(sol: OCPSolution, qp: OCPQP) -> tuple[torch.Tensor, ...]:
+    """The active set of ``sol`` as :func:`_polish_on` takes it (:func:`active_set`)."""
     free, eq, eqN = active_set(sol, qp)
     at_hi, at_lo = (sol.z_hi > sol.t_hi) & (free == 0), (sol.z_lo > sol.t_lo) & (free == 0)
-    sets: tuple[torch.Tensor, ...] = (
+    return (
         at_hi, at_lo, eq > 0, eqN > 0, (sol.lam > sol.t) & (eq == 0), (sol.lam_N > sol.t_N) & (eqN == 0),
     )  # fmt: skip
+
+
+def _active_set_steps(
+    qp: OCPQP, sol: OCPSolution, sets: tuple[torch.Tensor, ...], rows: torch.Tensor, max_sweeps: int,
+    max_changes: int, min_progress: float = 0.0,
+) -> tuple[list[torch.Tensor], torch.Tensor]:  # fmt: skip
+    """Exact solves of (5) on ``sets`` and primal-dual active-set changes of the ``rows`` (B,) bool whose
+    point is not yet consistent, up to ``max_changes`` times, and only while a step solves at least the
+    fraction ``min_progress`` of the rows left: the OCPSolution fields
+    (``sol``'s where no step was consistent) and which rows reached a consistent point."""
     out = list(sol[:-2])
-    done = ~solved
+    done = ~rows
+    conv = torch.zeros_like(rows)
     blocks = _stage_blocks(qp)
+    left = int(rows.sum())
     for change in range(1 + max_changes):
         cand, ok, raw = _polish_on(qp, sol, sets, max_sweeps, blocks)
         new = ok & ~done
         out = [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
+        conv |= new
         done |= ok
-        if bool(done.all()) or change == max_changes:
+        solved_now, left = int(new.sum()), left - int(new.sum())
+        if left == 0 or change == max_changes or solved_now < min_progress * (left + solved_now):
             break
         sets, changed = _next_active_set(qp, sets, raw, ~done)
         if not changed:
             break
-    return OCPSolution(*out, sol.status, sol.iterations)  # type: ignore[arg-type, call-arg]
+    return out, conv
 
 
 def _has_inequalities(qp: OCPQP) -> bool:

@@ -63,6 +63,17 @@ class OCPQP(NamedTuple):
     e_N: torch.Tensor  #: (b, n_cN)
     psi_N: torch.Tensor  #: (n_cN,), >= 0
 
+    def rows(self, idx: torch.Tensor) -> OCPQP:
+        """The QP of the batch rows ``idx`` (indices, (k,)): the per-row tensors indexed, those shared by
+        the batch (leading dimension 1, psi, psi_N, constant C, D, C_N) kept."""
+        Bsz = self.x0.shape[0]
+
+        def per_row(name: str, t: torch.Tensor) -> bool:
+            constant = name in ("psi", "psi_N") or (name in ("C", "D", "C_N") and t.dim() == 2)
+            return not constant and t.shape[0] == Bsz
+
+        return OCPQP(*(t[idx] if per_row(name, t) else t for name, t in zip(OCPQP._fields, self, strict=True)))
+
 
 class OCPSolution(NamedTuple):
     """The optimum of each row and its multipliers (all detached), with the status per row."""
@@ -84,6 +95,11 @@ class OCPSolution(NamedTuple):
     t_N: torch.Tensor  #: (B, n_cN)
     status: list[str]  #: per row: "solved", "max_iter", "infeasible" or "non_finite"
     iterations: int
+
+    def rows(self, idx: torch.Tensor) -> OCPSolution:
+        """The solution of the batch rows ``idx`` (indices, (k,))."""
+        status = [self.status[i] for i in idx.tolist()]
+        return OCPSolution(*(t[idx] for t in self[:-2]), status, self.iterations)  # type: ignore[arg-type, call-arg]
 
     def with_rows(self, rows: torch.Tensor, sub: OCPSolution) -> OCPSolution:
         """This solution with its ``rows`` (indices, (k,)) replaced by those of ``sub`` (k rows, e.g. a
