@@ -140,3 +140,19 @@ def test_a_hard_unstable_draw_is_solved_by_the_cold_mehrotra_retry(monkeypatch):
         viol, inside, active = _kkt_violation(A, B, b, x0[i], sol.inputs[i].numpy(), 1.0)
         assert inside and viol < 1e-9 and active > 0, (i, viol, active)
 
+
+def test_compacting_the_batch_gives_the_same_iterates(monkeypatch):
+    """Once half of a batch of 8 or more has converged, the interior point goes on with the other rows alone:
+    the same arithmetic per row, so the same solution to the bit and the same iteration count."""
+    import torch_mpcrl.qp.ocp_interior as interior
+
+    qp = random_qp(seed=4, Bsz=12)
+    qp = qp._replace(x0=qp.x0 * torch.linspace(0.1, 10.0, 12, dtype=DT)[:, None])  # easy and hard rows
+    runs = {}
+    for compact in (False, True):
+        monkeypatch.setattr(interior, "_COMPACT", compact)
+        runs[compact] = solve_ocp(qp)
+    assert runs[True].status == runs[False].status == ["solved"] * 12
+    assert runs[True].iterations == runs[False].iterations
+    for a, b in zip(runs[True][:-2], runs[False][:-2], strict=True):
+        assert torch.equal(a, b)

@@ -32,6 +32,10 @@ def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Te
     return -_rowmax(-ratio.reshape(v.shape[0], -1).clamp(max=1.0), -1.0)
 
 
+#: go on with the unconverged rows alone once half of a batch has converged (:func:`solve_ocp`); False keeps
+#: every row to the end (the tests compare the two)
+_COMPACT = True
+
 #: the compiled host kernels (:mod:`torch_mpcrl.qp._ocp_interior_host`) for CPU float64 data (with
 #: riccati._HOST); False forces the torch path (the tests compare the two)
 _HOST = True
@@ -338,15 +342,17 @@ def _conv_terms(
 
 @torch.no_grad()
 def solve_ocp(
-    qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0, start: OCPSolution | None = None
-) -> OCPSolution:
+    qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, centring: float = 0.0, start: OCPSolution | None = None,
+    _resume: tuple[int, torch.Tensor] | None = None,
+) -> OCPSolution:  # fmt: skip
     """Solve the stage-wise QP (5) of every row by a Mehrotra predictor-corrector interior point.
 
     Status per row: ``"solved"`` (the residuals of (5b)-(5d), of stationarity and the mean
     complementarity all <= ``tol`` relative to the size of their terms), ``"max_iter"``, ``"infeasible"`` (a fixed or
     boxed input with u_lo > u_hi: the only way this QP can be infeasible, since the soft
     constraints (5c) always hold with a large enough sigma) or ``"non_finite"``. Rows that
-    have converged keep their iterate; the others go on. ``centring`` > 0 makes every step
+    have converged keep their iterate; the others go on, by themselves once half the rows of a batch
+    of 8 or more have converged (the batch compacted, as often as that happens). ``centring`` > 0 makes every step
     a centred one (sigma >= ``centring``, no second-order correction): slower, the retry for
     rows on which Mehrotra's heuristic stalls. :func:`torch_mpcrl.qp.polish` then solves the
     solved rows exactly on their active set.
@@ -372,7 +378,10 @@ def solve_ocp(
     """
     v = _start(qp)
     blocks = _stage_blocks(qp)
-    if start is None:
+    if _resume is not None:
+        assert start is not None  # the iterate it goes on from
+        _resume_from(v, start)
+    elif start is None:
         _mehrotra_start(qp, v, blocks)
     else:
         _warm_start(qp, v, start)
@@ -385,14 +394,15 @@ def solve_ocp(
                                (qp.q, qp.r, qp.qN, *psis)], 1).amax(1)  # fmt: skip
     done = infeasible.clone()
     bad = torch.zeros_like(done)
-    mu_last = torch.full_like(scale_p, torch.inf)[:, None].repeat(1, 3)  # the last three
+    mu_last = torch.full_like(scale_p, torch.inf)[:, None].repeat(1, 3) if _resume is None else _resume[1]
     spans = _spans(v)
     T, L, M = _pack(v)
     _unpack(v, spans, T, L)
     v["_M"] = M
     on = M > 0
     on2 = torch.cat([on, on], 1)
-    it = 0
+    it = 0 if _resume is None else _resume[0]
+    compact = False
     while True:
         res = _residuals(qp, v, blocks)
         mu = _mu(T, L, M)
@@ -404,6 +414,9 @@ def solve_ocp(
         bad |= ~(torch.isfinite(prim) & torch.isfinite(dual) & torch.isfinite(mu))
         done |= conv | bad
         if bool(done.all()) or it == max_iter:
+            break
+        if _COMPACT and Bsz >= 8 and 2 * int(done.sum()) >= Bsz:  # half the rows done: go on with the others
+            compact = True
             break
         it += 1
         W = M * L / T
@@ -437,7 +450,20 @@ def solve_ocp(
         v["x"], v["u"], c["sig"], c["sigN"], v["pi"], z["z_hi"], z["z_lo"], c["lam1"], c["lam2"], c["lamN"],
         c["lam2N"], c["t_hi"], c["t_lo"], c["t1"], c["tN"], status, it,
     )  # fmt: skip
+    if compact:
+        idx = torch.nonzero(~done).flatten()
+        rest = solve_ocp(qp.rows(idx), tol, max_iter, centring, sol.rows(idx), _resume=(it, mu_last[idx]))
+        sol = sol.with_rows(idx, rest)._replace(iterations=rest.iterations)
     return sol
+
+
+def _resume_from(v: dict[str, torch.Tensor], it: OCPSolution) -> None:
+    """The interior point's own iterate ``it`` (of the rows it goes on with, :func:`solve_ocp`) as its start."""
+    pairs = (("x", "x"), ("u", "u"), ("pi", "pi"), ("t_hi", "t_hi"), ("t_lo", "t_lo"), ("z_hi", "z_hi"),
+             ("z_lo", "z_lo"), ("sig", "sigma"), ("sigN", "sigma_N"), ("t1", "t"), ("tN", "t_N"), ("lam1", "lam"),
+             ("lam2", "lam_s"), ("lamN", "lam_N"), ("lam2N", "lam_sN"))  # fmt: skip
+    for key, field in pairs:
+        v[key] = getattr(it, field).clone()
 
 
 def _factor(qp: OCPQP, v: dict[str, torch.Tensor], W: dict[str, torch.Tensor]) -> RiccatiFactors:
