@@ -146,6 +146,8 @@ def test_an_indefinite_stage_gets_a_larger_regularisation_on_both_paths(monkeypa
     # the factor is that of Re + eps I, eps grown from 1e-10 (1 + max |diag Re|) ~ 4e-5 by 100^5 to ~4e5
     eps = 1e-10 * (1.0 + float(Re.diagonal().abs().max())) * 100.0**5
     torch.testing.assert_close(shift, torch.full_like(shift, eps), rtol=1e-9, atol=0)
+    # both paths say which row was regularised (the SQP's test of a strictly convex QP)
+    assert fh.regularised.tolist() == ft.regularised.tolist() == [False, False, True]
 
 
 def test_autograd_and_other_dtypes_take_the_torch_path(monkeypatch):

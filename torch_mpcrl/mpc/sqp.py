@@ -38,7 +38,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import OCPQP, OCPSolution, polish, solve_ocp, solve_ocp_active_set
+from torch_mpcrl.qp import OCPQP, OCPSolution, polish, riccati_factor, solve_ocp, solve_ocp_active_set
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
 WARM_IPM_ITERATIONS = 20  # interior-point iterations from the last QP's multipliers before a cold retry
@@ -257,23 +257,14 @@ def slacks(st: Stages, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, 
 
 def convex_rows(d: Derivatives, free: torch.Tensor) -> torch.Tensor:
     """(B,) True where the QP with the exact Hessian is strictly convex on its model (every reduced input
-    Hessian R_k + B_k'P_{k+1}B_k of the Riccati recursion positive definite on the free inputs, P_N = H_N)."""
+    Hessian R_k + B_k'P_{k+1}B_k of the Riccati recursion positive definite on the free inputs, P_N = H_N:
+    no stage of :func:`~torch_mpcrl.qp.riccati_factor` needed its regularisation)."""
     n = d.gx.shape[2]
     assert d.H is not None and d.HN is not None  # hessians(d)
-    P = d.HN
-    ok = torch.ones(P.shape[0], dtype=torch.bool, device=P.device)
-    for k in range(d.A.shape[1] - 1, -1, -1):
-        A, Bk, H, M = d.A[:, k], d.B[:, k], d.H[:, k], free[:, k]
-        BtP = Bk.mT @ P
-        Re = H[:, n:, n:] + BtP @ Bk
-        Se = H[:, n:, :n] + BtP @ A
-        Re = M[..., :, None] * Re * M[..., None, :] + torch.diag_embed(1.0 - M)
-        L, info = torch.linalg.cholesky_ex(Re)
-        ok &= info == 0
-        K = -torch.cholesky_solve(M[..., :, None] * Se, L)
-        P = H[:, :n, :n] + A.mT @ P @ A + (M[..., :, None] * Se).mT @ K
-        P = 0.5 * (P + P.mT)
-    return ok
+    H = d.H
+    factors = riccati_factor(d.A, d.B, H[..., :n, :n], H[..., n:, :n], H[..., n:, n:], d.HN, free)
+    assert factors.regularised is not None
+    return ~factors.regularised
 
 
 def qp_at(st: Stages, it: Iterate, d: Derivatives, convexify: bool) -> OCPQP:

@@ -157,10 +157,12 @@ def _factor(
     P: np.ndarray,
     K: np.ndarray,
     L: np.ndarray,
+    regularised: np.ndarray,
 ) -> None:  # pragma: no cover
     """Backward Riccati recursion of riccati_factor on the data (b, N, ...), written batch-last into
     P (N+1, n, n, B), K (N, m, n, B) and L (N, m, m, B) (the closed-loop A_k + B_k K_k are left to
-    the torch path, which needs them: the solve rolls out with A_k and B_k).
+    the torch path, which needs them: the solve rolls out with A_k and B_k); ``regularised`` (B,)
+    is set to 1 for the rows whose factor failed at some stage.
 
     Where any row's factor of a stage fails, every row of that stage is factored again with the
     primal regularisation 1e-10 (1 + max |diag|), that of the rows still failing multiplied by 100 up
@@ -207,6 +209,9 @@ def _factor(
             for r in range(Bsz):
                 o[r] += 1.0 - fi[r]
         if not _chol(Re, eps, L[k], d, bad):
+            for r in range(Bsz):
+                if bad[r]:
+                    regularised[r] = 1.0
             for r in range(Bsz):
                 big = 0.0
                 for i in range(m):
@@ -365,7 +370,7 @@ def kernels() -> tuple[Any, Any]:
     f8 = numba.float64
     data4, data3, data2 = f8[:, :, :, :], f8[:, :, :], f8[:, :]
     out4, out3 = f8[:, :, :, ::1], f8[:, :, ::1]
-    factor_sig = numba.void(data4, data4, data4, data4, data4, data3, data3, out4, out4, out4)
+    factor_sig = numba.void(data4, data4, data4, data4, data4, data3, data3, out4, out4, out4, f8[::1])
     solve_sig = numba.void(out4, out4, out4, data4, data4, data3, data3, data2, data3, data3, out3, out3, out3)
     jit = functools.partial(numba.njit, cache=True, nogil=True)
     return jit(factor_sig)(_factor), jit(solve_sig)(_solve)

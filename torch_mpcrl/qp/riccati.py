@@ -149,6 +149,9 @@ class RiccatiFactors(NamedTuple):
     #: where the host kernels made the factors: (P, K, L) batch-last, (N+1, n, n, B) and so on (P, K
     #: and L above are views of them)
     host: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    #: (B,) True where some stage's factor needed the primal regularisation: the masked
+    #: R_k + B_k'P_{k+1}B_k not positive definite, so the QP is not strictly convex on its model
+    regularised: torch.Tensor | None = None
 
 
 class _ClosedLoop(Sequence[torch.Tensor]):
@@ -210,7 +213,8 @@ def riccati_factor(
     ``free`` (B, N, m) is 1.0 for the inputs that move and 0.0 for those fixed (their step is
     zero: the masked rows and columns of R_k + B_k'P B_k become the identity). A row whose
     factor fails gets a primal regularisation 1e-10 (1 + max |diag|), multiplied by 100 while it
-    still fails (at most ``REGULARISATION_TRIES`` times). With R_k positive definite, which the MPC
+    still fails (at most ``REGULARISATION_TRIES`` times; ``regularised`` says which rows). With R_k
+    positive definite, which the MPC
     checks, a factor fails only by rounding: interior-point barrier weights of 1e22 made a stage's
     R_k + B_k'P B_k indefinite in one row of the 1000-problem sweep (benchmarks/ocp_sweep.py).
     """
@@ -220,10 +224,13 @@ def riccati_factor(
         P = torch.empty(N + 1, n, n, Bsz, dtype=Q.dtype)
         K = torch.empty(N, m, n, Bsz, dtype=Q.dtype)
         L = torch.empty(N, m, m, Bsz, dtype=Q.dtype)
+        reg = torch.zeros(Bsz, dtype=Q.dtype)
         factor, _ = _riccati_host.kernels()
-        factor(_np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy())
+        factor(
+            _np(A), _np(Bm), _np(Q), _np(S), _np(R), _np(QN), _np(free), P.numpy(), K.numpy(), L.numpy(), reg.numpy()
+        )  # fmt: skip
         Pt, Kt, Lt = (t.permute(3, 0, 1, 2) for t in (P, K, L))
-        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), _ClosedLoop(A, Bm, Kt), AB, (P, K, L))
+        return RiccatiFactors(Pt, Kt, list(Lt.unbind(1)), _ClosedLoop(A, Bm, Kt), AB, (P, K, L), reg > 0)
     return _factor_torch(A, Bm, Q, S, R, QN, free, AB)
 
 
@@ -235,6 +242,7 @@ def _factor_torch(
     N, n = Q.shape[1], Q.shape[-1]
     P = QN
     Ps, Ks, Ls, Acl = [P] * (N + 1), [P] * N, [P] * N, [P] * N
+    regularised = torch.zeros(_batch(A, Bm, Q, S, R, QN, free), dtype=torch.bool, device=Q.device)
     for k in range(N - 1, -1, -1):
         ABk, Mk = AB[:, k], free[:, k]
         M = _lmul(ABk.mT, _rmul(P, ABk))  # [[A'PA, A'PB], [B'PA, B'PB]]
@@ -242,6 +250,7 @@ def _factor_torch(
         Se = Mk[..., :, None] * (S[:, k] + M[..., n:, :n])
         Re = Mk[..., :, None] * Re * Mk[..., None, :] + torch.diag_embed(1.0 - Mk)
         L, info = torch.linalg.cholesky_ex(Re)
+        regularised = regularised | (info != 0)
         if bool((info != 0).any()):
             eps = 1e-10 * (1.0 + Re.diagonal(dim1=-2, dim2=-1).abs().amax(-1))
             eye = torch.eye(Re.shape[-1], dtype=Re.dtype, device=Re.device)
@@ -255,7 +264,7 @@ def _factor_torch(
         P = Q[:, k] + M[..., :n, :n] + Se.mT @ K
         P = 0.5 * (P + P.mT)
         Ps[k], Ks[k], Ls[k], Acl[k] = P, K, L, A[:, k] + _lmul(Bm[:, k], K)
-    return RiccatiFactors(torch.stack(Ps, 1), torch.stack(Ks, 1), Ls, Acl, AB)
+    return RiccatiFactors(torch.stack(Ps, 1), torch.stack(Ks, 1), Ls, Acl, AB, None, regularised)
 
 
 def riccati_solve(
