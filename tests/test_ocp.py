@@ -273,17 +273,17 @@ def test_a_warm_start_from_a_nearby_solution_reaches_the_same_optimum_in_fewer_i
 
 
 def test_warm_start_in_closed_loop_gives_the_cold_solutions_in_fewer_iterations(monkeypatch):
-    import torch_mpcrl.mpc.ocp as ocp_module
+    import torch_mpcrl.qp.ocp_interior as interior
 
     iterations = []
-    solve = ocp_module.solve_ocp
+    solve = interior.solve_ocp
 
     def counted(*args, **kwargs):
         sol = solve(*args, **kwargs)
         iterations.append(sol.iterations)
         return sol
 
-    monkeypatch.setattr(ocp_module, "solve_ocp", counted)
+    monkeypatch.setattr(interior, "solve_ocp", counted)
     runs = {}
     for warm in (False, True):  # the interior point's warm start: the active-set steps off
         options = {"warm_start": warm, "active_set_iterations": 0}

@@ -29,7 +29,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from torch_mpcrl.mpc.problem import Bounds, LinearModel, MPCSolution, MPCSolveError, QuadraticCost, _check_finite
-from torch_mpcrl.qp import OCPQP, OCPSensitivity, OCPSolution, active_set, polish, solve_ocp, solve_ocp_active_set
+from torch_mpcrl.qp import (
+    OCPQP,
+    OCPSensitivity,
+    OCPSolution,
+    active_set,
+    polish,
+    solve_ocp_active_set,
+    solve_ocp_with_retries,
+)
 
 if TYPE_CHECKING:  # annotations only
     from torch_mpcrl.mpc.module import MPC
@@ -221,18 +229,10 @@ def _solve_rows(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSoluti
 
 
 def _interior_point(qp: OCPQP, tol: float, max_iter: int, mpc: MPC, start: OCPSolution | None) -> OCPSolution:
-    """solve_ocp (from ``start`` where given), polished on its active set; rows that run out of iterations
-    again, cold with ``4 * max_iter``: first with Mehrotra's corrector (an unstable model with tight bounds,
-    a Frey et al. draw, needed up to 214 iterations), then centred (``centring=0.1``, for rows on which
-    Mehrotra's heuristic stalls)."""
-    sol = solve_ocp(qp, tol, max_iter, start=start)
-    for centring in (0.0, 0.1):
-        again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
-        if not again:
-            break
-        mpc.solver_stats["retries"] += 1
-        idx = torch.as_tensor(again, device=qp.x0.device)
-        sol = sol.with_rows(idx, solve_ocp(qp.rows(idx), tol, 4 * max_iter, centring=centring))
+    """The interior point with its retries (:func:`~torch_mpcrl.qp.solve_ocp_with_retries`, counted in
+    ``solver_stats["retries"]``), polished on its active set."""
+    sol, retries = solve_ocp_with_retries(qp, tol, max_iter, start)
+    mpc.solver_stats["retries"] += retries
     return polish(qp, sol)
 
 

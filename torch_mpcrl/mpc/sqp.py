@@ -38,7 +38,15 @@ from typing import Any, NamedTuple
 
 import torch
 
-from torch_mpcrl.qp import OCPQP, OCPSolution, polish, riccati_factor, solve_ocp, solve_ocp_active_set
+from torch_mpcrl.qp import (
+    OCPQP,
+    OCPSolution,
+    polish,
+    riccati_factor,
+    solve_ocp,
+    solve_ocp_active_set,
+    solve_ocp_with_retries,
+)
 
 PDAS_STEPS = 8  # primal-dual active-set steps of a step QP before the interior point takes its rows
 WARM_IPM_ITERATIONS = 20  # interior-point iterations from the last QP's multipliers before a cold retry
@@ -414,9 +422,10 @@ def _interior_point_from(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int
 
 
 def _splice(qp: OCPQP, sol: OCPSolution, rows: torch.Tensor, qp_tol: float, qp_max_iter: int) -> OCPSolution:
-    """``sol`` with its ``rows`` (B,) bool solved again by the interior point from its cold start."""
+    """``sol`` with its ``rows`` (B,) bool solved again by the interior point from its cold start, with its
+    retries (:func:`~torch_mpcrl.qp.solve_ocp_with_retries`)."""
     idx = torch.nonzero(rows).flatten()
-    return sol.with_rows(idx, solve_ocp(qp.rows(idx), qp_tol, qp_max_iter))
+    return sol.with_rows(idx, solve_ocp_with_retries(qp.rows(idx), qp_tol, qp_max_iter)[0])
 
 
 def sqp(

@@ -18,7 +18,7 @@ and :mod:`torch_mpcrl.mpc` reduces the MPC (5)-(7) of the paper to that form. Mo
   Riccati recursion of its Newton / KKT system (:func:`riccati_factor`, :func:`riccati_solve`;
   compiled on the CPU by :mod:`~torch_mpcrl.qp._riccati_host`).
 * :mod:`~torch_mpcrl.qp.ocp_interior`: :func:`solve_ocp`, the batched interior point for that QP
-  (cold or warm-started).
+  (cold or warm-started), and :func:`solve_ocp_with_retries` (its cold retries).
 * :mod:`~torch_mpcrl.qp.ocp_kkt`: :func:`polish` (that QP solved exactly on its active set),
   :func:`solve_ocp_active_set` (primal-dual active-set steps, the first try of the MPC and the SQP)
   and :class:`OCPSensitivity`, the implicit-function derivative of its optimum on the
@@ -37,7 +37,7 @@ from torch_mpcrl.qp.active_set import active_order, daqp_active_set, solve_activ
 from torch_mpcrl.qp.base import STATUS, QPSolveError, bmv, null_space
 from torch_mpcrl.qp.interior import interior_point, solve_reduced
 from torch_mpcrl.qp.native import NativeQP
-from torch_mpcrl.qp.ocp_interior import solve_ocp
+from torch_mpcrl.qp.ocp_interior import solve_ocp, solve_ocp_with_retries
 from torch_mpcrl.qp.ocp_kkt import OCPSensitivity, active_set, kkt_solve, polish, solve_ocp_active_set
 from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, riccati_factor, riccati_solve
 
@@ -60,6 +60,7 @@ __all__ = [
     "OCPSolution",
     "OCPSensitivity",
     "solve_ocp",
+    "solve_ocp_with_retries",
     "solve_ocp_active_set",
     "kkt_solve",
     "riccati_factor",

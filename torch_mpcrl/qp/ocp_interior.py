@@ -23,7 +23,7 @@ import torch
 from torch_mpcrl.qp import _ocp_interior_host
 from torch_mpcrl.qp.riccati import OCPQP, OCPSolution, RiccatiFactors, _mv, _np, _on_host, riccati_factor, riccati_solve
 
-__all__ = ["solve_ocp"]
+__all__ = ["solve_ocp", "solve_ocp_with_retries"]
 
 
 def _max_step(v: torch.Tensor, dv: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -455,6 +455,29 @@ def solve_ocp(
         rest = solve_ocp(qp.rows(idx), tol, max_iter, centring, sol.rows(idx), _resume=(it, mu_last[idx]))
         sol = sol.with_rows(idx, rest)._replace(iterations=rest.iterations)
     return sol
+
+
+def solve_ocp_with_retries(
+    qp: OCPQP, tol: float = 1e-10, max_iter: int = 60, start: OCPSolution | None = None
+) -> tuple[OCPSolution, int]:
+    """:func:`solve_ocp` (from ``start`` where given), and the rows that run out of iterations once more,
+    cold with ``4 * max_iter`` iterations: first with Mehrotra's corrector, then centred (``centring=0.1``)
+    for the rows still left. Returns the solution and how many retries ran (0-2).
+
+    Unstable models with inputs on their bounds need many iterations: a Frey et al. draw with
+    |eig A| up to 1.54 needed up to 214 in some rows (the centred retry alone did not converge in 240),
+    an SQP step QP of the cart pendulum with learned physics (|eig A| 2.0, N = 30, all 30 inputs on a
+    bound) 113; the centred retry is for rows on which Mehrotra's heuristic stalls."""
+    sol = solve_ocp(qp, tol, max_iter, start=start)
+    retries = 0
+    for centring in (0.0, 0.1):
+        again = [i for i, s in enumerate(sol.status) if s == "max_iter"]
+        if not again:
+            break
+        retries += 1
+        idx = torch.as_tensor(again, device=qp.x0.device)
+        sol = sol.with_rows(idx, solve_ocp(qp.rows(idx), tol, 4 * max_iter, centring=centring))
+    return sol, retries
 
 
 def _resume_from(v: dict[str, torch.Tensor], it: OCPSolution) -> None:
