@@ -272,6 +272,20 @@ def test_a_warm_start_from_a_nearby_solution_reaches_the_same_optimum_in_fewer_i
     assert warm.iterations < cold.iterations / 2  # 4 against 16 (measured)
 
 
+def closed_loop(solver_options, calls=6):
+    """V of ``calls`` solves in closed loop on the MPC's own model near the origin, each from the state the
+    last one predicted (so that the shifted last solution fits the next call), stacked (calls, B)."""
+    mpc, s = make_mpc(solver_options=solver_options), 0.1 * torch.as_tensor(STATES, dtype=DT)
+    theta = mpc.theta.detach()
+    out = []
+    for _ in range(calls):
+        with torch.no_grad():
+            sol = mpc(s, theta=theta)
+        out.append(sol.value)
+        s = sol.states[:, 1]
+    return torch.stack(out)
+
+
 def test_warm_start_in_closed_loop_gives_the_cold_solutions_in_fewer_iterations(monkeypatch):
     import torch_mpcrl.qp.ocp_interior as interior
 
@@ -286,17 +300,9 @@ def test_warm_start_in_closed_loop_gives_the_cold_solutions_in_fewer_iterations(
     monkeypatch.setattr(interior, "solve_ocp", counted)
     runs = {}
     for warm in (False, True):  # the interior point's warm start: the active-set steps off
-        options = {"warm_start": warm, "active_set_iterations": 0}
-        mpc, s = make_mpc(solver_options=options), 0.1 * torch.as_tensor(STATES, dtype=DT)
-        theta = mpc.theta.detach()
         iterations.clear()
-        out = []
-        for _ in range(6):  # closed loop on the MPC's own model near the origin: the shift fits the next call
-            with torch.no_grad():
-                sol = mpc(s, theta=theta)
-            out.append(sol.value)
-            s = sol.states[:, 1]
-        runs[warm] = (torch.stack(out), list(iterations))
+        values = closed_loop({"warm_start": warm, "active_set_iterations": 0})
+        runs[warm] = (values, list(iterations))
     torch.testing.assert_close(runs[True][0], runs[False][0], rtol=1e-12, atol=1e-12)
     assert runs[True][1][0] == runs[False][1][0]  # the first call has nothing to start from
     assert sum(runs[True][1][1:]) < 0.75 * sum(runs[False][1][1:]), runs  # 29 against 46 (measured)

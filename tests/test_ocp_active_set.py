@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.test_ocp import DT, STATES, clarabel, make_mpc, random_qp
+from tests.test_ocp import DT, STATES, clarabel, closed_loop, make_mpc, random_qp
 from torch_mpcrl import MPC, LinearModel, QuadraticCost
 from torch_mpcrl.qp import OCPQP, ocp_kkt, polish, solve_ocp, solve_ocp_active_set
 
@@ -76,16 +76,9 @@ def test_closed_loop_warm_active_set_needs_fewer_steps_and_gives_the_cold_soluti
     monkeypatch.setattr(ocp_kkt, "_polish_on", counted)
     runs = {}
     for warm in (False, True):
-        mpc, s = make_mpc(solver_options={"warm_start": warm}), 0.1 * torch.as_tensor(STATES, dtype=DT)
-        theta = mpc.theta.detach()
         steps.clear()
-        out = []
-        for _ in range(6):
-            with torch.no_grad():
-                sol = mpc(s, theta=theta)
-            out.append(sol.value)
-            s = sol.states[:, 1]
-        runs[warm] = (torch.stack(out), len(steps))
+        values = closed_loop({"warm_start": warm})
+        runs[warm] = (values, len(steps))
     torch.testing.assert_close(runs[True][0], runs[False][0], rtol=1e-12, atol=1e-12)
     assert runs[True][1] < runs[False][1], runs
 
