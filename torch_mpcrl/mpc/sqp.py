@@ -196,18 +196,13 @@ def derivatives(
         outs = [y, c] + ([] if hv is None else [hv])
         bases = [eye[:, None, :n].expand(k, R, n), eye[:, None, n].expand(k, R)]
         bases.append(eye[:, None, n + 1 :].expand(k, R, n_h))
-        try:
-            (g,) = torch.autograd.grad(
-                outs, z, bases[: len(outs)], retain_graph=True, create_graph=True, is_grads_batched=True
-            )
+        try:  # the Jacobians; the graph is kept for the Hessians' pass (later)
+            (g,) = torch.autograd.grad(outs, z, bases[: len(outs)], retain_graph=True, is_grads_batched=True)
         except RuntimeError:  # not vmap-compatible, or c independent of z: one pass per row of the basis
             pairs = list(zip(outs, bases, strict=False))
-            g = torch.stack([torch.stack([_batched_grad(o, z, b[i : i + 1], True)[0] for o, b in pairs]).sum(0)
+            g = torch.stack([torch.stack([_batched_grad(o, z, b[i : i + 1], False)[0] for o, b in pairs]).sum(0)
                              for i in range(k)])  # fmt: skip
         J, gc, Jh = g[:n].permute(1, 0, 2), g[n], g[n + 1 :].permute(1, 0, 2)
-        gL = gc + (pi.reshape(R, n, 1) * J).sum(1) if exact else gc
-        if exact and hv is not None and lam is not None:
-            gL = gL + (lam[..., n_l:].reshape(R, n_h, 1) * Jh).sum(1)
         xN = x[:, N].detach().clone().requires_grad_(True)
         cN = st.discount[N] * st.T(xN, st.theta)
         (gN,) = torch.autograd.grad(cN.sum(), xN, create_graph=True, allow_unused=True)
@@ -223,7 +218,17 @@ def derivatives(
             con_N = torch.cat([con_N, hNv.detach()], -1)
             C_N = torch.cat([st.C_N.expand(Bsz, n_lN, n), JhN.detach()], -2)
 
-    def later() -> tuple[torch.Tensor, torch.Tensor]:  # the second backward pass, on the graph kept above
+    def later() -> tuple[torch.Tensor, torch.Tensor]:  # the Hessians, on the graph kept above
+        # the stage Lagrangian's gradient by one backward pass with its graph, then its Jacobian (n + m passes,
+        # batched): cheaper than differentiating the batched Jacobians of the first pass again
+        with torch.enable_grad():
+            lagr = c.sum()
+            if exact:
+                lagr = lagr + (pi.reshape(R, n) * y).sum()
+                if hv is not None and lam is not None:
+                    lagr = lagr + (lam[..., n_l:].reshape(R, n_h) * hv).sum()
+            (gL,) = torch.autograd.grad(lagr, z, retain_graph=True, create_graph=True, allow_unused=True)
+        gL = torch.zeros_like(z) if gL is None else gL
         basis_z = torch.eye(n + m, dtype=like.dtype, device=like.device)[:, None].expand(n + m, R, n + m)
         H = _batched_grad(gL, z, basis_z, False).permute(1, 0, 2).detach().reshape(Bsz, N, n + m, n + m)
         basis_n = torch.eye(n, dtype=like.dtype, device=like.device)[:, None].expand(n, Bsz, n)
