@@ -190,6 +190,45 @@ def test_not_converged_raises_with_rows():
     assert mpc.solver_stats["failures"] == 1
 
 
+def _fail_row_once(monkeypatch, row):
+    """Make the next step QP's solution NaN in ``row`` with status non_finite (as an ill-conditioned QP's)."""
+    real, calls = sqp_module.solve_step_qp, []
+
+    def step_qp(qp, it, tol, max_iter):
+        sol, n = real(qp, it, tol, max_iter)
+        if not calls:
+            calls.append(row)
+            nan = lambda t: t.clone().index_fill_(0, torch.tensor([row]), float("nan"))  # noqa: E731
+            status = ["non_finite" if i == row else st for i, st in enumerate(sol.status)]
+            sol = sol._replace(**{k: nan(v) for k, v in sol._asdict().items() if isinstance(v, torch.Tensor)})
+            sol = sol._replace(status=status)
+        return sol, n
+
+    monkeypatch.setattr(sqp_module, "solve_step_qp", step_qp)
+
+
+def test_a_failed_step_qp_ends_its_row_only(monkeypatch):
+    """A step QP that fails in one row ends that row's SQP (status qp_non_finite) with its iterate kept, and
+    the other rows go on to their optimum (the failed row's NaN step, times alpha = 0, made the next
+    iteration's Hessian NaN: torch's LinAlgError instead of MPCSolveError); from a warm start the row is
+    retried cold and solved."""
+    s = torch.tensor(STATES, dtype=torch.float64)
+    ref = make_mpc(warm_start=False)(s)
+    cold = make_mpc(warm_start=False)
+    _fail_row_once(monkeypatch, 1)
+    with pytest.raises(MPCSolveError, match="qp_non_finite") as err:
+        cold(s)
+    assert err.value.rows == [1] and err.value.status == ["qp_non_finite"]
+    warm = make_mpc()
+    monkeypatch.undo()
+    warm(s)  # the warm start of the next call
+    _fail_row_once(monkeypatch, 1)
+    got = warm(s)
+    assert warm.solver_stats["retries"] == 1 and warm.solver_stats["failures"] == 0
+    torch.testing.assert_close(got.value, ref.value, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(got.inputs, ref.inputs, atol=1e-8, rtol=0)
+
+
 @pytest.mark.parametrize("s0", [[2.0, 0.0], [0.6, 0.3]])
 def test_rti_one_step_per_call_tracks_the_optimum_in_closed_loop(s0):
     """Closed loop on the model from a state where the input bound binds: one SQP step per call from the

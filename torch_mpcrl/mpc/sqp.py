@@ -346,11 +346,13 @@ def merit(
 
 
 def _step(it: Iterate, sol: OCPSolution, alpha: torch.Tensor) -> Iterate:
-    """The iterate moved by alpha (B,) towards the QP's solution (primal step and multipliers)."""
+    """The iterate moved by alpha (B,) towards the QP's solution (primal step and multipliers); the rows with
+    alpha = 0 (done, or their QP failed: its solution may be NaN) keep theirs exactly."""
     a = lambda t: alpha.reshape(-1, *([1] * (t.dim() - 1)))  # noqa: E731
     qp_mult = (sol.pi, sol.z_hi, sol.z_lo, sol.lam, sol.lam_s, sol.lam_N, sol.lam_sN)
     mult = [old + a(old) * (new - old) for old, new in zip(it[2:], qp_mult, strict=True)]
-    return Iterate(it.x + a(it.x) * sol.x, it.u + a(it.u) * sol.u, *mult)
+    moved = Iterate(it.x + a(it.x) * sol.x, it.u + a(it.u) * sol.u, *mult)
+    return Iterate(*(torch.where(a(old) > 0, new, old) for old, new in zip(it, moved, strict=True)))
 
 
 def _snap(st: Stages, it: Iterate) -> Iterate:
