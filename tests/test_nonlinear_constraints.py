@@ -218,3 +218,22 @@ def test_bad_constraints_raise():
         make_mpc(constraint_penalty=[-1.0])
     with pytest.raises(ValueError, match="terminal_constraint_penalty is given without"):
         make_mpc(terminal_constraint=None)
+
+
+def test_merit_read_off_the_derivatives_is_the_merit_to_the_bit():
+    """The line search's l1 merit at the iterate, from the derivatives evaluated there, equals merit()
+    evaluated anew, bit for bit, with h and h_N violated in some stages (their slack terms count)."""
+    import torch_mpcrl.mpc.sqp as sqp_module
+
+    mpc = make_mpc()
+    g = torch.Generator().manual_seed(0)
+    Bsz = len(STATES)
+    st = mpc._stages(torch.tensor(THETA0, dtype=DT).expand(Bsz, -1), None, None)
+    x = 2.0 * torch.randn(Bsz, N_H + 1, 2, generator=g, dtype=DT)
+    u = torch.rand(Bsz, N_H, 1, generator=g, dtype=DT) * 2.0 - 1.0
+    it = sqp_module.cold_start(st, x[:, 0], st.psi.shape[0], st.psi_N.shape[0])._replace(x=x, u=u)
+    d = sqp_module.derivatives(st, it.x, it.u, it.pi, True, it.lam, it.lam_N)
+    assert bool((d.con > 0).any()) and bool((d.con_N > 0).any()) and bool((d.con < 0).any())
+    mu = torch.tensor([0.0, 1.0, 3.5], dtype=DT)
+    for fresh, read in zip(sqp_module.merit(st, it.x, it.u, mu), sqp_module._merit_of(st, it, d, mu), strict=True):
+        assert torch.equal(fresh, read)

@@ -345,6 +345,15 @@ def merit(
     return cost + mu * viol, cost, viol
 
 
+def _merit_of(st: Stages, it: Iterate, d: Derivatives, mu: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """:func:`merit` at the iterate from its derivatives (the same terms, evaluated there already: equal to
+    the bit)."""
+    cost = d.cost.sum(1) + d.cost_N
+    cost = cost + (d.con.clamp(min=0.0) * st.psi).sum((1, 2)) + (d.con_N.clamp(min=0.0) * st.psi_N).sum(1)
+    viol = (d.fx - it.x[:, 1:]).abs().sum((1, 2))
+    return cost + mu * viol, cost, viol
+
+
 def _step(it: Iterate, sol: OCPSolution, alpha: torch.Tensor) -> Iterate:
     """The iterate moved by alpha (B,) towards the QP's solution (primal step and multipliers); the rows with
     alpha = 0 (done, or their QP failed: its solution may be NaN) keep theirs exactly."""
@@ -375,7 +384,7 @@ def line_search(
     sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
     D = (d.gx * dx[:, :-1]).sum((1, 2)) + (d.gu * du).sum((1, 2)) + (d.gN * dx[:, -1]).sum(1)
     D = D + ((sol.sigma - sig) * st.psi).sum((1, 2)) + ((sol.sigma_N - sigN) * st.psi_N).sum(1)
-    phi0, cost0, viol0 = merit(st, it.x, it.u, mu)
+    phi0, cost0, viol0 = _merit_of(st, it, d, mu)
     D = D - mu * viol0
     noise = 1e-13 * (1.0 + phi0.abs())  # the merit's roundoff (its sum of many terms, psi' max(0, h) among them)
     flat = D.abs() <= noise
