@@ -12,8 +12,6 @@ from torch_mpcrl import train
 from torch_mpcrl.envs import make
 from torch_mpcrl.mpc import MPC, MPCSolveError, NonlinearMPC, QuadraticCost, SoftConstraints
 
-casadi = pytest.importorskip("casadi")
-
 N, DT, GAMMA = 6, 0.2, 0.95
 THETA0 = [1.0, 0.8, 0.3, 0.5]
 SOFT = SoftConstraints(C=[[0.0, 1.0], [0.0, -1.0]], D=[[0.0], [0.0]], e=[0.4, 0.4], psi=[5.0, 5.0])
@@ -41,7 +39,7 @@ def make_mpc(**kw):
 
 def ipopt(s, theta, a=None, soft=True):
     """(value, u0, u, x) of the same NLP by CasADi + IPOPT (tol 1e-12, bounds not relaxed)."""
-    ca = casadi
+    ca = pytest.importorskip("casadi")  # the reference (dev extra); the other tests need no casadi
     X, U, S = ca.SX.sym("X", 2, N + 1), ca.SX.sym("U", 1, N), ca.SX.sym("S", 2, N)
     th = theta
     obj, g, lbg, ubg = 0, [X[:, 0] - s], [0, 0], [0, 0]

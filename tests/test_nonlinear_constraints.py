@@ -65,7 +65,6 @@ def test_constant_constraint_matrices_expanded_per_stage_give_the_same_solution_
 
 
 # ---------------------------------------------------------------- NonlinearMPC with h_theta(x, u) <= sigma
-casadi = pytest.importorskip("casadi")
 
 N_H, STEP, GAMMA = 6, 0.2, 0.95
 THETA0 = [1.0, 0.8, 0.3, 0.5, 0.6]  # g/l, input gain, position reference, quartic weight, h's limit
@@ -107,7 +106,7 @@ def make_mpc(**kw):
 
 def ipopt(s, th, a=None):
     """(value, u) of the same NLP, slacks explicit, by CasADi + IPOPT (tol 1e-12, bounds not relaxed)."""
-    ca = casadi
+    ca = pytest.importorskip("casadi")  # the reference (dev extra); the other tests need no casadi
     N = N_H
     X, U, S, SN = ca.SX.sym("X", 2, N + 1), ca.SX.sym("U", 1, N), ca.SX.sym("S", 2, N), ca.SX.sym("SN", 1)
     obj, g = 0, [X[:, 0] - s]
