@@ -107,18 +107,40 @@ def _box_steps(
     """:func:`_active_set_steps` for a QP without soft constraints, each step one Riccati factorisation and
     solve of (5) with the inputs ``at_hi`` / ``at_lo`` (B, N, m) held on their bound and the others free
     (the rows that no step solves keep the last step's point)."""
-    out: list[torch.Tensor] = []
+
+    def step(sets: tuple[torch.Tensor, ...]) -> tuple[list[torch.Tensor], torch.Tensor, Any]:
+        cand, ok, hi, lo = _box_step(qp, *sets)
+        return cand, ok, lambda undone: ((hi, lo), True)
+
+    return _change_loop(step, (at_hi, at_lo), rows, max_changes, min_progress, None)
+
+
+def _change_loop(
+    step: Any, sets: tuple[torch.Tensor, ...], rows: torch.Tensor, max_changes: int, min_progress: float,
+    out: list[torch.Tensor] | None,
+) -> tuple[list[torch.Tensor], torch.Tensor]:  # fmt: skip
+    """The primal-dual active-set loop of :func:`_box_steps` and :func:`_active_set_steps`: ``step(sets)``
+    gives a step's OCPSolution fields, (B,) ``ok`` (its point is the optimum) and ``advance(undone)`` ->
+    (the next sets, whether they changed); each row keeps the fields of the step that solved it (``out``'s,
+    or without it the first step's, where none did). Stops where every row of ``rows`` is solved, after
+    ``max_changes`` changes, where a step solves fewer than the fraction ``min_progress`` of the rows left,
+    or where the sets stop changing. Returns the fields and which rows a step solved."""
     done, conv = ~rows, torch.zeros_like(rows)
     left = int(rows.sum())
     for change in range(1 + max_changes):
-        cand, ok, at_hi, at_lo = _box_step(qp, at_hi, at_lo)
+        cand, ok, advance = step(sets)
         new = ok & ~done
-        out = cand if change == 0 else [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
+        out = cand if out is None else [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
         conv |= new
         done |= ok
-        solved_now, left = int(new.sum()), left - int(new.sum())
+        solved_now = int(new.sum())
+        left -= solved_now
         if left == 0 or change == max_changes or solved_now < min_progress * (left + solved_now):
             break
+        sets, changed = advance(~done)
+        if not changed:
+            break
+    assert out is not None
     return out, conv
 
 
@@ -176,24 +198,13 @@ def _active_set_steps(
     point is not yet consistent, up to ``max_changes`` times, and only while a step solves at least the
     fraction ``min_progress`` of the rows left: the OCPSolution fields
     (``sol``'s where no step was consistent) and which rows reached a consistent point."""
-    out = list(sol[:-2])
-    done = ~rows
-    conv = torch.zeros_like(rows)
     blocks = _stage_blocks(qp)
-    left = int(rows.sum())
-    for change in range(1 + max_changes):
+
+    def step(sets: tuple[torch.Tensor, ...]) -> tuple[list[torch.Tensor], torch.Tensor, Any]:
         cand, ok, raw = _polish_on(qp, sol, sets, max_sweeps, blocks)
-        new = ok & ~done
-        out = [torch.where(_b(new, c), c, o) for c, o in zip(cand, out, strict=True)]
-        conv |= new
-        done |= ok
-        solved_now, left = int(new.sum()), left - int(new.sum())
-        if left == 0 or change == max_changes or solved_now < min_progress * (left + solved_now):
-            break
-        sets, changed = _next_active_set(qp, sets, raw, ~done)
-        if not changed:
-            break
-    return out, conv
+        return cand, ok, lambda undone: _next_active_set(qp, sets, raw, undone)
+
+    return _change_loop(step, sets, rows, max_changes, min_progress, list(sol[:-2]))
 
 
 def _has_inequalities(qp: OCPQP) -> bool:
