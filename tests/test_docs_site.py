@@ -81,8 +81,10 @@ def test_readme_keeps_the_two_set_up_commands():
     ) in text
     assert (
         "python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && "
-        'pip install -e ".[dev,ray,docs]" && python -m pytest -q'
+        'pip install -e ".[dev,ray,docs]" && python -m pytest -q -n 2 --dist loadfile\n'
     ) in text
+    # .ci/run runs that test command (with its warning filter)
+    assert "python -m pytest -q -n 2 --dist loadfile -W" in (ROOT / ".ci" / "run").read_text()
     assert len(text.splitlines()) <= 400
 
 
