@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import torch_mpcrl.mpc.nonlinear as nonlinear_module
 import torch_mpcrl.mpc.sqp as sqp_module
 from torch_mpcrl import train
 from torch_mpcrl.envs import make
@@ -181,10 +182,19 @@ def test_active_set_steps_and_the_interior_point_fallback_agree(monkeypatch):
 
 
 def test_not_converged_raises_with_rows():
+    """max_iter 1: the cold start's SQP stops after one iteration and the retry from the model's rollout (4x
+    max_iter) solves every row, to the default solution; with qp_max_iter 1 too no QP is solved: the error
+    names every row and its status."""
+    s = torch.tensor(STATES, dtype=torch.float64)
+    ref = make_mpc(warm_start=False)(s)
     mpc = make_mpc(solver_options={"max_iter": 1}, warm_start=False)
-    with pytest.raises(MPCSolveError, match=r"batch rows \[0, 1, 2\].*max_iter") as err:
-        mpc(torch.tensor(STATES, dtype=torch.float64))
-    assert err.value.rows == [0, 1, 2] and err.value.status == ["max_iter"] * 3
+    got = mpc(s)
+    assert mpc.solver_stats["retries"] == 1 and mpc.solver_stats["failures"] == 0
+    torch.testing.assert_close(got.value, ref.value, atol=1e-9, rtol=1e-9)
+    mpc = make_mpc(solver_options={"max_iter": 1, "qp_max_iter": 1}, warm_start=False)
+    with pytest.raises(MPCSolveError, match=r"batch rows \[0, 1, 2\].*qp_max_iter") as err:
+        mpc(s)
+    assert err.value.rows == [0, 1, 2] and err.value.status == ["qp_max_iter"] * 3
     assert mpc.solver_stats["failures"] == 1
 
 
@@ -208,15 +218,24 @@ def _fail_row_once(monkeypatch, row):
 def test_a_failed_step_qp_ends_its_row_only(monkeypatch):
     """A step QP that fails in one row ends that row's SQP (status qp_non_finite) with its iterate kept, and
     the other rows go on to their optimum (the failed row's NaN step, times alpha = 0, made the next
-    iteration's Hessian NaN: torch's LinAlgError instead of MPCSolveError); from a warm start the row is
-    retried cold and solved."""
+    iteration's Hessian NaN: torch's LinAlgError instead of MPCSolveError); that row alone is retried, from
+    the model's rollout after a cold start, from the cold start after a warm one, and solved."""
     s = torch.tensor(STATES, dtype=torch.float64)
     ref = make_mpc(warm_start=False)(s)
     cold = make_mpc(warm_start=False)
     _fail_row_once(monkeypatch, 1)
-    with pytest.raises(MPCSolveError, match="qp_non_finite") as err:
-        cold(s)
-    assert err.value.rows == [1] and err.value.status == ["qp_non_finite"]
+    runs, real = [], nonlinear_module.sqp
+
+    def recorded(st, *args, **kw):
+        out = real(st, *args, **kw)
+        runs.append(list(out[2]))
+        return out
+
+    monkeypatch.setattr(nonlinear_module, "sqp", recorded)
+    got = cold(s)
+    assert runs == [["solved", "qp_non_finite", "solved"], ["solved"]]
+    assert cold.solver_stats["retries"] == 1 and cold.solver_stats["failures"] == 0
+    torch.testing.assert_close(got.value, ref.value, atol=1e-9, rtol=1e-9)
     warm = make_mpc()
     monkeypatch.undo()
     warm(s)  # the warm start of the next call

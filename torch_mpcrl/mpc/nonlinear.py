@@ -57,6 +57,7 @@ from torch_mpcrl.mpc.sqp import (
     cold_start,
     derivatives,
     qp_at,
+    rollout_start,
     shifted,
     sqp,
     stage_constraints,
@@ -218,7 +219,7 @@ class NonlinearMPC(torch.nn.Module):
         self.hessian, self.rti, self.warm_start = hessian, bool(rti), bool(warm_start)
         self.theta_names = names
         self.theta = torch.nn.Parameter(theta0_t.clone())
-        #: retries from a cold start, failed calls, SQP iterations of all calls
+        #: retries (from a cold start, from the model's rollout), failed calls, SQP iterations of all calls
         self.solver_stats = {"retries": 0, "failures": 0, "iterations": 0}
         self._warm: dict[tuple, Iterate] = {}
         self.register_buffer("_u_min", torch.as_tensor(u_lo, dtype=dtype), persistent=False)
@@ -338,23 +339,31 @@ class NonlinearMPC(torch.nn.Module):
         return cold if prev is None else shifted(st, prev, state)
 
     def _run(self, st: Stages, state: torch.Tensor, start: Iterate, cold: bool) -> tuple[Iterate, Derivatives]:
+        """The SQP from ``start``; the rows it does not solve once more from the cold start (where ``start`` was
+        not it), then from the model's rollout of the cold start's inputs with 4x ``max_iter`` (:func:`rollout_start`:
+        where x_k = s linearises the model far from the trajectory, e.g. a falling pole at every stage, the
+        SQP, and IPOPT from the same point, can fail; from the rollout both converge)."""
         o, exact = self.solver_options, self.hessian == "exact"
-        args = (float(o["tol"]), int(o["max_iter"]), float(o["qp_tol"]), int(o["qp_max_iter"]), self.rti)
-        it, d, status, k = sqp(st, start, exact, *args)
+        tols = (float(o["tol"]), int(o["max_iter"]), float(o["qp_tol"]), int(o["qp_max_iter"]))
+        it, d, status, k = sqp(st, start, exact, *tols, rti=self.rti)
         self.solver_stats["iterations"] += k
-        failed = [i for i, s in enumerate(status) if s != "solved"]
-        if failed and not cold:  # from the warm start: once more from a cold start
+        n_c, n_cN = st.psi.shape[0], st.psi_N.shape[0]
+        retries = [(cold_start, 1)] * (not cold) + [(rollout_start, 4)]
+        for make_start, more in retries:
+            failed = [i for i, s in enumerate(status) if s != "solved"]
+            if not failed:
+                break
             self.solver_stats["retries"] += 1
             rows = torch.as_tensor(failed, device=state.device)
             sub = st._replace(theta=st.theta[rows], u_lo=st.u_lo[rows], u_hi=st.u_hi[rows])
-            cold_it = cold_start(sub, state[rows], st.psi.shape[0], st.psi_N.shape[0])
-            it2, _, status2, k2 = sqp(sub, cold_it, exact, *args)
+            args = (tols[0], more * tols[1], *tols[2:])
+            it2, _, status2, k2 = sqp(sub, make_start(sub, state[rows], n_c, n_cN), exact, *args, rti=self.rti)
             self.solver_stats["iterations"] += k2
             it = Iterate(*(a.index_copy(0, rows, b) for a, b in zip(it, it2, strict=True)))
             for j, i in enumerate(failed):
                 status[i] = status2[j]
-            failed = [i for i, s in enumerate(status) if s != "solved"]
             d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
+        failed = [i for i, s in enumerate(status) if s != "solved"]
         if failed:
             self.solver_stats["failures"] += 1
             why = [status[i] for i in failed]
