@@ -105,8 +105,9 @@ class NonlinearMPC(torch.nn.Module):
         ``lambda_theta(s)`` as ``storage(theta, state) -> (B,)``, subtracted from the value.
     hessian : {"exact", "gauss-newton"}
         The QP's Hessian in the SQP iterations: the stage Lagrangian's (cost plus the costate-weighted
-        second derivatives of f), projected per stage on the positive-definite cone where it is not
-        (module :mod:`~torch_mpcrl.mpc.sqp`), or the cost's alone. The sensitivities always use the
+        second derivatives of f), convexified where the QP with it is not strictly convex (a proximal
+        term on the inputs held on a bound, delta I, at last a projection per stage on the
+        positive-definite cone: :func:`torch_mpcrl.mpc.sqp.convexified`), or the cost's alone. The sensitivities always use the
         exact Hessian at the optimum.
     rti : bool
         Real-time iteration: one SQP step per call from the shifted last solution (closed loop);
@@ -114,7 +115,9 @@ class NonlinearMPC(torch.nn.Module):
         formulas above at that iterate.
     warm_start : bool
         Start each call from the last solution of the same batch size and kind (V or Q), shifted
-        by one stage; rows that fail from it are retried from a cold start.
+        by one stage. Rows that fail from it are retried from a cold start (x_k = s, u_k = 0 clipped),
+        and rows that fail from a cold start from the model's rollout of those inputs with 4x
+        ``max_iter``.
     solver_options : dict, optional
         ``tol`` (scaled KKT residual, 1e-8; >= ``qp_tol``), ``max_iter`` (SQP iterations, 50), ``qp_tol``
         (1e-10) and ``qp_max_iter`` (100) of the QP core's interior point.

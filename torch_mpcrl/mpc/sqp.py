@@ -8,23 +8,23 @@ One SQP iteration at the iterate (x, u) with the multipliers (pi, z, lambda) of 
   for the Hessian of the stage Lagrangian gamma^k l + pi_k' f + lam_k' h, lam_k the multipliers of
   h's rows, or of gamma^k l alone for Gauss-Newton; the terminal gamma^N T + lam_N' h_N alike);
 * the QP in (dx, du) as an :class:`~torch_mpcrl.qp.OCPQP`: A_k, B_k, the defects
-  c_k = f(x_k, u_k) - x_{k+1}, the cost gradient, the stage Hessian blocks projected on the
-  positive-definite cone where they are not positive definite (eigenvalues below
-  ``delta = 1e-8 (1 + |H_k|)`` raised to delta, acados' "PROJECT"; the terminal block to >= 0),
-  the input bounds shifted by u and the soft constraints (5c) linearised at the iterate, per row
-  and stage: g(x_k, u_k) + C_k dx_k + D_k du_k <= sigma_k with g = [C x + D u - e; h(x, u)],
-  C_k = dg/dx, D_k = dg/du (constant where there is no h); the projection is applied
-  only to the rows whose QP with the exact Hessian is not strictly convex on its model (a Riccati
-  recursion with a Cholesky check, :func:`convex_rows`), so that near a solution with positive
-  definite reduced Hessians the SQP keeps the exact Hessian and converges quadratically; solved on
-  the iterate's active set by one Riccati factorisation and solve where that satisfies the QP's KKT
-  conditions (its optimum, then), else by :func:`~torch_mpcrl.qp.solve_ocp` (always with soft
-  constraints); the QP's multipliers are the new multipliers;
-* an Armijo backtracking line search on the l1 merit
+  c_k = f(x_k, u_k) - x_{k+1}, the cost gradient, the stage Hessian blocks (:func:`convexified`: the exact
+  ones where the QP with them is strictly convex on its model, by a Riccati recursion with a Cholesky
+  check, :func:`convex_rows`; else, per row, a proximal term on the inputs the active set holds on a
+  bound, then IPOPT-style delta I, and only then the projection on the positive-definite cone, acados'
+  "PROJECT"), the input bounds shifted by u and the soft constraints (5c) linearised at the iterate, per
+  row and stage: g(x_k, u_k) + C_k dx_k + D_k du_k <= sigma_k with g = [C x + D u - e; h(x, u)],
+  C_k = dg/dx, D_k = dg/du (constant where there is no h); so that near a solution whose reduced Hessian
+  is positive definite on its active face the SQP keeps the exact Hessian there and converges
+  quadratically; solved on the iterate's active set by one Riccati factorisation and solve where that
+  satisfies the QP's KKT conditions (its optimum, then), else by :func:`~torch_mpcrl.qp.solve_ocp` (always
+  with soft constraints); the QP's multipliers are the new multipliers;
+* a non-monotone Armijo backtracking line search (:func:`line_search`) on the l1 merit
   ``J(x, u) + mu |f(x, u) - x+|_1`` (J with the optimal slacks sigma = max(0, g(x, u)), so that
   J has the soft constraints' exact l1 penalty psi' max(0, g): the slack formulation is always
   feasible, and the dynamics are the only constraints the merit weighs by mu),
-  mu = max(mu, 2 |pi|_inf) per row; its directional derivative is the QP model's,
+  mu = max(mu, 2 |pi|_inf) per row, the decrease measured from the largest merit of the last
+  ``NONMONOTONE_MEMORY`` (4) iterates; its directional derivative is the QP model's,
   grad J' d + psi'(sigma_QP - sigma) - mu |f - x+|_1.
 
 Convergence: the KKT residual of the NLP (stationarity of its Lagrangian, defects, the
