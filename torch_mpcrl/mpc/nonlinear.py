@@ -107,8 +107,8 @@ class NonlinearMPC(torch.nn.Module):
         The QP's Hessian in the SQP iterations: the stage Lagrangian's (cost plus the costate-weighted
         second derivatives of f), convexified where the QP with it is not strictly convex (a proximal
         term on the inputs held on a bound, delta I, at last a projection per stage on the
-        positive-definite cone: :func:`torch_mpcrl.mpc.sqp.convexified`), or the cost's alone. The sensitivities always use the
-        exact Hessian at the optimum.
+        positive-definite cone: :func:`torch_mpcrl.mpc.sqp.convexified`), or the cost's alone. The
+        sensitivities always use the exact Hessian at the optimum.
     rti : bool
         Real-time iteration: one SQP step per call from the shifted last solution (closed loop);
         the result is that iterate, not a converged optimum, and its gradients are those of the
@@ -342,10 +342,10 @@ class NonlinearMPC(torch.nn.Module):
         return cold if prev is None else shifted(st, prev, state)
 
     def _run(self, st: Stages, state: torch.Tensor, start: Iterate, cold: bool) -> tuple[Iterate, Derivatives]:
-        """The SQP from ``start``; the rows it does not solve once more from the cold start (where ``start`` was
-        not it), then from the model's rollout of the cold start's inputs with 4x ``max_iter`` (:func:`rollout_start`:
-        where x_k = s linearises the model far from the trajectory, e.g. a falling pole at every stage, the
-        SQP, and IPOPT from the same point, can fail; from the rollout both converge)."""
+        """The SQP from ``start``; the rows it does not solve once more from the cold start (where ``start``
+        was not it), then from the model's rollout of the cold start's inputs with 4x ``max_iter``
+        (``rollout_start``: where x_k = s linearises the model far from the trajectory, e.g. a falling pole
+        at every stage, the SQP, and IPOPT from the same point, can fail; from the rollout both converge)."""
         o, exact = self.solver_options, self.hessian == "exact"
         tols = (float(o["tol"]), int(o["max_iter"]), float(o["qp_tol"]), int(o["qp_max_iter"]))
         it, d, status, k = sqp(st, start, exact, *tols, rti=self.rti)
