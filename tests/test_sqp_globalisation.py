@@ -112,3 +112,25 @@ def test_when_no_start_converges_the_error_names_the_row(task):
         mpc.value(s, theta=th)
     assert err.value.rows == [0] and err.value.status == ["max_iter"]
     assert mpc.solver_stats["retries"] == 1 and mpc.solver_stats["iterations"] == 25
+
+
+def test_rows_with_non_finite_hessians_are_left_to_their_qp():
+    """A row whose Hessian blocks are not finite (an iterate far out) is passed through unchanged (its QP then
+    reports it), and eigh is never called on it (it raised LinAlgError in a training run); the other rows
+    are convexified as without it."""
+    from torch_mpcrl.mpc import sqp
+
+    task = make("cartpole", prediction="nonlinear", learn_physics=True, model_physics_scale=0.8, horizon=10)
+    mpc = task.mpc
+    s = torch.tensor([STATE, STATE], dtype=torch.float64)
+    th = torch.tensor([THETA, THETA], dtype=torch.float64)
+    st = mpc._stages(th, None, None)
+    it = sqp.rollout_start(st, s, 0, 0)
+    d = sqp.hessians(sqp.derivatives(st, it.x, it.u, it.pi + 10.0, True, it.lam, it.lam_N))
+    H_ref, HN_ref = sqp.convexified(st, it, d)
+    assert not torch.equal(H_ref, d.H)  # the exact Hessian with these costates is not convex: changed
+    H = d.H.clone()
+    H[1, 3, 0, 0] = float("nan")
+    H_got, HN_got = sqp.convexified(st, it, d._replace(H=H))
+    assert torch.equal(H_got[0], H_ref[0]) and torch.equal(HN_got[0], HN_ref[0])
+    assert torch.equal(H_got[1].nan_to_num(7.0), H[1].nan_to_num(7.0)) and torch.equal(HN_got[1], d.HN[1])

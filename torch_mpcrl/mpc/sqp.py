@@ -317,11 +317,14 @@ def convexified(st: Stages, it: Iterate, d: Derivatives) -> tuple[torch.Tensor, 
     assert d.H is not None and d.HN is not None
     H, HN = d.H, d.HN
     n, k = HN.shape[-1], H.shape[-1]
-    conv = (torch.linalg.cholesky_ex(H)[1] == 0).all(1) & (torch.linalg.eigvalsh(HN)[:, 0] >= 0)
+    # rows whose blocks are not finite (an iterate far out) are left as they are: their QP reports them
+    finite = torch.isfinite(H).flatten(1).all(1) & torch.isfinite(HN).flatten(1).all(1)
+    psd_N = _psd(HN)
+    conv = ~finite | ((torch.linalg.cholesky_ex(H)[1] == 0).all(1) & psd_N)
     if bool(conv.all()):
         return H, HN
     free = (st.u_lo < st.u_hi).to(H.dtype)
-    conv = conv | (convex_rows(d, free) & (torch.linalg.eigvalsh(HN)[:, 0] >= 0))
+    conv = conv | (convex_rows(d, free) & psd_N)
     if bool(conv.all()):
         return H, HN
     rows = torch.nonzero(~conv).flatten()
@@ -338,7 +341,7 @@ def convexified(st: Stages, it: Iterate, d: Derivatives) -> tuple[torch.Tensor, 
     for j in range(13):  # j = 0: the face term alone; then delta = 1e-4 (1 + max |H|) 8^(j - 1)
         delta = 1e-4 * scale * 8.0 ** (j - 1) if j else torch.zeros_like(scale)
         Ht, HNt = Hs + delta[:, None, None, None] * eye, HNr + delta[:, None, None] * eyeN
-        ok = ~fixed & convex_rows(sub._replace(H=Ht, HN=HNt), fr) & (torch.linalg.eigvalsh(HNt)[:, 0] >= 0)
+        ok = ~fixed & convex_rows(sub._replace(H=Ht, HN=HNt), fr) & _psd(HNt)
         outH, outHN = torch.where(ok[:, None, None, None], Ht, outH), torch.where(ok[:, None, None], HNt, outHN)
         fixed = fixed | ok
         if bool(fixed.all()):
@@ -348,6 +351,14 @@ def convexified(st: Stages, it: Iterate, d: Derivatives) -> tuple[torch.Tensor, 
         outH = torch.where(keep[..., None], outH, project(Hr, 1e-8))
         outHN = torch.where(keep, outHN, project(HNr, 0.0))
     return H.index_copy(0, rows, outH), HN.index_copy(0, rows, outHN)
+
+
+def _psd(M: torch.Tensor) -> torch.Tensor:
+    """(B,) True where the symmetric M (B, n, n) is finite and positive semidefinite (torch's eigh raises on a
+    row that is not finite: those rows are False instead)."""
+    ok = torch.isfinite(M).flatten(1).all(1)
+    eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+    return ok & (torch.linalg.eigvalsh(torch.where(ok[:, None, None], M, eye))[:, 0] >= 0)
 
 
 def _ct(C: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
