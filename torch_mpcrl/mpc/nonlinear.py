@@ -351,7 +351,7 @@ class NonlinearMPC(torch.nn.Module):
         it, d, status, k = sqp(st, start, exact, *tols, rti=self.rti)
         self.solver_stats["iterations"] += k
         n_c, n_cN = st.psi.shape[0], st.psi_N.shape[0]
-        retries = [(cold_start, 1)] * (not cold) + [(rollout_start, 4)]
+        retries, retried = [(cold_start, 1)] * (not cold) + [(rollout_start, 4)], False
         for make_start, more in retries:
             failed = [i for i, s in enumerate(status) if s != "solved"]
             if not failed:
@@ -365,6 +365,8 @@ class NonlinearMPC(torch.nn.Module):
             it = Iterate(*(a.index_copy(0, rows, b) for a, b in zip(it, it2, strict=True)))
             for j, i in enumerate(failed):
                 status[i] = status2[j]
+            retried = True
+        if retried:  # the derivatives at the spliced iterate
             d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
         failed = [i for i, s in enumerate(status) if s != "solved"]
         if failed:

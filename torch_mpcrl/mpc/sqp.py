@@ -434,15 +434,16 @@ def _snap(st: Stages, it: Iterate) -> Iterate:
 def line_search(
     st: Stages, it: Iterate, d: Derivatives, sol: OCPSolution, mu: torch.Tensor, active: torch.Tensor,
     history: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
-) -> torch.Tensor:  # fmt: skip
-    """Non-monotone Armijo backtracking (factor 1/2, eta = 1e-4, at most 30 halvings) on the l1 merit: alpha
-    (B,), 0 for the rows not ``active``. The sufficient decrease is measured from the largest merit, at the
-    current mu, of the iterate and the earlier ones in ``history`` ((J, |defects|_1) per row of the last
-    iterates; Grippo, Lampariello and Lucidi's non-monotone rule: without it the l1 merit cut the steps of a
-    nonlinear model's SQP to 1/8 for dozens of iterations, the Maratos effect). A row whose directional
-    derivative is not below roundoff takes the full step, and a trial point whose merit is within roundoff
-    (1e-13 (1 + |phi|)) of the sufficient decrease is accepted (near the optimum the estimated derivative,
-    psi'(sigma_QP - sigma) with the QP's slacks at its tolerance, can be of that size with the merit flat)."""
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:  # fmt: skip
+    """Non-monotone Armijo backtracking (factor 1/2, eta = 1e-4, at most 30 halvings) on the l1 merit: alpha (B,), 0
+    for the rows not ``active``, and the iterate's (J, |defects|_1) for the next call's ``history``. The sufficient
+    decrease is measured from the largest merit, at the current mu, of the iterate and the earlier ones in
+    ``history`` ((J, |defects|_1) per row of the last iterates; Grippo, Lampariello and Lucidi's non-monotone rule:
+    without it the l1 merit cut the steps of a nonlinear model's SQP to 1/8 for dozens of iterations, the Maratos
+    effect). A row whose directional derivative is not below roundoff takes the full step, and a trial point whose
+    merit is within roundoff (1e-13 (1 + |phi|)) of the sufficient decrease is accepted (near the optimum the
+    estimated derivative, psi'(sigma_QP - sigma) with the QP's slacks at its tolerance, can be of that size with the
+    merit flat)."""
     dx, du = sol.x, sol.u
     sig, sigN = d.con.clamp(min=0.0), d.con_N.clamp(min=0.0)
     D = (d.gx * dx[:, :-1]).sum((1, 2)) + (d.gu * du).sum((1, 2)) + (d.gN * dx[:, -1]).sum(1)
@@ -464,7 +465,7 @@ def line_search(
         ok = phi <= ref + 1e-4 * alpha * D + noise  # decrease, or no change beyond roundoff
         todo = todo & ~ok
         alpha = torch.where(todo, 0.5 * alpha, alpha)
-    return alpha
+    return alpha, (cost0, viol0)
 
 
 def solve_step_qp(qp: OCPQP, it: Iterate, qp_tol: float, qp_max_iter: int) -> tuple[OCPSolution, int]:
@@ -543,9 +544,8 @@ def sqp(
             status[i] = f"qp_{sol.status[i]}"
         done = done | failed
         mu = torch.maximum(mu, 2.0 * sol.pi.reshape(Bsz, -1).abs().amax(1) + 1e-8)
-        alpha = line_search(st, it, d, sol, mu, ~done, history)
-        _, cost, viol = _merit_of(st, it, d, mu)
-        history = (history + [(cost, viol)])[-(NONMONOTONE_MEMORY - 1) :]
+        alpha, here = line_search(st, it, d, sol, mu, ~done, history)
+        history = (history + [here])[-(NONMONOTONE_MEMORY - 1) :]
         it = _snap(st, _step(it, sol, alpha))
         d = derivatives(st, it.x, it.u, it.pi, exact, it.lam, it.lam_N)
     if rti:
